@@ -1,0 +1,59 @@
+#include "limits.h"
+
+/* Why these numbers (see docs/ecu.md for the full table):
+ * - accel: -5 m/s^2 lets a planner brake hard for an obstacle; +3 m/s^2 is well above the comfort
+ *   envelope (nuPlan 2.4 m/s^2) yet below what a passenger car engine cannot be asked to do safely.
+ * - jerk 10 m/s^3: twice the comfort bound, so a healthy planner never hits it, while a step
+ *   command (a planner bug) is turned into a 0.5 s ramp for a 5 m/s^2 change.
+ * - curvature: 0.20 1/m at parking speed is tan(0.51 rad)/2.8 m, inside the steering stop; it
+ *   falls with speed because a stable vehicle never needs more at speed.
+ * - curvature rate: 0.20 1/(m s) is a road-wheel rate of about 0.56 rad/s at low speed; from
+ *   10 m/s on it keeps the lateral jerk v^2 d(kappa)/dt at 5 m/s^3.
+ * - lateral accel 3 m/s^2: the ISO 11270 lane-keeping bound used by production lateral control.
+ * - safe stop -3 m/s^2 with 4 m/s^3 (margin under the 5 m/s^3 bound), holding the last curvature.
+ */
+const ecu_limits_t ECU_LIMITS = {
+    .accel_min = -5.0,
+    .accel_max = 3.0,
+    .jerk_max = 10.0,
+    .curvature_max = {
+        .speed = {0.0, 5.0, 10.0, 20.0, 40.0},
+        .value = {0.20, 0.15, 0.06, 0.012, 0.003},
+    },
+    .curvature_rate_max = {
+        .speed = {0.0, 5.0, 10.0, 20.0, 40.0},
+        .value = {0.20, 0.12, 0.05, 0.0125, 0.003125},
+    },
+    .lat_accel_max = 3.0,
+    .lat_speed_floor = 0.5,
+    .safe_stop_decel = -3.0,
+    .safe_stop_jerk = 4.0,
+    .safe_stop_horizon = 0.44,
+    .standstill_speed = 0.01,
+    .engage_min_ok_frames = 5u,
+    .timeout_cycles = 3u,
+    .e2e_error_max = 5u,
+    .conflict_max = 2u,
+    .conflict_decay_frames = 50u,
+    .init_speed_max = 60.0,
+    .init_position_max = 5242.0,
+    .tx_delay_max_s = 0.5,
+};
+
+double limits_curve_eval(const limits_curve_t *curve, double v)
+{
+    double result = curve->value[LIMITS_SPEED_POINTS - 1u];
+    if (v <= curve->speed[0]) {
+        result = curve->value[0];
+    } else {
+        for (uint32_t i = 1u; i < LIMITS_SPEED_POINTS; i++) {
+            if (v <= curve->speed[i]) {
+                const double span = curve->speed[i] - curve->speed[i - 1u];
+                const double w = (v - curve->speed[i - 1u]) / span;
+                result = curve->value[i - 1u] + w * (curve->value[i] - curve->value[i - 1u]);
+                break;
+            }
+        }
+    }
+    return result;
+}

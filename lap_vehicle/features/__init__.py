@@ -1,0 +1,26 @@
+"""Feature builder shared by training and the runtime (see docs/features.md)."""
+from .builder import (
+    FEATURE_SHAPES,
+    FEATURE_SPEC_VERSION,
+    FUTURE_STEPS,
+    MODEL_INPUT_KEYS,
+    NEIGHBOR_IDS_KEY,
+    NUM_PREDICTED,
+    TARGET_SHAPES,
+    build_features,
+    build_targets,
+)
+from .snapshot import SceneSnapshot
+
+__all__ = [
+    "FEATURE_SHAPES",
+    "FEATURE_SPEC_VERSION",
+    "FUTURE_STEPS",
+    "MODEL_INPUT_KEYS",
+    "NEIGHBOR_IDS_KEY",
+    "NUM_PREDICTED",
+    "TARGET_SHAPES",
+    "SceneSnapshot",
+    "build_features",
+    "build_targets",
+]

@@ -1,0 +1,84 @@
+"""Named configurations: `paper` (the paper's table, SOTA width 192/6), `small` (128/4, the paper's
+ablation width, trains on 2 CPU cores) and `tiny` (unit tests only)."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from lap_vehicle.features.builder import FUTURE_STEPS
+
+from .dit import DiTConfig
+from .lap import LAPConfig
+from .scene_encoder import SceneEncoderConfig
+from .vae import VAEConfig
+from .waypoint_planner import WaypointPlannerConfig
+
+
+@dataclass
+class TrainConfig:
+    batch_size: int = 64
+    lr: float = 5e-4
+    weight_decay: float = 1e-2
+    warmup_steps: int = 200
+    steps: int = 2000  # per stage
+    grad_clip: float = 5.0
+    ema: float = 0.999
+    val_every: int = 250
+    val_batches: int = 8
+    ckpt_every: int = 250
+    seed: int = 0
+    num_threads: int = 1
+    vae_steps: int = 0  # 0 = `steps`
+    teacher_steps: int = 0
+    lap_steps: int = 0
+
+
+@dataclass
+class Config:
+    name: str
+    vae: VAEConfig
+    teacher: WaypointPlannerConfig
+    lap: LAPConfig
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def _make(name: str, d: int, heads: int, layers: int, mixer: int, mixer_layers: int, vae: VAEConfig,
+          train: TrainConfig) -> Config:
+    enc = SceneEncoderConfig(n_embd=d, n_head=heads, n_layer=layers, mixer_dim=mixer, mixer_layers=mixer_layers,
+                             route_layers=max(1, mixer_layers - 1))
+    teacher = WaypointPlannerConfig(
+        encoder=enc, dit=DiTConfig(n_embd=d, n_head=heads, n_layer=layers, token_dim=(1 + FUTURE_STEPS) * 4),
+        feature_layer=min(3, layers),
+    )
+    lap = LAPConfig(
+        encoder=dataclasses.replace(enc),
+        dit=DiTConfig(n_embd=d, n_head=heads, n_layer=layers, token_dim=vae.latent_dim),
+        latent_dim=vae.latent_dim, teacher_dim=d, align_layer=min(3, layers),
+    )
+    return Config(name, vae, teacher, lap, train)
+
+
+def get_config(name: str) -> Config:
+    if name == "paper":
+        return _make("paper", 192, 6, 3, 192, 3, VAEConfig(), TrainConfig(batch_size=1024, steps=200_000, warmup_steps=5000))
+    if name == "small":
+        return _make("small", 128, 4, 3, 64, 2, VAEConfig(), TrainConfig(
+            batch_size=32, steps=3000, vae_steps=3000, teacher_steps=2500, lap_steps=2500, warmup_steps=100,
+            val_every=250, ckpt_every=250, lr=1e-3))
+    if name == "tiny":
+        return _make("tiny", 32, 2, 2, 16, 1, VAEConfig(n_embd=32, n_head=2, n_layer=1), TrainConfig(
+            batch_size=8, steps=4, warmup_steps=1, val_every=2, val_batches=1, ckpt_every=2))
+    raise KeyError(f"unknown config {name!r}: paper, small, tiny")
+
+
+def config_to_dict(cfg: Config) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def config_from_dict(d: dict) -> Config:
+    enc = lambda e: SceneEncoderConfig(**e)  # noqa: E731
+    t = d["teacher"]
+    teacher = WaypointPlannerConfig(**{**t, "encoder": enc(t["encoder"]), "dit": DiTConfig(**t["dit"])})
+    l_ = d["lap"]
+    lap = LAPConfig(**{**l_, "encoder": enc(l_["encoder"]), "dit": DiTConfig(**l_["dit"])})
+    return Config(d["name"], VAEConfig(**d["vae"]), teacher, lap, TrainConfig(**d["train"]))

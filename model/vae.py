@@ -1,0 +1,102 @@
+"""Trajectory VAE: one agent's 80-step future (x, y, cos, sin) <-> an L-dimensional latent.
+
+Encoder: the waypoints are embedded, learnable query tokens are appended, a transformer encoder
+(self-attention) runs over both, and the queries give mu and log-variance. Decoder: learnable
+waypoint queries cross-attend to tokens projected from z and are projected back to waypoints.
+Trajectories arrive z-normalised (per-channel mean/std buffers, computed from training data).
+Loss: MSE + lambda * MSE of forward temporal differences + beta * KL (paper eq. 1).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import List, Tuple
+
+import torch
+import torch.nn as nn
+
+from .layers import CrossBlock, TransformerBlock
+
+
+@dataclass
+class VAEConfig:
+    n_embd: int = 128
+    n_head: int = 4
+    n_layer: int = 3  # encoder and decoder blocks each
+    latent_dim: int = 10  # L
+    n_query: int = 1  # learnable encoder queries
+    n_memory: int = 4  # tokens the decoder's waypoint queries attend to, projected from z
+    horizon: int = 80
+    beta: float = 1e-6  # KL weight
+    diff_weight: float = 0.01  # lambda, temporal-difference loss weight
+    # z-normalisation of (x, y, cos, sin); overwritten from data statistics before training
+    traj_mean: List[float] = field(default_factory=lambda: [10.0, 0.0, 0.0, 0.0])
+    traj_std: List[float] = field(default_factory=lambda: [20.0, 20.0, 1.0, 1.0])
+
+
+class TrajectoryVAE(nn.Module):
+    def __init__(self, cfg: VAEConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.n_embd, self.n_query, self.n_memory = cfg.n_embd, cfg.n_query, cfg.n_memory
+        D, T = cfg.n_embd, cfg.horizon
+        self.register_buffer("traj_mean", torch.tensor(cfg.traj_mean, dtype=torch.float32))
+        self.register_buffer("traj_std", torch.tensor(cfg.traj_std, dtype=torch.float32))
+        self.inp = nn.Linear(4, D)
+        self.pos = nn.Parameter(torch.randn(1, T, D) * 0.02)
+        self.queries = nn.Parameter(torch.randn(1, cfg.n_query, D) * 0.02)
+        self.enc = nn.ModuleList([TransformerBlock(D, cfg.n_head) for _ in range(cfg.n_layer)])
+        self.enc_norm = nn.LayerNorm(D)
+        self.to_stats = nn.Linear(cfg.n_query * D, 2 * cfg.latent_dim)
+        self.from_z = nn.Linear(cfg.latent_dim, cfg.n_memory * D)
+        self.wp_queries = nn.Parameter(torch.randn(1, T, D) * 0.02)
+        self.dec = nn.ModuleList([CrossBlock(D, cfg.n_head) for _ in range(cfg.n_layer)])
+        self.dec_norm = nn.LayerNorm(D)
+        self.out = nn.Linear(D, 4)
+
+    def normalize(self, traj: torch.Tensor) -> torch.Tensor:
+        return (traj - self.traj_mean) / self.traj_std
+
+    def denormalize(self, traj_n: torch.Tensor) -> torch.Tensor:
+        return traj_n * self.traj_std + self.traj_mean
+
+    def encode(self, traj_n: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """[N, T, 4] normalised -> mu, logvar [N, L]."""
+        N = traj_n.shape[0]
+        h = torch.cat([self.inp(traj_n) + self.pos, self.queries.expand(N, -1, -1)], dim=1)
+        for blk in self.enc:
+            h = blk(h, None)
+        q = self.enc_norm(h[:, -self.n_query :]).reshape(N, -1)
+        mu, logvar = self.to_stats(q).chunk(2, dim=-1)
+        return mu, logvar.clamp(-30.0, 20.0)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """[N, L] -> [N, T, 4] normalised."""
+        N = z.shape[0]
+        mem = self.from_z(z).view(N, self.n_memory, self.n_embd)
+        h = self.wp_queries.expand(N, -1, -1)
+        for blk in self.dec:
+            h = blk(h, mem)
+        return self.out(self.dec_norm(h))
+
+    def forward(self, traj_n: torch.Tensor, sample: bool = True):
+        mu, logvar = self.encode(traj_n)
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
+        return self.decode(z), mu, logvar
+
+    def loss(self, traj: torch.Tensor, weight: torch.Tensor) -> Tuple[torch.Tensor, dict]:
+        """traj [N, T, 4] metres; weight [N] (1 = a fully valid trajectory)."""
+        x = self.normalize(traj)
+        rec, mu, logvar = self(x)
+        w = weight / weight.sum().clamp(min=1.0)
+        mse = ((rec - x) ** 2).mean(dim=(1, 2))
+        dmse = ((torch.diff(rec, dim=1) - torch.diff(x, dim=1)) ** 2).mean(dim=(1, 2))
+        kl = 0.5 * (mu**2 + logvar.exp() - 1.0 - logvar).sum(-1)
+        loss = (w * (mse + self.cfg.diff_weight * dmse + self.cfg.beta * kl)).sum()
+        return loss, {"mse": (w * mse).sum().detach(), "kl": (w * kl).sum().detach()}
+
+    @torch.no_grad()
+    def ade(self, traj: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """Mean reconstruction displacement error [m] of the posterior mean."""
+        rec = self.denormalize(self(self.normalize(traj), sample=False)[0])
+        d = (rec[..., :2] - traj[..., :2]).norm(dim=-1).mean(-1)
+        return (d * weight).sum() / weight.sum().clamp(min=1.0)

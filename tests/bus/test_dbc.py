@@ -1,0 +1,81 @@
+"""The bus contract itself: message set, E2E signals, nodes, ranges, cycle times."""
+import subprocess
+import sys
+from pathlib import Path
+
+from lap_vehicle.bus.dbc import dbc_path, load_database, message_specs
+
+EXPECTED = {
+    "PLANNER_COMMAND": ("PLANNER", 20),
+    "PLANNER_STATUS": ("PLANNER", 100),
+    "VEHICLE_STATE": ("ECU", 10),
+    "VEHICLE_DYNAMICS": ("ECU", 10),
+    "EGO_POSE": ("ECU", 20),
+    "ECU_STATUS": ("ECU", 100),
+    "ECU_DIAG": ("ECU", 100),
+    "OBJECT_LIST_HEADER": ("SENSOR", 50),
+    "OBJECT_GENERAL": ("SENSOR", 50),
+    "OBJECT_EXTENDED": ("SENSOR", 50),
+}
+
+
+def test_message_set_senders_and_cycle_times():
+    db = load_database()
+    assert {m.name for m in db.messages} == set(EXPECTED)
+    assert {n.name for n in db.nodes} == {"PLANNER", "ECU", "SENSOR"}
+    for message in db.messages:
+        sender, cycle_ms = EXPECTED[message.name]
+        assert message.senders == [sender]
+        assert message.cycle_time == cycle_ms
+        assert message.length == 8 and not message.is_extended_frame  # classic CAN
+        assert message.receivers, f"{message.name} has no receiver"
+
+
+def test_every_message_is_e2e_protected_with_unique_data_id():
+    specs = message_specs()
+    for spec in specs.values():
+        assert spec.protected, spec.name
+        assert 0 < spec.data_id < 65536
+    assert len({s.data_id for s in specs.values()}) == len(specs)
+    db = load_database()
+    for message in db.messages:
+        crc = message.get_signal_by_name("CRC")
+        counter = message.get_signal_by_name("COUNTER")
+        assert (crc.start, crc.length) == (0, 8)
+        assert counter.length == 4 and counter.start == 8
+
+
+def test_units_ranges_and_value_tables():
+    db = load_database()
+    for message in db.messages:
+        for signal in message.signals:
+            assert signal.minimum is not None and signal.maximum is not None, signal.name
+    assert db.get_message_by_name("ECU_STATUS").get_signal_by_name("STATE").choices[2] == "ENGAGED"
+    assert db.get_message_by_name("PLANNER_COMMAND").get_signal_by_name("TARGET_ACCEL").unit == "m/s^2"
+
+
+def test_pose_covers_5km_at_1cm():
+    pose = load_database().get_message_by_name("EGO_POSE")
+    for name in ("X", "Y"):
+        signal = pose.get_signal_by_name(name)
+        assert signal.scale <= 0.01
+        reach = signal.scale * 2 ** (signal.length - 1)
+        assert reach >= 5000.0
+
+
+def test_object_list_carries_32_objects():
+    db = load_database()
+    header = db.get_message_by_name("OBJECT_LIST_HEADER").get_signal_by_name("NUM_OBJECTS")
+    index = db.get_message_by_name("OBJECT_EXTENDED").get_signal_by_name("OBJ_INDEX")
+    assert header.maximum >= 32 and 2 ** header.length - 1 >= 32
+    assert index.maximum >= 31
+
+
+def test_cantools_dump_lists_the_message_set():
+    out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(dbc_path())],
+                         capture_output=True, text=True, check=True).stdout
+    for name in EXPECTED:
+        assert name in out
+    # Each message shows CRC and COUNTER twice: in its layout and in its signal tree.
+    assert out.count("+-- CRC") == 2 * len(EXPECTED)
+    assert out.count("+-- COUNTER") == 2 * len(EXPECTED)
