@@ -72,6 +72,8 @@ class SceneEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.n_embd = cfg.n_embd
+        self.speed_std = SPEED_STD
+        self.mid = LANE_POINTS // 2
         D = cfg.n_embd
         self.register_buffer("nb_mean", torch.tensor(NEIGHBOR_MEAN), persistent=False)
         self.register_buffer("nb_std", torch.tensor(NEIGHBOR_STD), persistent=False)
@@ -109,11 +111,11 @@ class SceneEncoder(nn.Module):
         ln_pmask = ln_mask.unsqueeze(-1).expand(ln.shape[0], ln.shape[1], ln.shape[2])
         ln_n = _norm(ln, self.ln_mean, self.ln_std, ln_pmask)
         has = f["lanes_has_speed_limit"].to(ln.dtype) * ln_mask.to(ln.dtype).unsqueeze(-1)
-        speed = self.speed(f["lanes_speed_limit"] * has / SPEED_STD) * has + self.speed_unknown * (1.0 - has)
+        speed = self.speed(f["lanes_speed_limit"] * has / self.speed_std) * has + self.speed_unknown * (1.0 - has)
         ln_tok = self.lanes(ln_n, ln_pmask) + speed
-        mid = LANE_POINTS // 2
+        mid = self.mid
         ln_dir = ln_n[:, :, mid, 2:4]
-        ln_dir = ln_dir / ln_dir.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+        ln_dir = ln_dir / ln_dir.pow(2).sum(dim=-1, keepdim=True).sqrt().clamp(min=1e-6)
         ln_pose = torch.cat([ln_n[:, :, mid, :2], ln_dir], dim=-1)
 
         null = self.null_token.expand(B, 1, self.n_embd)

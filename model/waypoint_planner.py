@@ -41,6 +41,7 @@ class WaypointPlanner(nn.Module):
         assert cfg.dit.n_embd == cfg.encoder.n_embd
         self.cfg = cfg
         self.n_predicted = cfg.n_predicted
+        self.horizon = FUTURE_STEPS
         self.encoder = SceneEncoder(cfg.encoder)
         self.route = RouteEncoder(cfg.encoder)
         self.null_route = nn.Parameter(torch.zeros(cfg.encoder.n_embd))
@@ -66,7 +67,7 @@ class WaypointPlanner(nn.Module):
         """x_t [B, A, 81, 4] normalised -> x0 prediction (current state re-imposed), block outputs."""
         B, A = x_t.shape[0], x_t.shape[1]
         out, feats = self.dit(x_t.reshape(B, A, -1), t, route, scene, scene_mask, agent_mask, init_n)
-        out = out.view(B, A, 1 + FUTURE_STEPS, 4)
+        out = out.view(B, A, 1 + self.horizon, 4)
         return torch.cat([init_n.unsqueeze(2), out[:, :, 1:]], dim=2), feats
 
     def normalize_target(self, f: Dict[str, torch.Tensor], target: torch.Tensor) -> torch.Tensor:

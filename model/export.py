@@ -1,0 +1,241 @@
+"""TorchScript export: the one place where sampler, networks and VAE meet.
+
+Each artifact is a scripted module `forward(inputs: Dict[str, Tensor], noise: Optional[Tensor])
+-> Dict[str, Tensor]` with normalisation, the K-proposal batch and a fixed DPM-Solver loop inside.
+Metadata (feature-spec version, shapes, sampler, config, data fingerprint, validation metrics)
+lives in the archive's extra file `metadata.json`.
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Dict, Optional
+
+import torch
+import torch.nn as nn
+
+from lap_vehicle.features.builder import FEATURE_SHAPES, FEATURE_SPEC_VERSION, FUTURE_STEPS
+
+from .dpm_solver import DPMSolver
+from .lap import LatentPlanner
+from .vae import TrajectoryVAE
+from .waypoint_planner import WaypointPlanner
+
+ARTIFACT_DIR = Path(__file__).resolve().parent / "artifacts"
+ARTIFACT_FORMAT = 1
+METADATA_FILE = "metadata.json"
+
+
+@contextmanager
+def quiet_torchscript():
+    """TorchScript is deprecated in favour of torch.export; we ship TorchScript on purpose (the
+    runtime needs torch.jit.load only). Hide exactly that deprecation notice, nothing else."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"`torch\.jit\.\w+` is deprecated", category=FutureWarning)
+        yield
+
+
+class _VAEDecoder(nn.Module):
+    """The decoder half of a TrajectoryVAE: z [N, L] -> trajectory [N, 80, 4] in metres."""
+
+    def __init__(self, vae: TrajectoryVAE):
+        super().__init__()
+        vae = copy.deepcopy(vae).eval()
+        self.n_memory, self.n_embd = vae.n_memory, vae.n_embd
+        self.from_z, self.wp_queries, self.dec, self.dec_norm, self.out = (
+            vae.from_z, vae.wp_queries, vae.dec, vae.dec_norm, vae.out)
+        self.register_buffer("traj_mean", vae.traj_mean.clone())
+        self.register_buffer("traj_std", vae.traj_std.clone())
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        N = z.shape[0]
+        mem = self.from_z(z).view(N, self.n_memory, self.n_embd)
+        h = self.wp_queries.expand(N, -1, -1)
+        for blk in self.dec:
+            h = blk(h, mem)
+        return self.out(self.dec_norm(h)) * self.traj_std + self.traj_mean
+
+
+class LAPSampler(nn.Module):
+    """Scene features -> K LAP proposals [B, K, 1+M, 80, 4] (ego frame, metres, cos/sin)."""
+
+    def __init__(self, planner: LatentPlanner, vae: TrajectoryVAE, solver: DPMSolver, num_proposals: int,
+                 cfg_scale: float = 1.0, temperature: float = 1.0):
+        super().__init__()
+        planner = copy.deepcopy(planner).eval()
+        planner.proj = nn.Identity()  # alignment head: training only
+        self.planner = planner
+        self.vae = _VAEDecoder(vae)  # the encoder is training only
+        self.solver = solver
+        self.K = int(num_proposals)
+        self.A = planner.cfg.n_predicted + 1
+        self.L = planner.cfg.latent_dim
+        self.latent_std = float(planner.cfg.latent_std)
+        self.cfg_scale = float(cfg_scale)
+        self.temperature = float(temperature)
+        self.steps = solver.steps
+        self.T = FUTURE_STEPS
+        self.singlestep2 = solver.singlestep2
+        self.multistep = solver.multistep
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    def _denoise(self, x, t, scene, scene_mask, route, null_route, agent_mask, init_n):
+        out, _ = self.planner.denoise(x, t, scene, scene_mask, route, agent_mask, init_n)
+        if self.cfg_scale != 1.0:
+            unc, _ = self.planner.denoise(x, t, scene, scene_mask, null_route, agent_mask, init_n)
+            out = unc + self.cfg_scale * (out - unc)
+        return out
+
+    def forward(self, inputs: Dict[str, torch.Tensor], noise: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+        ego = inputs["ego_current_state"]
+        B = ego.shape[0]
+        K = self.K
+        use_route = torch.ones(B, dtype=torch.bool, device=ego.device)
+        scene, scene_mask, route, agent_mask, init_n = self.planner.context(inputs, use_route)
+        null_route = self.planner.null_route.unsqueeze(0).expand(B * K, route.shape[1])
+        scene = scene.repeat_interleave(K, 0)
+        scene_mask = scene_mask.repeat_interleave(K, 0)
+        route = route.repeat_interleave(K, 0)
+        agent_mask_k = agent_mask.repeat_interleave(K, 0)
+        init_n = init_n.repeat_interleave(K, 0)
+        if noise is None:
+            x = torch.randn(B * K, self.A, self.L, dtype=ego.dtype, device=ego.device) * self.temperature
+        else:
+            x = noise.reshape(B * K, self.A, self.L)
+        prev = torch.zeros_like(x)
+        for i in range(self.steps):
+            t = self.solver.t[i].expand(B * K)
+            x0a = self._denoise(x, t, scene, scene_mask, route, null_route, agent_mask_k, init_n)
+            if self.singlestep2:
+                u = self.solver.ux[i] * x + self.solver.u0[i] * x0a
+                s1 = self.solver.s1[i].expand(B * K)
+                d = self._denoise(u, s1, scene, scene_mask, route, null_route, agent_mask_k, init_n) - x0a
+            elif self.multistep:
+                d = x0a - prev
+                prev = x0a
+            else:
+                d = torch.zeros_like(x)
+            x = self.solver.cx[i] * x + self.solver.c0[i] * x0a + self.solver.cd[i] * d
+        z0 = x * self.latent_std
+        traj = self.vae(z0.reshape(B * K * self.A, self.L))
+        traj = traj.view(B, K, self.A, self.T, 4)
+        cs = traj[..., 2:4] / traj[..., 2:4].pow(2).sum(dim=-1, keepdim=True).sqrt().clamp(min=1e-6)
+        traj = torch.cat([traj[..., :2], cs], dim=-1) * agent_mask.to(traj.dtype)[:, None, :, None, None]
+        return {"trajectories": traj, "agent_mask": agent_mask, "latents": z0.view(B, K, self.A, self.L)}
+
+
+class WaypointSampler(nn.Module):
+    """Diffusion Planner baseline: features -> K proposals [B, K, 1+M, 80, 4]."""
+
+    def __init__(self, planner: WaypointPlanner, solver: DPMSolver, num_proposals: int, noise_scale: float = 0.5):
+        super().__init__()
+        self.planner = copy.deepcopy(planner).eval()
+        self.solver = solver
+        self.K = int(num_proposals)
+        self.A = planner.cfg.n_predicted + 1
+        self.noise_scale = float(noise_scale)
+        self.steps = solver.steps
+        self.T = FUTURE_STEPS
+        self.singlestep2 = solver.singlestep2
+        self.multistep = solver.multistep
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    def forward(self, inputs: Dict[str, torch.Tensor], noise: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+        ego = inputs["ego_current_state"]
+        B = ego.shape[0]
+        K = self.K
+        use_route = torch.ones(B, dtype=torch.bool, device=ego.device)
+        scene, scene_mask, route, agent_mask, init_n = self.planner.context(inputs, use_route)
+        scene = scene.repeat_interleave(K, 0)
+        scene_mask = scene_mask.repeat_interleave(K, 0)
+        route = route.repeat_interleave(K, 0)
+        agent_mask_k = agent_mask.repeat_interleave(K, 0)
+        init_n = init_n.repeat_interleave(K, 0)
+        shape = [B * K, self.A, 1 + self.T, 4]
+        if noise is None:
+            x = torch.randn(shape, dtype=ego.dtype, device=ego.device) * self.noise_scale
+        else:
+            x = noise.reshape(shape)
+        x = torch.cat([init_n.unsqueeze(2), x[:, :, 1:]], dim=2)
+        prev = torch.zeros_like(x)
+        for i in range(self.steps):
+            t = self.solver.t[i].expand(B * K)
+            x0a, _ = self.planner.denoise(x, t, scene, scene_mask, route, agent_mask_k, init_n)
+            if self.singlestep2:
+                u = self.solver.ux[i] * x + self.solver.u0[i] * x0a
+                u = torch.cat([init_n.unsqueeze(2), u[:, :, 1:]], dim=2)
+                s1 = self.solver.s1[i].expand(B * K)
+                x0b, _ = self.planner.denoise(u, s1, scene, scene_mask, route, agent_mask_k, init_n)
+                d = x0b - x0a
+            elif self.multistep:
+                d = x0a - prev
+                prev = x0a
+            else:
+                d = torch.zeros_like(x)
+            x = self.solver.cx[i] * x + self.solver.c0[i] * x0a + self.solver.cd[i] * d
+            x = torch.cat([init_n.unsqueeze(2), x[:, :, 1:]], dim=2)  # current state re-imposed
+        traj = x[:, :, 1:] * self.planner.fut_std + self.planner.fut_mean
+        traj = traj.view(B, K, self.A, self.T, 4)
+        cs = traj[..., 2:4] / traj[..., 2:4].pow(2).sum(dim=-1, keepdim=True).sqrt().clamp(min=1e-6)
+        traj = torch.cat([traj[..., :2], cs], dim=-1) * agent_mask.to(traj.dtype)[:, None, :, None, None]
+        return {"trajectories": traj, "agent_mask": agent_mask}
+
+
+def noise_shape(module: nn.Module, batch: int) -> list[int]:
+    if isinstance(module, LAPSampler):
+        return [batch, module.K, module.A, module.L]
+    return [batch, module.K, module.A, 1 + FUTURE_STEPS, 4]
+
+
+def build_metadata(planner: str, module: nn.Module, config: dict, data_fingerprint: str,
+                   val_metrics: dict, trained: dict) -> dict:
+    return {
+        "artifact_format": ARTIFACT_FORMAT,
+        "planner": planner,
+        "feature_spec_version": FEATURE_SPEC_VERSION,
+        "inputs": {k: {"shape": ["B", *s], "dtype": d} for k, (s, d) in FEATURE_SHAPES.items()},
+        "noise": {"shape": ["B", *noise_shape(module, 1)[1:]], "dtype": "float32", "optional": True},
+        "outputs": {
+            "trajectories": {"shape": ["B", module.K, module.A, FUTURE_STEPS, 4], "dtype": "float32",
+                             "columns": ["x", "y", "cos", "sin"], "frame": "ego", "dt_s": 0.1},
+            "agent_mask": {"shape": ["B", module.A], "dtype": "bool"},
+        },
+        "num_proposals": module.K,
+        "sampler": module.solver.describe(),
+        "config": config,
+        "data_fingerprint": data_fingerprint,
+        "validation": val_metrics,
+        "training": trained,
+        "torch_version": torch.__version__,
+    }
+
+
+def save_artifact(module: nn.Module, path: Path, metadata: dict) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with quiet_torchscript():
+        scripted = torch.jit.script(module.eval())
+        torch.jit.save(scripted, str(path), _extra_files={METADATA_FILE: json.dumps(metadata, indent=1, sort_keys=True)})
+    return path
+
+
+def script(module: nn.Module):
+    with quiet_torchscript():
+        return torch.jit.script(module.eval())
+
+
+def fingerprint_files(paths) -> str:
+    """sha256 over the names, sizes and first MiB of each data file (cheap, order independent)."""
+    h = hashlib.sha256()
+    for p in sorted(Path(x) for x in paths):
+        h.update(p.name.encode())
+        h.update(str(p.stat().st_size).encode())
+        with open(p, "rb") as fh:
+            h.update(fh.read(1 << 20))
+    return "sha256:" + h.hexdigest()

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Creates .venv and installs lap-vehicle (editable) with its test extras, once; re-runs the
+# install only when pyproject.toml changed. Needs python3 >= 3.11, pip and gcc (the base image).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+if ! "$PY" -c 'import sys; sys.exit(sys.version_info < (3, 11))'; then
+  echo "lap-vehicle needs Python 3.11 or later; $PY is $("$PY" --version 2>&1)" >&2
+  exit 1
+fi
+if [ ! -x .venv/bin/python ]; then
+  echo "bootstrap: creating .venv"
+  "$PY" -m venv .venv
+fi
+stamp=.venv/.lap-installed
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  echo "bootstrap: installing lap-vehicle and its dependencies into .venv (torch is large: a few minutes on a cold cache)"
+  .venv/bin/python -m pip install --quiet --upgrade pip
+  .venv/bin/python -m pip install --quiet -e '.[test]'
+  touch "$stamp"
+fi
