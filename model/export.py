@@ -45,7 +45,7 @@ class _VAEDecoder(nn.Module):
     def __init__(self, vae: TrajectoryVAE):
         super().__init__()
         vae = copy.deepcopy(vae).eval()
-        self.n_memory, self.n_embd = vae.n_memory, vae.n_embd
+        self.n_memory, self.n_embd, self.horizon = vae.n_memory, vae.n_embd, vae.horizon
         self.from_z, self.wp_queries, self.dec, self.dec_norm, self.out = (
             vae.from_z, vae.wp_queries, vae.dec, vae.dec_norm, vae.out)
         self.register_buffer("traj_mean", vae.traj_mean.clone())
@@ -57,7 +57,8 @@ class _VAEDecoder(nn.Module):
         h = self.wp_queries.expand(N, -1, -1)
         for blk in self.dec:
             h = blk(h, mem)
-        return self.out(self.dec_norm(h)) * self.traj_std + self.traj_mean
+        traj = self.out(self.dec_norm(h)).reshape(N, self.horizon, 4)
+        return traj * self.traj_std + self.traj_mean
 
 
 class LAPSampler(nn.Module):

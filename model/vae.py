@@ -26,6 +26,7 @@ class VAEConfig:
     n_query: int = 1  # learnable encoder queries
     n_memory: int = 4  # tokens the decoder's waypoint queries attend to, projected from z
     horizon: int = 80
+    patch: int = 1  # waypoints per token (1 = one token per waypoint, the paper's layout)
     beta: float = 1e-6  # KL weight
     diff_weight: float = 0.01  # lambda, temporal-difference loss weight
     # z-normalisation of (x, y, cos, sin); overwritten from data statistics before training
@@ -38,10 +39,13 @@ class TrajectoryVAE(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.n_embd, self.n_query, self.n_memory = cfg.n_embd, cfg.n_query, cfg.n_memory
-        D, T = cfg.n_embd, cfg.horizon
+        D, P = cfg.n_embd, cfg.patch
+        assert cfg.horizon % P == 0
+        T = cfg.horizon // P  # tokens
+        self.patch, self.horizon = P, cfg.horizon
         self.register_buffer("traj_mean", torch.tensor(cfg.traj_mean, dtype=torch.float32))
         self.register_buffer("traj_std", torch.tensor(cfg.traj_std, dtype=torch.float32))
-        self.inp = nn.Linear(4, D)
+        self.inp = nn.Linear(4 * P, D)
         self.pos = nn.Parameter(torch.randn(1, T, D) * 0.02)
         self.queries = nn.Parameter(torch.randn(1, cfg.n_query, D) * 0.02)
         self.enc = nn.ModuleList([TransformerBlock(D, cfg.n_head) for _ in range(cfg.n_layer)])
@@ -51,7 +55,7 @@ class TrajectoryVAE(nn.Module):
         self.wp_queries = nn.Parameter(torch.randn(1, T, D) * 0.02)
         self.dec = nn.ModuleList([CrossBlock(D, cfg.n_head) for _ in range(cfg.n_layer)])
         self.dec_norm = nn.LayerNorm(D)
-        self.out = nn.Linear(D, 4)
+        self.out = nn.Linear(D, 4 * P)
 
     def normalize(self, traj: torch.Tensor) -> torch.Tensor:
         return (traj - self.traj_mean) / self.traj_std
@@ -62,7 +66,8 @@ class TrajectoryVAE(nn.Module):
     def encode(self, traj_n: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
         """[N, T, 4] normalised -> mu, logvar [N, L]."""
         N = traj_n.shape[0]
-        h = torch.cat([self.inp(traj_n) + self.pos, self.queries.expand(N, -1, -1)], dim=1)
+        tok = traj_n.reshape(N, self.horizon // self.patch, 4 * self.patch)
+        h = torch.cat([self.inp(tok) + self.pos, self.queries.expand(N, -1, -1)], dim=1)
         for blk in self.enc:
             h = blk(h, None)
         q = self.enc_norm(h[:, -self.n_query :]).reshape(N, -1)
@@ -76,7 +81,7 @@ class TrajectoryVAE(nn.Module):
         h = self.wp_queries.expand(N, -1, -1)
         for blk in self.dec:
             h = blk(h, mem)
-        return self.out(self.dec_norm(h))
+        return self.out(self.dec_norm(h)).reshape(N, self.horizon, 4)
 
     def forward(self, traj_n: torch.Tensor, sample: bool = True):
         mu, logvar = self.encode(traj_n)

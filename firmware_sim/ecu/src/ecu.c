@@ -364,7 +364,8 @@ static uint8_t engaged_fault(const ecu_t *e)
 
 static bool standstill(const ecu_t *e)
 {
-    return e->plant.speed <= ECU_LIMITS.standstill_speed;
+    /* The plant clamps to exactly zero when braking through it (no reverse). */
+    return e->plant.speed <= 0.0;
 }
 
 static void decide(ecu_t *e)
@@ -466,6 +467,9 @@ static void safe_stop(ecu_t *e)
     double target = -sqrt(2.0 * L->safe_stop_jerk * v_pred);
     if (target < L->safe_stop_decel) {
         target = L->safe_stop_decel;
+    }
+    if ((e->plant.speed > 0.0) && (target > -L->safe_stop_creep_decel)) {
+        target = -L->safe_stop_creep_decel; /* never leave the vehicle creeping */
     }
     uint32_t ignored = 0u; /* the safe stop's own rate limit is not a clamp of a planner command */
     e->accel_request = rate_limit(e->accel_request, target, L->safe_stop_jerk * e->plant.dt, &ignored);

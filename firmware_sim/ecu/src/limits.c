@@ -10,7 +10,10 @@
  * - curvature rate: 0.20 1/(m s) is a road-wheel rate of about 0.56 rad/s at low speed; from
  *   10 m/s on it keeps the lateral jerk v^2 d(kappa)/dt at 5 m/s^3.
  * - lateral accel 3 m/s^2: the ISO 11270 lane-keeping bound used by production lateral control.
- * - safe stop -3 m/s^2 with 4 m/s^3 (margin under the 5 m/s^3 bound), holding the last curvature.
+ * - safe stop -3 m/s^2 with 4 m/s^3 (margin under the 5 m/s^3 bound), holding the last curvature;
+ *   the brake is released on the speed predicted 0.44 s ahead (2 x actuator lag + delay) so the
+ *   deceleration has faded when the wheels stop, and never below 0.04 m/s^2 while rolling, so the
+ *   stop always completes (the step to zero at standstill is then < 5 m/s^3 over one 10 ms period).
  */
 const ecu_limits_t ECU_LIMITS = {
     .accel_min = -5.0,
@@ -29,7 +32,7 @@ const ecu_limits_t ECU_LIMITS = {
     .safe_stop_decel = -3.0,
     .safe_stop_jerk = 4.0,
     .safe_stop_horizon = 0.44,
-    .standstill_speed = 0.01,
+    .safe_stop_creep_decel = 0.04,
     .engage_min_ok_frames = 5u,
     .timeout_cycles = 3u,
     .e2e_error_max = 5u,

@@ -26,7 +26,7 @@ typedef struct {
     double safe_stop_decel;     /* [m/s^2] target deceleration (negative) */
     double safe_stop_jerk;      /* [m/s^3] |jerk| of the safe-stop request, below the 5 m/s^3 bound */
     double safe_stop_horizon;   /* [s] speed look-ahead that releases the brake before standstill */
-    double standstill_speed;    /* [m/s] at or below this the vehicle counts as stopped */
+    double safe_stop_creep_decel; /* [m/s^2] least braking while still rolling, so it stops */
     /* Engagement and supervision. */
     uint32_t engage_min_ok_frames; /* consecutive clean command frames needed before engaging */
     uint32_t timeout_cycles;       /* a message is stale after this many of its cycle times */

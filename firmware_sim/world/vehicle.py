@@ -1,0 +1,121 @@
+"""Ego vehicle: kinematic bicycle and a trajectory tracker (pure pursuit + a position/speed law).
+
+Both are vectorised over a batch so the expert can simulate all its proposals at once with the
+same model the closed-loop simulator uses for the ego.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import wrap
+
+WHEELBASE = 2.9  # [m]
+MAX_STEER = 0.6  # [rad] road-wheel
+MAX_STEER_RATE = 0.8  # [rad/s]
+A_MIN = -7.0  # [m/s^2] emergency braking capability
+A_MAX = 3.0  # [m/s^2]
+JERK_MAX = 6.0  # [m/s^3] actuator jerk limit (brake jerk is allowed higher, see step)
+LOOKAHEAD_T = 1.0  # [s] longitudinal reference horizon of the tracker
+
+
+@dataclass
+class EgoState:
+    x: np.ndarray
+    y: np.ndarray
+    hd: np.ndarray
+    v: np.ndarray  # [m/s]
+    a: np.ndarray  # [m/s^2]
+    steer: np.ndarray  # [rad]
+
+    @staticmethod
+    def make(x, y, hd, v, a=0.0, steer=0.0, batch: int | None = None) -> "EgoState":
+        arrs = [np.atleast_1d(np.asarray(q, dtype=float)) for q in (x, y, hd, v, a, steer)]
+        if batch is not None:
+            arrs = [np.broadcast_to(q, (batch,)).copy() for q in arrs]
+        return EgoState(*arrs)
+
+    def copy(self) -> "EgoState":
+        return EgoState(self.x.copy(), self.y.copy(), self.hd.copy(), self.v.copy(), self.a.copy(), self.steer.copy())
+
+    @property
+    def yaw_rate(self):
+        return self.v * np.tan(self.steer) / WHEELBASE
+
+
+def bicycle_step(st: EgoState, a_cmd, kappa_cmd, dt: float) -> EgoState:
+    """One step of the kinematic bicycle (rear-axle reference) with actuator limits."""
+    a_cmd = np.clip(a_cmd, A_MIN, A_MAX)
+    # jerk limit; braking may build up faster (as a real brake system does)
+    da = np.clip(a_cmd - st.a, -3.0 * JERK_MAX * dt, JERK_MAX * dt)
+    a = st.a + da
+    d_cmd = np.clip(np.arctan(kappa_cmd * WHEELBASE), -MAX_STEER, MAX_STEER)
+    steer = st.steer + np.clip(d_cmd - st.steer, -MAX_STEER_RATE * dt, MAX_STEER_RATE * dt)
+    v0 = st.v
+    v1 = np.maximum(0.0, v0 + a * dt)
+    # when stopping inside the step, the effective acceleration is smaller
+    a_eff = (v1 - v0) / dt
+    ds = 0.5 * (v0 + v1) * dt
+    kappa = np.tan(steer) / WHEELBASE
+    dh = kappa * ds
+    hm = st.hd + 0.5 * dh
+    x = st.x + ds * np.cos(hm)
+    y = st.y + ds * np.sin(hm)
+    return EgoState(x, y, wrap(st.hd + dh), v1, np.where(v1 <= 0.0, np.maximum(a_eff, a), a), steer)
+
+
+def track(st: EgoState, ref: np.ndarray, dt: float = 0.1):
+    """Tracker commands for reference poses ref [B, N, 3] at t+dt, t+2dt, ... (map frame).
+
+    Longitudinal: reach the reference point LOOKAHEAD_T ahead with constant acceleration,
+    a = 2 (s_h - v T) / T^2 (a critically-damped-ish PD on along-track position and speed).
+    Lateral: pure pursuit to the first reference point at least L_d = max(4, 0.9 v) m away,
+    extended along the last heading when the reference is shorter (stopping).
+    """
+    ref = np.asarray(ref, dtype=float)
+    if ref.ndim == 2:
+        ref = ref[None]
+    B, N, _ = ref.shape
+    c, s = np.cos(st.hd), np.sin(st.hd)
+    h = min(int(round(LOOKAHEAD_T / dt)), N) - 1
+    T = (h + 1) * dt
+    dx = ref[:, :, 0] - st.x[:, None]
+    dy = ref[:, :, 1] - st.y[:, None]
+    xl = dx * c[:, None] + dy * s[:, None]
+    yl = -dx * s[:, None] + dy * c[:, None]
+    a_cmd = 2.0 * (xl[:, h] - st.v * T) / (T * T)
+    # pure pursuit on the rear axle
+    Ld = np.maximum(4.0, 0.9 * st.v)
+    dist = np.hypot(xl, yl)
+    far = (dist >= Ld[:, None]) & (xl > 0.5)
+    has = far.any(axis=1)
+    j = np.argmax(far, axis=1)
+    r = np.arange(B)
+    tx, ty = xl[r, j], yl[r, j]
+    # fallback: extend the final pose
+    eh = ref[:, -1, 2] - st.hd
+    ex = xl[:, -1] + (Ld) * np.cos(eh)
+    ey = yl[:, -1] + (Ld) * np.sin(eh)
+    tx = np.where(has, tx, ex)
+    ty = np.where(has, ty, ey)
+    L2 = np.maximum(tx * tx + ty * ty, 1.0)
+    kappa = 2.0 * ty / L2
+    return a_cmd, kappa
+
+
+def simulate_tracking(st: EgoState, ref: np.ndarray, steps: int, dt: float = 0.1):
+    """Roll the tracker + bicycle for `steps` along a fixed reference (used for what-if checks)."""
+    ref = np.asarray(ref, dtype=float)
+    if ref.ndim == 2:
+        ref = ref[None]
+    out = []
+    cur = st.copy()
+    for k in range(steps):
+        r = ref[:, k:]
+        if r.shape[1] < 2:
+            r = ref[:, -2:]
+        a, kap = track(cur, r, dt)
+        cur = bicycle_step(cur, a, kap, dt)
+        out.append(cur)
+    return out

@@ -1,0 +1,1 @@
+"""The on-vehicle runtime: timing, tracking, smoothing, watchdog, the planning loop."""

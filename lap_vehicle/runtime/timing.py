@@ -1,0 +1,96 @@
+"""Periods, clocks and deadline scheduling (openpilot's Ratekeeper, with an injectable clock).
+
+Every period of the runtime is a named constant here. Loops schedule on absolute deadlines
+(start + k * period), never `sleep(dt)`, so work time does not accumulate as drift; an overrun
+skips to the next future deadline and is counted.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+PLANNING_PERIOD_S = 0.1  # [s] 10 Hz planning cycle
+CONTROL_PERIOD_S = 0.02  # [s] 50 Hz setpoint stream (PLANNER_COMMAND cycle time)
+HEARTBEAT_PERIOD_S = 0.1  # [s] 10 Hz PLANNER_STATUS
+
+
+class Clock(Protocol):
+    def now(self) -> float:
+        """Monotonic seconds."""
+
+    def sleep_until(self, deadline: float) -> None:
+        """Return at or after `deadline` (monotonic seconds)."""
+
+
+class MonotonicClock:
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep_until(self, deadline: float) -> None:
+        remaining = deadline - time.monotonic()
+        if remaining > 0:
+            time.sleep(remaining)
+
+
+class FakeClock:
+    """Lock-step clock for tests and simulation: time moves only when told to.
+
+    `sleep_until` jumps straight to the deadline, so a loop under a FakeClock runs as fast as the
+    CPU allows and is deterministic. Thread-safe, so a test can advance it from another thread.
+    """
+
+    def __init__(self, start: float = 1000.0):
+        self._now = start
+        self._lock = threading.Lock()
+
+    def now(self) -> float:
+        with self._lock:
+            return self._now
+
+    def advance(self, seconds: float) -> None:
+        with self._lock:
+            self._now += seconds
+
+    def sleep_until(self, deadline: float) -> None:
+        with self._lock:
+            if deadline > self._now:
+                self._now = deadline
+
+
+@dataclass(frozen=True)
+class Tick:
+    index: int  # cycle number since start, counting skipped ones
+    deadline: float  # [s] the deadline this cycle was scheduled for
+    lag: float  # [s] how late the cycle started
+    skipped: int  # deadlines passed over since the previous tick (overruns)
+
+
+class DeadlineScheduler:
+    """Yields one Tick per period on absolute deadlines."""
+
+    def __init__(self, period: float, clock: Clock, start: float | None = None):
+        if period <= 0:
+            raise ValueError("period must be positive")
+        self.period = period
+        self.clock = clock
+        self._start = clock.now() if start is None else start
+        self._index = 0
+        self.skipped_total = 0
+
+    def wait(self) -> Tick:
+        deadline = self._start + self._index * self.period
+        now = self.clock.now()
+        skipped = 0
+        if now > deadline + self.period:
+            # Overran by more than a period: skip to the next deadline still in the future.
+            skipped = int(math.floor((now - deadline) / self.period))
+            self._index += skipped
+            deadline = self._start + self._index * self.period
+            self.skipped_total += skipped
+        self.clock.sleep_until(deadline)
+        tick = Tick(self._index, deadline, max(0.0, self.clock.now() - deadline), skipped)
+        self._index += 1
+        return tick

@@ -1,0 +1,143 @@
+"""`lap-model`: train the VAE, the waypoint teacher and LAP; export TorchScript artifacts.
+
+    lap-model train-vae     --config small --data data/ --out checkpoints/small
+    lap-model train-teacher --config small --data data/ --out checkpoints/small
+    lap-model train         --config small --data data/ --out checkpoints/small
+    lap-model train-all     --config small --data data/ --out checkpoints/small   (all three + export)
+    lap-model export        --ckpt checkpoints/small --artifacts model/artifacts
+
+Stages resume from <out>/<stage>.ckpt when it exists. Under `torchrun --nproc_per_node N` the
+training commands run DistributedDataParallel (gloo on CPU, nccl with --device cuda).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_OUT = REPO / "checkpoints"
+
+
+def _train_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="small", help="paper | small | tiny")
+    p.add_argument("--data", default=str(REPO / "data"), help="directory of .npz shards")
+    p.add_argument("--out", default=None, help="checkpoint directory (default checkpoints/<config>)")
+    p.add_argument("--steps", type=int, default=None, help="override the stage's step count")
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--threads", type=int, default=None, help="torch threads per process (default 1)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _export_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ckpt", default=None, help="checkpoint directory with vae.pt, teacher.pt, lap.pt")
+    p.add_argument("--artifacts", dest="art_out", default=str(REPO / "model" / "artifacts"))
+    p.add_argument("--proposals", type=int, default=3, help="K proposals batched per scene")
+    p.add_argument("--lap-steps", type=int, default=2)
+    p.add_argument("--lap-order", type=int, default=1)
+    p.add_argument("--lap-name", default="lap")
+    p.add_argument("--dp-steps", type=int, default=10)
+    p.add_argument("--dp-name", default="dp")
+    p.add_argument("--only", choices=("lap", "dp"), default=None)
+
+
+def _cfg(args):
+    from .configs import get_config
+
+    cfg = get_config(args.config)
+    if args.batch_size:
+        cfg.train.batch_size = args.batch_size
+    if args.threads:
+        cfg.train.num_threads = args.threads
+    return cfg
+
+
+def _out(args) -> Path:
+    return Path(args.out) if args.out else DEFAULT_OUT / args.config
+
+
+def _train(stage: str, args) -> dict:
+    from .train import train_stage
+
+    t0 = time.time()
+    res = train_stage(stage, _cfg(args), args.data, _out(args), steps=args.steps, device=args.device,
+                      progress=not args.no_progress)
+    res["wall_s"] = round(time.time() - t0, 1)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(res, default=str))
+    return res
+
+
+def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2, lap_order: int = 1,
+           lap_name: str = "lap", dp_steps: int = 10, dp_name: str = "dp", only: str | None = None) -> list[Path]:
+    from .dpm_solver import DPMSolver
+    from .export import LAPSampler, WaypointSampler, build_metadata, save_artifact
+    from .train import load_stage
+
+    ckpt_dir = Path(ckpt_dir)
+    vae, _, vae_ck = load_stage(ckpt_dir, "vae")
+    machine = f"{platform.node()} {platform.machine()} {os.cpu_count()} cpu"
+    written = []
+
+    def trained(*cks):
+        return {c["stage"]: {"steps": c["step"], "wall_s": round(c.get("wall_s", 0.0), 1), "machine": machine,
+                             "final_metrics": c.get("metrics", {})} for c in cks}
+
+    if only in (None, "lap"):
+        lap, lap_cfg, lap_ck = load_stage(ckpt_dir, "lap")
+        solver = DPMSolver(lap_steps, lap_order)
+        mod = LAPSampler(lap, vae, solver, proposals, lap_cfg.lap.cfg_scale, lap_cfg.lap.temperature)
+        meta = build_metadata("lap", mod, lap_ck["config"], lap_ck["data_fingerprint"],
+                              {"vae": vae_ck.get("metrics", {}), "lap": lap_ck.get("metrics", {})}, trained(vae_ck, lap_ck))
+        written.append(save_artifact(mod, art_dir / f"{lap_name}.pt", meta))
+    if only in (None, "dp"):
+        dp, dp_cfg, dp_ck = load_stage(ckpt_dir, "teacher")
+        solver = DPMSolver(dp_steps, 2, multistep=True)
+        mod = WaypointSampler(dp, solver, proposals, dp_cfg.teacher.noise_scale)
+        meta = build_metadata("diffusion-planner", mod, dp_ck["config"], dp_ck["data_fingerprint"],
+                              {"teacher": dp_ck.get("metrics", {})}, trained(dp_ck))
+        written.append(save_artifact(mod, art_dir / f"{dp_name}.pt", meta))
+    for p in written:
+        print(f"wrote {p} ({p.stat().st_size / 1e6:.1f} MB)")
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="lap-model", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for name, help_ in (("train-vae", "stage 1: trajectory VAE"), ("train-teacher", "waypoint-space teacher / baseline"),
+                        ("train", "stage 2: LAP latent planner (needs vae.pt; aligns to teacher.pt)"),
+                        ("train-all", "VAE, teacher, LAP, then export")):
+        p = sub.add_parser(name, help=help_)
+        _train_args(p)
+        if name == "train-all":
+            _export_args(p)
+    p = sub.add_parser("export", help="write TorchScript artifacts")
+    p.add_argument("--config", default="small", help="selects the default --ckpt directory")
+    _export_args(p)
+    args = ap.parse_args(argv)
+
+    if args.cmd == "export":
+        ck = Path(args.ckpt) if args.ckpt else DEFAULT_OUT / args.config
+        export(ck, Path(args.art_out), args.proposals, args.lap_steps, args.lap_order, args.lap_name, args.dp_steps,
+               args.dp_name, args.only)
+        return 0
+    stage = {"train-vae": "vae", "train-teacher": "teacher", "train": "lap"}.get(args.cmd)
+    if stage:
+        _train(stage, args)
+        return 0
+    for st in ("vae", "teacher", "lap"):
+        _train(st, args)
+    if int(os.environ.get("RANK", "0")) == 0:
+        export(Path(args.ckpt) if args.ckpt else _out(args), Path(args.art_out), args.proposals, args.lap_steps,
+               args.lap_order, args.lap_name, args.dp_steps, args.dp_name, args.only)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,346 @@
+"""Training stages: VAE, waypoint teacher, LAP. Resumable, periodic validation, EMA, DDP-ready.
+
+Run single-process on CPU by default; under `torchrun --nproc_per_node N` each rank reads its own
+shards and gradients are averaged by DistributedDataParallel (gloo on CPU, nccl on GPU).
+Checkpoints: <out>/<stage>.ckpt (resumable: model, EMA, optimiser, step, RNG, config) and
+<out>/<stage>.pt (final EMA weights + config + validation metrics).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Callable, Dict
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+from tqdm import tqdm
+
+from lap_vehicle.features.builder import MODEL_INPUT_KEYS
+
+from .configs import Config, config_from_dict, config_to_dict
+from .data import ShardLoader, shard_files
+from .dpm_solver import DPMSolver
+from .export import LAPSampler, WaypointSampler, fingerprint_files
+from .lap import LatentPlanner
+from .vae import TrajectoryVAE
+from .waypoint_planner import WaypointPlanner
+
+STAGES = ("vae", "teacher", "lap")
+
+
+# ----------------------------------------------------------------------------- distributed
+def dist_info():
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def maybe_init_distributed(device: str) -> bool:
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+        return True
+    return False
+
+
+# ----------------------------------------------------------------------------- helpers
+def features(batch: Dict[str, torch.Tensor], device: str) -> Dict[str, torch.Tensor]:
+    return {k: batch[k].to(device) for k in MODEL_INPUT_KEYS}
+
+
+class _Loss(nn.Module):
+    """Calls `loss` through forward so DistributedDataParallel sees the pass and syncs gradients."""
+
+    def __init__(self, model: nn.Module, fn: Callable):
+        super().__init__()
+        self.model = model
+        self.fn = fn
+
+    def forward(self, batch):
+        return self.fn(self.model, batch)
+
+
+def lr_at(step: int, cfg) -> float:
+    total = max(1, cfg.steps)
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    p = (step - cfg.warmup_steps) / max(1, total - cfg.warmup_steps)
+    return cfg.lr * (0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, p))))
+
+
+@torch.no_grad()
+def ema_update(ema: nn.Module, model: nn.Module, step: int, decay: float) -> None:
+    d = min(decay, (1.0 + step) / (10.0 + step))
+    for pe, pm in zip(ema.parameters(), model.parameters()):
+        pe.lerp_(pm.detach(), 1.0 - d)
+    for be, bm in zip(ema.buffers(), model.buffers()):
+        be.copy_(bm)
+
+
+def atomic_save(obj, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_stage(out_dir: Path, stage: str, device: str = "cpu"):
+    """(model with final EMA weights, config, metadata) of a finished stage."""
+    ck = torch.load(Path(out_dir) / f"{stage}.pt", map_location=device, weights_only=False)
+    cfg = config_from_dict(ck["config"])
+    model = build_model(stage, cfg).to(device)
+    model.load_state_dict(ck["model"])
+    return model.eval(), cfg, ck
+
+
+def build_model(stage: str, cfg: Config) -> nn.Module:
+    if stage == "vae":
+        return TrajectoryVAE(cfg.vae)
+    if stage == "teacher":
+        return WaypointPlanner(cfg.teacher)
+    if stage == "lap":
+        return LatentPlanner(cfg.lap)
+    raise KeyError(stage)
+
+
+# ----------------------------------------------------------------------------- per-stage losses
+def vae_batch(batch, device):
+    traj = batch["target"].to(device).reshape(-1, 80, 4)
+    w = batch["target_valid"].to(device).all(-1).reshape(-1).float()
+    return traj, w
+
+
+def _vae_loss(model, batch):
+    traj, w = batch
+    return model.loss(traj, w)
+
+
+def _teacher_loss(model, batch):
+    f, tgt, valid = batch
+    return model.loss(f, tgt, valid)
+
+
+def _lap_loss(model, batch):
+    f, z0, w, feat = batch
+    return model.loss(f, z0, w, feat)
+
+
+class LatentTargets:
+    """Frozen VAE + teacher: a batch -> (features, scaled z0, agent weights, alignment targets)."""
+
+    def __init__(self, vae: TrajectoryVAE, teacher: WaypointPlanner | None, latent_std: float, device: str):
+        self.vae, self.teacher, self.latent_std, self.device = vae.eval(), teacher, latent_std, device
+        for p in self.vae.parameters():
+            p.requires_grad_(False)
+        if teacher is not None:
+            teacher.eval()
+            for p in teacher.parameters():
+                p.requires_grad_(False)
+
+    @torch.no_grad()
+    def __call__(self, batch):
+        f = features(batch, self.device)
+        tgt = batch["target"].to(self.device)
+        B, A = tgt.shape[:2]
+        mu, logvar = self.vae.encode(self.vae.normalize(tgt.reshape(B * A, 80, 4)))
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)  # z0 ~ q(z | T)
+        z0 = (z / self.latent_std).view(B, A, -1)
+        w = batch["target_valid"].to(self.device).all(-1).float()
+        feat = self.teacher.features(f, tgt) if self.teacher is not None else None
+        return f, z0, w, feat
+
+
+# ----------------------------------------------------------------------------- validation
+@torch.no_grad()
+def validate(stage: str, model: nn.Module, val_batches, device: str, aux=None, sample: bool = True) -> dict:
+    model.eval()
+    sums: Dict[str, float] = {}
+    n = 0
+    for b in val_batches:
+        if stage == "vae":
+            traj, w = vae_batch(b, device)
+            torch.manual_seed(0)
+            loss, logs = model.loss(traj, w)
+            logs = {**logs, "ade_m": model.ade(traj, w), "ego_ade_m": model.ade(traj.view(-1, 11, 80, 4)[:, 0], w.view(-1, 11)[:, 0])}
+        elif stage == "teacher":
+            torch.manual_seed(0)
+            loss, logs = model.loss(features(b, device), b["target"].to(device), b["target_valid"].to(device))
+        else:
+            torch.manual_seed(0)
+            loss, logs = model.loss(*aux(b))
+        logs["loss"] = loss
+        for k, v in logs.items():
+            sums[k] = sums.get(k, 0.0) + float(v)
+        n += 1
+    out = {k: v / max(1, n) for k, v in sums.items()}
+    if sample and stage in ("teacher", "lap") and val_batches:
+        out.update(sample_metrics(stage, model, val_batches[0], device, aux))
+    return out
+
+
+@torch.no_grad()
+def sample_metrics(stage, model, batch, device, aux=None, k: int = 4) -> dict:
+    """Ego ADE/FDE of sampled plans (mean over K and min over K) on one validation batch."""
+    if stage == "teacher":
+        sampler = WaypointSampler(model, DPMSolver(model.cfg.solver_steps, model.cfg.solver_order, multistep=True), k,
+                                  model.cfg.noise_scale)
+    else:
+        sampler = LAPSampler(model, aux.vae, DPMSolver(model.cfg.solver_steps, model.cfg.solver_order), k)
+    torch.manual_seed(0)
+    traj = sampler(features(batch, device))["trajectories"][:, :, 0, :, :2]  # [B, K, 80, 2]
+    gt = batch["target"].to(device)[:, None, 0, :, :2]
+    d = (traj - gt).norm(dim=-1)
+    ade, fde = d.mean(-1), d[..., -1]
+    return {"sample_ego_ade_m": float(ade.mean()), "sample_ego_minade_m": float(ade.min(1).values.mean()),
+            "sample_ego_fde_m": float(fde.mean()), "sample_ego_minfde_m": float(fde.min(1).values.mean())}
+
+
+# ----------------------------------------------------------------------------- data statistics
+@torch.no_grad()
+def trajectory_stats(loader_iter, n_batches: int):
+    xs = []
+    for _ in range(n_batches):
+        traj, w = vae_batch(next(loader_iter), "cpu")
+        xs.append(traj[w > 0].reshape(-1, 4))
+    x = torch.cat(xs)
+    return x.mean(0).tolist(), x.std(0).clamp(min=1e-3).tolist()
+
+
+@torch.no_grad()
+def latent_std(vae: TrajectoryVAE, loader_iter, n_batches: int) -> float:
+    mus = []
+    for _ in range(n_batches):
+        traj, w = vae_batch(next(loader_iter), "cpu")
+        mu, _ = vae.encode(vae.normalize(traj[w > 0]))
+        mus.append(mu)
+    return float(torch.cat(mus).std())
+
+
+# ----------------------------------------------------------------------------- the loop
+def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Path, steps: int | None = None,
+                device: str = "cpu", progress: bool = True, log: Callable[[str], None] = print) -> dict:
+    assert stage in STAGES
+    out_dir = Path(out_dir)
+    distributed = maybe_init_distributed(device)
+    rank, world = dist_info()
+    tc = cfg.train
+    per_stage = {"vae": tc.vae_steps, "teacher": tc.teacher_steps, "lap": tc.lap_steps}[stage]
+    total = steps or per_stage or tc.steps
+    tc = copy.deepcopy(tc)
+    tc.steps = total
+    torch.set_num_threads(tc.num_threads)
+    torch.manual_seed(tc.seed + rank)
+    np.random.seed(tc.seed + rank)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out_dir / f"{stage}.ckpt"
+    files = shard_files(data_dir)
+    fingerprint = fingerprint_files(files)
+
+    train_loader = ShardLoader(data_dir, tc.batch_size, "train", rank, world, seed=tc.seed)
+    it = iter(train_loader)
+    val_batches = ShardLoader(data_dir, tc.batch_size, "val").fixed_batches(tc.val_batches)
+    if not val_batches:
+        log("warning: no validation samples (all seeds hashed to train); validating on train batches")
+        val_batches = ShardLoader(data_dir, tc.batch_size, "train").fixed_batches(tc.val_batches)
+
+    resume = torch.load(ckpt_path, map_location=device, weights_only=False) if ckpt_path.exists() else None
+    if resume is not None:
+        cfg = config_from_dict(resume["config"])
+    aux = None
+    if stage == "vae" and resume is None:
+        cfg.vae.traj_mean, cfg.vae.traj_std = trajectory_stats(iter(ShardLoader(data_dir, tc.batch_size, "train", seed=1)), 8)
+    if stage == "lap":
+        vae, vae_cfg, _ = load_stage(out_dir, "vae", device)
+        teacher, _, _ = load_stage(out_dir, "teacher", device) if (out_dir / "teacher.pt").exists() else (None, None, None)
+        if teacher is None:
+            log("warning: no teacher.pt: training LAP without feature alignment")
+        cfg.vae = vae_cfg.vae
+        if resume is None:
+            cfg.lap.latent_std = latent_std(vae, iter(ShardLoader(data_dir, tc.batch_size, "train", seed=2)), 8)
+            if teacher is not None:
+                cfg.lap.teacher_dim = teacher.cfg.dit.n_embd
+        aux = LatentTargets(vae, teacher, cfg.lap.latent_std, device)
+
+    model = build_model(stage, cfg).to(device)
+    ema = copy.deepcopy(model).eval()
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    step, history, best = 0, [], None
+    if resume is not None:
+        model.load_state_dict(resume["model"])
+        ema.load_state_dict(resume["ema"])
+        opt.load_state_dict(resume["opt"])
+        step, history = resume["step"], resume["history"]
+        torch.set_rng_state(resume["rng"])
+        for _ in range(step % 97):  # different batches than a fresh start, cheap to reproduce
+            next(it)
+        log(f"[{stage}] resumed at step {step}")
+    if distributed:
+        for p in model.parameters():  # identical start on every rank
+            dist.broadcast(p.data, 0)
+    fn = {"vae": _vae_loss, "teacher": _teacher_loss, "lap": _lap_loss}[stage]
+    wrapped: nn.Module = _Loss(model, fn)
+    if distributed:
+        wrapped = nn.parallel.DistributedDataParallel(wrapped)
+
+    def make_batch(b):
+        if stage == "vae":
+            return vae_batch(b, device)
+        if stage == "teacher":
+            return features(b, device), b["target"].to(device), b["target_valid"].to(device)
+        return aux(b)
+
+    def save(final: bool, metrics: dict | None = None):
+        if rank != 0:
+            return
+        state = {"stage": stage, "config": config_to_dict(cfg), "model": model.state_dict(), "ema": ema.state_dict(),
+                 "opt": opt.state_dict(), "step": step, "history": history, "rng": torch.get_rng_state(),
+                 "data_fingerprint": fingerprint, "world_size": world}
+        atomic_save(state, ckpt_path)
+        if final:
+            atomic_save({"stage": stage, "config": config_to_dict(cfg), "model": ema.state_dict(), "step": step,
+                         "metrics": metrics or {}, "history": history, "data_fingerprint": fingerprint,
+                         "wall_s": sum(h.get("wall_s", 0.0) for h in history if "wall_s" in h)}, out_dir / f"{stage}.pt")
+
+    bar = tqdm(total=total, initial=step, desc=f"{stage}", disable=not progress or rank != 0, dynamic_ncols=True)
+    t0 = time.time()
+    metrics: dict = {}
+    while step < total:
+        model.train()
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, tc)
+        loss, logs = wrapped(make_batch(next(it)))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        opt.step()
+        step += 1
+        ema_update(ema, model, step, tc.ema)
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(loss.detach()):.4f}", **{k: f"{float(v):.4f}" for k, v in logs.items()})
+        if step % tc.val_every == 0 or step == total:
+            metrics = validate(stage, ema, val_batches, device, aux, sample=(step == total)) if rank == 0 else {}
+            wall = time.time() - t0
+            t0 = time.time()
+            history.append({"step": step, "train_loss": float(loss.detach()), "grad_norm": float(gn), "wall_s": wall, **metrics})
+            if rank == 0:
+                log(f"[{stage}] step {step} train {float(loss.detach()):.4f} " + json.dumps({k: round(v, 4) for k, v in metrics.items()}))
+        if step % tc.ckpt_every == 0 or step == total:
+            save(final=step == total, metrics=metrics)
+    bar.close()
+    result = {"stage": stage, "step": step, "metrics": metrics, "out": str(out_dir), "world_size": world}
+    if distributed:
+        # the ranks must hold identical weights after every step; prove it at the end
+        with torch.no_grad():
+            flat = torch.cat([p.detach().double().reshape(-1) for p in model.parameters()])
+            sums = torch.stack([flat.sum(), (flat * (torch.arange(flat.numel(), dtype=torch.float64) % 7.0)).sum()])
+        gathered = [torch.zeros_like(sums) for _ in range(world)]
+        dist.all_gather(gathered, sums)
+        result["rank_checksums"] = [g.tolist() for g in gathered]
+        if rank == 0:
+            (out_dir / f"{stage}.ddp.json").write_text(json.dumps(result, indent=1))
+        dist.barrier()
+    return result
