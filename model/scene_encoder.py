@@ -62,7 +62,8 @@ class PolylineMixer(nn.Module):
 
 
 def _norm(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    return (x - mean) / std * mask.to(x.dtype).unsqueeze(-1)
+    # where, not multiply: a NaN in a padded slot must not leak either
+    return torch.where(mask.unsqueeze(-1), (x - mean) / std, torch.zeros_like(x))
 
 
 class SceneEncoder(nn.Module):
@@ -110,8 +111,10 @@ class SceneEncoder(nn.Module):
         ln = f["lanes"]
         ln_pmask = ln_mask.unsqueeze(-1).expand(ln.shape[0], ln.shape[1], ln.shape[2])
         ln_n = _norm(ln, self.ln_mean, self.ln_std, ln_pmask)
-        has = f["lanes_has_speed_limit"].to(ln.dtype) * ln_mask.to(ln.dtype).unsqueeze(-1)
-        speed = self.speed(f["lanes_speed_limit"] * has / self.speed_std) * has + self.speed_unknown * (1.0 - has)
+        has_b = f["lanes_has_speed_limit"] & ln_mask.unsqueeze(-1)
+        has = has_b.to(ln.dtype)
+        limit = torch.where(has_b, f["lanes_speed_limit"] / self.speed_std, torch.zeros_like(has))
+        speed = self.speed(limit) * has + self.speed_unknown * (1.0 - has)
         ln_tok = self.lanes(ln_n, ln_pmask) + speed
         mid = self.mid
         ln_dir = ln_n[:, :, mid, 2:4]
@@ -164,7 +167,7 @@ def current_states(f: Dict[str, torch.Tensor], n_predicted: int) -> Tuple[torch.
     """
     nb = f["neighbor_agents_past"][:, :n_predicted, -1, :4]
     nb_mask = f["neighbor_agents_mask"][:, :n_predicted, -1]
-    nb = nb * nb_mask.to(nb.dtype).unsqueeze(-1)
+    nb = torch.where(nb_mask.unsqueeze(-1), nb, torch.zeros_like(nb))
     B = nb.shape[0]
     ego = torch.zeros(B, 1, 4, dtype=nb.dtype, device=nb.device)
     ego[:, :, 2] = 1.0

@@ -116,7 +116,8 @@ def vae_batch(batch, device):
 
 def _vae_loss(model, batch):
     traj, w = batch
-    return model.loss(traj, w)
+    keep = w > 0  # train on the fully valid trajectories only (training-time gather is fine)
+    return model.loss(traj[keep], w[keep])
 
 
 def _teacher_loss(model, batch):
@@ -146,10 +147,13 @@ class LatentTargets:
         f = features(batch, self.device)
         tgt = batch["target"].to(self.device)
         B, A = tgt.shape[:2]
-        mu, logvar = self.vae.encode(self.vae.normalize(tgt.reshape(B * A, 80, 4)))
-        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)  # z0 ~ q(z | T)
-        z0 = (z / self.latent_std).view(B, A, -1)
         w = batch["target_valid"].to(self.device).all(-1).float()
+        keep = w.reshape(-1) > 0  # only fully valid futures have a meaningful latent
+        mu, logvar = self.vae.encode(self.vae.normalize(tgt.reshape(B * A, 80, 4)[keep]))
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)  # z0 ~ q(z | T)
+        z0 = torch.zeros(B * A, mu.shape[-1], device=self.device)
+        z0[keep] = z / self.latent_std
+        z0 = z0.view(B, A, -1)
         feat = self.teacher.features(f, tgt) if self.teacher is not None else None
         return f, z0, w, feat
 

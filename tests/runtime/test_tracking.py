@@ -78,13 +78,13 @@ def _mota(frames=400, seed=3, **sensor):
 def test_mota_with_default_sensor_noise_and_clutter():
     mota, switches, _ = _mota()
     assert mota >= 0.95, mota
-    assert switches <= 2
+    assert switches == 0
 
 
 def test_association_in_heavy_clutter():
     mota, switches, _ = _mota(clutter_rate=4.0, seed=11)
-    assert mota >= 0.9, mota
-    assert switches <= 3
+    assert mota >= 0.95, mota
+    assert switches == 0
 
 
 def test_static_object_stays_put_while_ego_moves():

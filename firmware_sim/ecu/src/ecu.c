@@ -154,10 +154,19 @@ void ecu_init(ecu_t *e, const ecu_config_t *cfg, const hal_t *hal)
     e->hal = hal;
     e->cfg = *cfg;
     e->config_ok = config_valid(cfg);
+    if (!e->config_ok) {
+        /* A FAULT must stay visible on the bus: no injected TX faults on a rejected config. */
+        e->cfg.tx_drop_share = 0.0;
+        e->cfg.tx_corrupt_share = 0.0;
+        e->cfg.tx_delay_s = 0.0;
+        e->cfg.tx_freeze_counter = 0u;
+        e->cfg.tx_silent = 0u;
+    }
     e->state = STATE_INIT;
     e->reason = REASON_NONE;
     e->planner_state = (uint8_t)LAP_VEHICLE_PLANNER_STATUS_STATE_INIT_CHOICE;
     e->implausible_pending = false;
+    e->e2e_fault_pending = false;
     e->period_us = (uint64_t)ECU_PERIOD_MS * US_PER_MS;
     e->t_boot_us = hal->now_us(hal->ctx);
     e->t_now_us = e->t_boot_us;
@@ -217,6 +226,10 @@ static bool stream_check(ecu_t *e, ecu_stream_t *s, const hal_frame_t *f)
     } else {
         s->errors = (s->errors < ECU_LIMITS.e2e_error_max) ? (uint8_t)(s->errors + 1u) : s->errors;
         s->ok_streak = 0u;
+        if (s->errors >= ECU_LIMITS.e2e_error_max) {
+            /* Latched for the next step: a good frame right after must not hide it. */
+            e->e2e_fault_pending = true;
+        }
     }
     if (conflict) {
         sat_inc(&e->n.conflict_events);
@@ -332,7 +345,7 @@ static bool planner_ready(const ecu_t *e)
 
 static bool engage_allowed(const ecu_t *e)
 {
-    return request_active(e) && planner_ready(e) && !e->implausible_pending &&
+    return request_active(e) && planner_ready(e) && !e->implausible_pending && !e->e2e_fault_pending &&
            (e->cmd_rx.ok_streak >= ECU_LIMITS.engage_min_ok_frames) && (e->cmd_rx.errors == 0u) &&
            (e->hb_rx.errors == 0u) && (e->cmd_rx.conflicts == 0u) && (e->hb_rx.conflicts == 0u);
 }
@@ -343,7 +356,7 @@ static uint8_t engaged_fault(const ecu_t *e)
     uint8_t reason = REASON_NONE;
     if ((e->cmd_rx.conflicts >= ECU_LIMITS.conflict_max) || (e->hb_rx.conflicts >= ECU_LIMITS.conflict_max)) {
         reason = REASON_CONFLICT;
-    } else if ((e->cmd_rx.errors >= ECU_LIMITS.e2e_error_max) || (e->hb_rx.errors >= ECU_LIMITS.e2e_error_max)) {
+    } else if (e->e2e_fault_pending) {
         reason = REASON_E2E;
     } else if (e->implausible_pending) {
         reason = REASON_IMPLAUSIBLE;
@@ -644,6 +657,7 @@ void ecu_step(ecu_t *e, uint64_t now_us)
     stream_supervise(e, &e->hb_rx, now_us);
     decide(e);
     e->implausible_pending = false;
+    e->e2e_fault_pending = false;
     actuate(e);
     for (uint32_t msg = 0u; msg < ECU_TX_MESSAGES; msg++) {
         if ((e->n.cycles % TX_TABLE[msg].period_cycles) == 0u) {

@@ -109,6 +109,7 @@ typedef struct {
     uint8_t reason;
     uint8_t planner_state;       /* PLANNER_STATUS STATE of the last applied heartbeat */
     bool implausible_pending;    /* an implausible command arrived since the last step */
+    bool e2e_fault_pending;      /* an E2E error count reached its maximum since the last step */
     uint64_t period_us;          /* control period [us] */
     uint64_t t_boot_us;
     uint64_t t_now_us;

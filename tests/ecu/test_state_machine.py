@@ -1,0 +1,248 @@
+"""Every state transition of the ECU, and the ones that must not happen."""
+from __future__ import annotations
+
+import pytest
+
+from firmware_sim.ecu import frames
+from tests.ecu.harness import CMD_ID, REASON, STATE, Ecu, PlannerSim
+
+
+def status(ecu: Ecu) -> dict:
+    return ecu.take_tx("ECU_STATUS")[-1].decode()
+
+
+def test_init_to_standby_on_first_cycle(ecu):
+    assert ecu.state == STATE["INIT"]
+    ecu.run_ms(10)
+    assert ecu.state == STATE["STANDBY"] and ecu.reason == REASON["NONE"]
+    ecu.run_ms(100)
+    assert status(ecu)["STATE"] == STATE["STANDBY"]
+
+
+@pytest.mark.parametrize("config", [dict(speed=-1.0), dict(speed=float("nan")), dict(x=1e5),
+                                    dict(tx_drop_share=1.5), dict(tx_delay_s=2.0)])
+def test_bad_start_configuration_is_a_latched_fault(config):
+    ecu = Ecu(**config)
+    planner = PlannerSim(ecu)
+    planner.run_ms(500)
+    assert ecu.state == STATE["FAULT"]
+    assert status(ecu)["STATE"] == STATE["FAULT"]
+    assert ecu.take_tx("VEHICLE_STATE")[-1].decode()["FAULT"] == 1
+
+
+def test_standby_to_engaged_with_valid_fresh_stream(ecu, planner):
+    planner.run_ms(80)  # 4 command frames: one short of the 5 needed
+    assert ecu.state == STATE["STANDBY"]
+    planner.run_ms(20)
+    assert ecu.state == STATE["ENGAGED"] and ecu.reason == REASON["ENGAGE_REQUESTED"]
+    planner.run_ms(100)
+    assert status(ecu)["STATE"] == STATE["ENGAGED"]
+    assert ecu.take_tx("VEHICLE_STATE")[-1].decode()["ENGAGED"] == 1
+
+
+def test_no_engage_without_request(ecu, planner):
+    planner.command.update(ENGAGE_REQUEST=0)
+    planner.run_ms(500)
+    assert ecu.state == STATE["STANDBY"]
+
+
+@pytest.mark.parametrize("mode", [0, 2])  # OFF and SAFE_STOP are not driving modes
+def test_no_engage_in_non_driving_mode(ecu, planner, mode):
+    planner.command.update(MODE=mode)
+    planner.run_ms(500)
+    assert ecu.state == STATE["STANDBY"]
+
+
+def test_engage_in_hold_mode_never_accelerates(ecu, planner):
+    planner.engage(MODE=3, TARGET_ACCEL=2.0)
+    planner.run_ms(500)
+    assert ecu.snapshot().accel_request == 0.0 and ecu.snapshot().speed == 0.0
+
+
+def test_no_engage_without_heartbeat(ecu, planner):
+    planner.send_heartbeat = False
+    planner.run_ms(500)
+    assert ecu.state == STATE["STANDBY"]
+
+
+@pytest.mark.parametrize("planner_state", [0, 4, 5])  # INIT, SAFE_STOP, FAULT
+def test_no_engage_when_planner_not_ready(ecu, planner, planner_state):
+    planner.heartbeat.update(STATE=planner_state)
+    planner.run_ms(500)
+    assert ecu.state == STATE["STANDBY"]
+
+
+def test_no_engage_with_recent_e2e_errors(ecu, planner):
+    for _ in range(25):
+        planner.send_cmd_now(corrupt_crc=True)
+        planner.run_ms(20)
+    assert ecu.state == STATE["STANDBY"]  # every valid frame is followed by a bad one
+
+
+def test_engaged_to_safe_stop_on_command_timeout_within_three_cycles():
+    ecu = Ecu(speed=10.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    planner.send_command = False
+    last_frame_us = (planner.tick - 2) * 10_000  # the last command went out two ticks ago
+    changed_at = None
+    for _ in range(20):
+        planner.run_ms(10)
+        s = ecu.snapshot()
+        if s.state != STATE["ENGAGED"]:
+            changed_at = s.now_us  # time of the step that left ENGAGED
+            break
+    assert changed_at is not None
+    # Stale at 3 x 20 ms after the last frame, seen at the first 10 ms step after that.
+    assert 3 * 20_000 <= changed_at - last_frame_us <= 3 * 20_000 + 10_000
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["COMMAND_TIMEOUT"]
+    assert ecu.counters().timeouts == 1
+
+
+def test_engaged_to_safe_stop_on_heartbeat_loss(ecu, planner):
+    planner.engage()
+    planner.send_heartbeat = False
+    planner.run_ms(200)
+    assert ecu.state == STATE["ENGAGED"]
+    planner.run_ms(200)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["HEARTBEAT_LOSS"]
+
+
+def test_engaged_to_safe_stop_on_e2e_faults_beyond_threshold():
+    ecu = Ecu(speed=10.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    # Two corrupted frames for every good one: the leaky count climbs by one per period.
+    errors = []
+    for _ in range(10):
+        planner.send_cmd_now(corrupt_crc=True, counter=planner.cmd_counter)
+        planner.send_cmd_now(corrupt_crc=True, counter=planner.cmd_counter)
+        planner.run_ms(20)
+        errors.append(ecu.snapshot().cmd_e2e_errors)
+        if ecu.state != STATE["ENGAGED"]:
+            break
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["E2E_FAULT"]
+    assert errors[-1] == 5 and errors == sorted(errors)
+    assert ecu.snapshot().cmd_fresh == 1  # it was the errors, not a timeout
+
+
+def test_engaged_to_safe_stop_on_implausible_command(ecu, planner):
+    planner.engage()
+    planner.send_cmd_now(TARGET_CURVATURE=0.327)  # beyond the DBC range [-0.32|0.32]
+    ecu.run_ms(20)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["IMPLAUSIBLE_COMMAND"]
+
+
+def test_engaged_to_safe_stop_on_disengage_request(ecu, planner):
+    planner.engage()
+    planner.command.update(ENGAGE_REQUEST=0)
+    planner.run_ms(20)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["DISENGAGE_REQUESTED"]
+
+
+@pytest.mark.parametrize("how", ["mode", "planner_state_safe_stop", "planner_state_fault"])
+def test_engaged_to_safe_stop_when_planner_asks(how):
+    ecu = Ecu(speed=5.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    if how == "mode":
+        planner.command.update(MODE=2)
+    else:
+        planner.heartbeat.update(STATE=4 if how.endswith("safe_stop") else 5)
+    planner.run_ms(100)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["PLANNER_SAFE_STOP"]
+
+
+def test_degraded_planner_keeps_control(ecu, planner):
+    planner.engage()
+    planner.heartbeat.update(STATE=3)
+    planner.run_ms(500)
+    assert ecu.state == STATE["ENGAGED"]
+
+
+def test_spoofed_second_sender_with_own_counter_is_a_sequence_conflict():
+    ecu = Ecu(speed=10.0)
+    planner = PlannerSim(ecu)
+    planner.engage(TARGET_ACCEL=0.0)
+    # A third node sends PLANNER_COMMAND at the same rate with its own counter sequence.
+    spoof_counter = (planner.cmd_counter + 8) % 16
+    for _ in range(3):
+        ecu.push(CMD_ID, frames.encode("PLANNER_COMMAND", {**planner.command, "TARGET_ACCEL": 3.0}, spoof_counter))
+        spoof_counter = (spoof_counter + 1) % 16
+        planner.run_ms(20)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["SEQUENCE_CONFLICT"]
+    assert ecu.snapshot().accel_request <= 0.0  # the spoofed 3 m/s^2 never got through
+    assert ecu.counters().conflict_events >= 2
+
+
+def test_spoofer_copying_the_counter_is_a_sequence_conflict():
+    ecu = Ecu(speed=10.0)
+    planner = PlannerSim(ecu)
+    planner.engage(TARGET_ACCEL=0.0)
+    # The spoofer watches the bus and repeats the genuine counter with its own contents.
+    for _ in range(3):
+        planner.run_ms(20)
+        last = (planner.cmd_counter - 1) % 16
+        ecu.push(CMD_ID, frames.encode("PLANNER_COMMAND", {**planner.command, "TARGET_ACCEL": -5.0}, last))
+    ecu.run_ms(10)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["SEQUENCE_CONFLICT"]
+
+
+def test_sequence_conflict_blocks_engagement(ecu, planner):
+    spoof_counter = 9
+    for _ in range(25):
+        ecu.push(CMD_ID, frames.encode("PLANNER_COMMAND", planner.command, spoof_counter))
+        spoof_counter = (spoof_counter + 1) % 16
+        planner.run_ms(20)
+    assert ecu.state == STATE["STANDBY"]
+
+
+def test_safe_stop_to_standby_once_stopped_and_request_withdrawn():
+    ecu = Ecu(speed=5.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    planner.command.update(MODE=2)  # planner asks for a safe stop but keeps the request bit
+    planner.run_ms(6000)
+    assert ecu.snapshot().speed == 0.0
+    assert ecu.state == STATE["STANDBY"] and ecu.reason == REASON["STOPPED"]  # MODE=SAFE_STOP is no request
+
+
+def test_safe_stop_waits_for_the_request_to_be_withdrawn():
+    ecu = Ecu(speed=5.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    planner.heartbeat.update(STATE=4)  # planner heartbeat says SAFE_STOP, command still requests DRIVE
+    planner.run_ms(6000)
+    assert ecu.snapshot().speed == 0.0
+    assert ecu.state == STATE["SAFE_STOP"]  # stopped, but the request is still there: no re-arm
+    planner.command.update(ENGAGE_REQUEST=0)
+    planner.run_ms(20)
+    assert ecu.state == STATE["STANDBY"] and ecu.reason == REASON["STOPPED"]
+    planner.heartbeat.update(STATE=2)
+    planner.command.update(ENGAGE_REQUEST=1)
+    planner.run_ms(200)
+    assert ecu.state == STATE["ENGAGED"]  # a fresh request re-engages from STANDBY
+
+
+def test_safe_stop_never_reengages_while_rolling():
+    ecu = Ecu(speed=10.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    planner.send_command = False
+    planner.run_ms(100)
+    assert ecu.state == STATE["SAFE_STOP"]
+    planner.send_command = True  # the stream comes back, fully valid
+    planner.run_ms(1000)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.snapshot().speed > 0.0
+
+
+def test_dead_planner_ends_in_standby_at_standstill():
+    ecu = Ecu(speed=8.0)
+    planner = PlannerSim(ecu)
+    planner.engage(TARGET_ACCEL=0.5)
+    planner.send_command = planner.send_heartbeat = False
+    planner.run_ms(6000)
+    s = ecu.snapshot()
+    assert s.state == STATE["STANDBY"] and s.reason == REASON["STOPPED"] and s.speed == 0.0
+    vs = ecu.take_tx("VEHICLE_STATE")[-1].decode()
+    assert vs["STANDSTILL"] == 1 and vs["ENGAGED"] == 0

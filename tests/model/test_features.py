@@ -1,0 +1,93 @@
+import math
+
+import numpy as np
+
+from lap_vehicle.features import FEATURE_SHAPES, NEIGHBOR_IDS_KEY, TARGET_SHAPES, build_features, build_targets
+from lap_vehicle.features.snapshot import AgentHistory, EgoState, LanePolyline, SceneSnapshot, StaticObject
+from model.synthetic import random_scene
+
+
+def _agent(aid, x, y, heading=0.0, valid=None):
+    n = 21
+    return AgentHistory(
+        id=aid, kind=0, length=4.5, width=1.8,
+        xy=np.tile([x, y], (n, 1)).astype(float), heading=np.full(n, heading),
+        velocity=np.tile([math.cos(heading), math.sin(heading)], (n, 1)) * 5.0,
+        valid=np.ones(n, bool) if valid is None else valid,
+    )
+
+
+def test_shapes_dtypes_and_padding():
+    rng = np.random.default_rng(0)
+    for n_agents in (0, 3, 50):
+        snap, _, _ = random_scene(rng, n_agents=n_agents)
+        f = build_features(snap)
+        for k, (shape, dtype) in FEATURE_SHAPES.items():
+            assert f[k].shape == shape and f[k].dtype == np.dtype(dtype), k
+        m = f["neighbor_agents_mask"]
+        assert np.all(f["neighbor_agents_past"][~m] == 0)
+        assert np.all(f["lanes"][~f["lanes_mask"]] == 0)
+        assert np.all(f["route_lanes"][~f["route_lanes_mask"]] == 0)
+        assert np.all(f["static_objects"][~f["static_objects_mask"]] == 0)
+        assert (f[NEIGHBOR_IDS_KEY] >= 0).sum() == m[:, -1].sum() == min(n_agents, 32) or n_agents == 50
+
+
+def test_ego_frame_and_nearest_first():
+    # ego at (100, 50) facing north: a car 10 m north is 10 m ahead, one 5 m east is 5 m to the right
+    ego = EgoState(x=100.0, y=50.0, heading=math.pi / 2, vx=3.0)
+    lane = LanePolyline(id=1, centerline=np.array([[100.0, 0.0], [100.0, 200.0]]),
+                        left_boundary=np.array([[98.0, 0.0], [98.0, 200.0]]),
+                        right_boundary=np.array([[102.0, 0.0], [102.0, 200.0]]), speed_limit=10.0)
+    snap = SceneSnapshot(0.0, ego, agents=[_agent(7, 100.0, 60.0, math.pi / 2), _agent(3, 105.0, 50.0, math.pi)],
+                         lanes=[lane], route_lane_ids=[1], static_objects=[StaticObject(100.0, 40.0, 0.0, 1.0, 1.0, 0)])
+    f = build_features(snap)
+    assert list(f[NEIGHBOR_IDS_KEY][:3]) == [3, 7, -1]
+    a3, a7 = f["neighbor_agents_past"][0, -1], f["neighbor_agents_past"][1, -1]
+    np.testing.assert_allclose(a3[:4], [0.0, -5.0, 0.0, 1.0], atol=1e-5)  # heading west = +90 deg rel.
+    np.testing.assert_allclose(a7[:6], [10.0, 0.0, 1.0, 0.0, 5.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(f["static_objects"][0, :4], [-10.0, 0.0, 0.0, -1.0], atol=1e-5)
+    lanes = f["lanes"][f["lanes_mask"]]
+    assert len(lanes) == 6  # 200 m lane -> 7 pieces of <= 30 m; the last starts > 100 m away
+    np.testing.assert_allclose(lanes[:, :, 1], 0.0, atol=1e-4)  # centre line straight ahead
+    np.testing.assert_allclose(lanes[:, :, 4:8], np.tile([0, 2, 0, -2], (6, 20, 1)), atol=1e-4)
+    assert f["lanes_has_speed_limit"][:6].all() and f["lanes_speed_limit"][0, 0] == 10.0
+    assert f["route_lanes_mask"].sum() == 6
+
+
+def test_invalid_history_is_zero_and_agent_not_valid_now_is_dropped():
+    ego = EgoState(0.0, 0.0, 0.0, 0.0)
+    v = np.ones(21, bool)
+    v[:5] = False
+    gone = np.ones(21, bool)
+    gone[-1] = False
+    snap = SceneSnapshot(0.0, ego, agents=[_agent(1, 5.0, 0.0, valid=v), _agent(2, 3.0, 0.0, valid=gone)])
+    f = build_features(snap)
+    assert list(f[NEIGHBOR_IDS_KEY][:2]) == [1, -1]
+    assert np.all(f["neighbor_agents_past"][0, :5] == 0) and f["neighbor_agents_mask"][0].sum() == 16
+
+
+def test_targets_frame_and_validity():
+    ego_pose = (10.0, 0.0, math.pi)  # facing -x
+    t = np.arange(1, 81) * 0.1
+    ego_future = np.stack([10.0 - 2.0 * t, np.zeros(80), np.full(80, math.pi)], -1)
+    fut = np.stack([np.full(80, 0.0), np.zeros(80), np.zeros(80)], -1)
+    fut[50:] = np.nan
+    out = build_targets(ego_pose, ego_future, np.array([5, 9, -1]), {5: fut})
+    for k, (shape, dtype) in TARGET_SHAPES.items():
+        assert out[k].shape == shape and out[k].dtype == np.dtype(dtype)
+    np.testing.assert_allclose(out["target"][0, :, 0], 2.0 * t, atol=1e-5)
+    np.testing.assert_allclose(out["target"][0, :, 2:], np.tile([1.0, 0.0], (80, 1)), atol=1e-6)
+    np.testing.assert_allclose(out["target"][1, :50, :3], np.tile([10.0, 0.0, -1.0], (50, 1)), atol=1e-5)
+    assert out["target_valid"][0].all() and out["target_valid"][1].sum() == 50
+    assert not out["target_valid"][2:].any() and np.all(out["target"][1, 50:] == 0)
+
+
+def test_build_features_is_fast():
+    import time
+
+    snap, _, _ = random_scene(np.random.default_rng(1), n_agents=40, n_static=6)
+    build_features(snap)
+    t0 = time.perf_counter()
+    for _ in range(20):
+        build_features(snap)
+    assert (time.perf_counter() - t0) / 20 < 0.05  # generous: ~1.5 ms on a quiet core

@@ -1,0 +1,122 @@
+"""Shapes, padding invariance, VAE round trip, one optimisation step."""
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from lap_vehicle.features import FEATURE_SHAPES
+from model.dpm_solver import DPMSolver
+from model.export import LAPSampler, WaypointSampler, noise_shape
+from model.train import LatentTargets, vae_batch
+
+from .conftest import inputs_of
+
+
+def samplers(models, k=2):
+    vae, teacher, lap = models
+    return [LAPSampler(lap, vae, DPMSolver(2, 2), k, cfg_scale=1.5), WaypointSampler(teacher, DPMSolver(3, 2, multistep=True), k)]
+
+
+def test_output_shapes(tiny_models, scene_batch):
+    f = inputs_of(scene_batch)
+    B = f["lanes"].shape[0]
+    for s in samplers(tiny_models, k=3):
+        out = s(f, torch.randn(noise_shape(s, B)))
+        assert out["trajectories"].shape == (B, 3, 11, 80, 4)
+        assert out["agent_mask"].shape == (B, 11) and bool(out["agent_mask"][:, 0].all())
+        assert torch.isfinite(out["trajectories"]).all()
+        # padded agent slots are zero, headings unit length elsewhere
+        pad = ~out["agent_mask"]
+        assert (out["trajectories"][pad[:, None].expand(B, 3, 11)] == 0).all()
+        cs = out["trajectories"][:, :, 0, :, 2:]
+        torch.testing.assert_close(cs.norm(dim=-1), torch.ones_like(cs[..., 0]))
+
+
+def test_scene_encoder_and_dit_shapes(tiny_models, scene_batch):
+    _, teacher, lap = tiny_models
+    f = inputs_of(scene_batch)
+    scene, mask = lap.encoder(f)
+    assert scene.shape == (10, 1 + 32 + 5 + 70, lap.cfg.encoder.n_embd) and mask.shape == (10, 108)
+    ctx = lap.context(f, torch.ones(10, dtype=torch.bool))
+    z, feats = lap.denoise(torch.randn(10, 11, 10), torch.rand(10), *ctx)
+    assert z.shape == (10, 11, 10) and len(feats) == lap.cfg.dit.n_layer
+    assert teacher.features(f, scene_batch["target"]).shape == (10, 11, teacher.cfg.dit.n_embd)
+
+
+def _corrupt_padding(f, rng, value=None):
+    g = {k: v.clone() for k, v in f.items()}
+
+    def fill(x, mask):
+        noise = torch.from_numpy(rng.normal(0, 50, x.shape).astype(np.float32)) if value is None else torch.full(x.shape, value)
+        return torch.where(mask, x, noise.to(x.dtype))
+
+    m = g["neighbor_agents_mask"].unsqueeze(-1).expand_as(g["neighbor_agents_past"])
+    g["neighbor_agents_past"] = fill(g["neighbor_agents_past"], m)
+    g["static_objects"] = fill(g["static_objects"], g["static_objects_mask"].unsqueeze(-1).expand_as(g["static_objects"]))
+    lm = g["lanes_mask"][:, :, None, None].expand_as(g["lanes"])
+    g["lanes"] = fill(g["lanes"], lm)
+    g["lanes_speed_limit"] = fill(g["lanes_speed_limit"], g["lanes_mask"].unsqueeze(-1))
+    g["lanes_has_speed_limit"] = g["lanes_has_speed_limit"] | ~g["lanes_mask"].unsqueeze(-1)
+    rm = g["route_lanes_mask"][:, :, None, None].expand_as(g["route_lanes"])
+    g["route_lanes"] = fill(g["route_lanes"], rm)
+    return g
+
+
+@pytest.mark.parametrize("value", [None, float("nan")])
+def test_padding_invariance(tiny_models, scene_batch, value):
+    f = inputs_of(scene_batch)
+    g = _corrupt_padding(f, np.random.default_rng(0), value)
+    assert any(not torch.equal(f[k], g[k]) for k in FEATURE_SHAPES)
+    for s in samplers(tiny_models):
+        n = torch.randn(noise_shape(s, 10))
+        a, b = s(f, n)["trajectories"], s(g, n)["trajectories"]
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+
+
+def test_vae_round_trip_tiny(tiny_cfg, scene_batch):
+    from model.vae import TrajectoryVAE
+
+    torch.manual_seed(0)
+    vae = TrajectoryVAE(tiny_cfg.vae)
+    traj, w = vae_batch(scene_batch, "cpu")
+    traj = traj[w > 0][:48]
+    w = torch.ones(traj.shape[0])
+    opt = torch.optim.Adam(vae.parameters(), lr=3e-3)
+    ade0 = float(vae.ade(traj, w))
+    for _ in range(150):
+        loss, _ = vae.loss(traj, w)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    ade1 = float(vae.ade(traj, w))
+    assert ade1 < 0.25 * ade0, (ade0, ade1)
+    mu, logvar = vae.encode(vae.normalize(traj))
+    assert mu.shape == (traj.shape[0], tiny_cfg.vae.latent_dim) and logvar.shape == mu.shape
+    assert vae.decode(mu).shape == traj.shape
+
+
+def _one_step_reduces(model, loss_fn, lr=1e-3):
+    opt = torch.optim.SGD(model.parameters(), lr=lr)
+    torch.manual_seed(123)
+    l0, _ = loss_fn()
+    opt.zero_grad()
+    l0.backward()
+    opt.step()
+    torch.manual_seed(123)  # same t, noise and dropout draws
+    with torch.no_grad():
+        l1, _ = loss_fn()
+    assert float(l1) < float(l0), (float(l0), float(l1))
+
+
+def test_one_step_reduces_loss(tiny_models, scene_batch):
+    vae, teacher, lap = (copy.deepcopy(m).train() for m in tiny_models)
+    f = inputs_of(scene_batch)
+    traj, w = vae_batch(scene_batch, "cpu")
+    _one_step_reduces(vae, lambda: vae.loss(traj, w))
+    _one_step_reduces(teacher, lambda: teacher.loss(f, scene_batch["target"], scene_batch["target_valid"]))
+    aux = LatentTargets(copy.deepcopy(vae), copy.deepcopy(teacher), 1.0, "cpu")
+    torch.manual_seed(0)
+    args = aux(scene_batch)
+    assert args[3] is not None
+    _one_step_reduces(lap, lambda: lap.loss(*args))

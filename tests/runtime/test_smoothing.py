@@ -1,0 +1,125 @@
+"""Smoothing on adversarial plans: every limit holds on every output; bad plans are rejected."""
+import numpy as np
+import pytest
+
+from lap_vehicle.runtime.smoothing import (SmootherLimits, SmoothStatus, TrajectorySmoother,
+                                           VehicleNow, safe_stop_trajectory)
+
+T = np.arange(81) * 0.1  # [s] the model's 8 s at 10 Hz
+RNG = np.random.default_rng(0)
+
+PLANS = {
+    "cruise": (np.stack([10 * T, 0 * T], 1), VehicleNow(10, 0, 0)),
+    "hard_accel_step": (np.stack([np.cumsum(np.where(T < 2, 0.2, 3.0)), 0 * T], 1), VehicleNow(10, 0, 0)),
+    "brake_to_wall": (np.zeros((81, 2)), VehicleNow(15, 0, 0)),
+    "lateral_spike": (np.stack([10 * T, np.where(np.arange(81) == 40, 20.0, 0.0)], 1), VehicleNow(10, 0, 0)),
+    "zigzag": (np.stack([10 * T, 2 * np.sign(np.sin(T * 5))], 1), VehicleNow(10, 0, 0)),
+    "zigzag_highway": (np.stack([25 * T, 3 * np.sign(np.sin(T * 3))], 1), VehicleNow(25, 0, 0)),
+    "tight_uturn": (np.stack([5 * np.sin(T), 5 * (1 - np.cos(T))], 1), VehicleNow(5, 0, 0)),
+    "random_walk": (np.cumsum(RNG.normal(0, 2, (81, 2)), 0), VehicleNow(5, 0, 0)),
+    "teleport": (np.stack([10 * T + np.where(T > 4, 200.0, 0.0), 0 * T], 1), VehicleNow(10, 0, 0)),
+    "from_standstill": (np.stack([0.5 * 2.0 * T ** 2, 0 * T], 1), VehicleNow(0, 0, 0)),
+}
+
+
+def _check_limits(tr, lim, dt):
+    jerk = np.diff(tr.a) / dt
+    lat = tr.v ** 2 * np.abs(tr.kappa)
+    tol = 1.02
+    assert tr.v.min() >= -1e-9  # no reverse
+    assert tr.v.max() <= max(lim.max_speed, tr.v[0]) * tol
+    assert lim.min_accel * tol <= tr.a.min() and tr.a.max() <= lim.max_accel * tol
+    assert np.abs(jerk).max() <= lim.max_jerk * tol
+    assert np.abs(tr.kappa).max() <= lim.max_curvature * tol
+    assert np.abs(np.diff(tr.kappa) / dt).max() <= lim.max_curvature_rate * tol
+    assert lat[1:].max() <= max(lim.max_lat_accel, lat[0]) * tol
+    # Poses are consistent with (s, kappa): step lengths equal the arc-length increments.
+    steps = np.hypot(np.diff(tr.x), np.diff(tr.y))
+    assert np.allclose(steps, np.diff(tr.s), atol=1e-3)
+
+
+@pytest.mark.parametrize("name", sorted(PLANS))
+def test_limits_hold_on_adversarial_plans(name):
+    xy, now = PLANS[name]
+    smoother = TrajectorySmoother()
+    status, tr = smoother.smooth(xy, 0.1, now)
+    assert status is SmoothStatus.OK
+    _check_limits(tr, smoother.limits, smoother.dt)
+
+
+def test_follows_a_feasible_plan():
+    smoother = TrajectorySmoother()
+    xy = np.stack([10 * T + 0.5 * 1.0 * T ** 2, 0 * T], 1)  # 1 m/s^2 from 10 m/s
+    status, tr = smoother.smooth(xy, 0.1, VehicleNow(10, 0, 0))
+    assert status is SmoothStatus.OK
+    assert tr.v[-1] == pytest.approx(18.0, abs=0.5)
+    assert tr.s[-1] == pytest.approx(112.0, abs=2.0)
+    radius = 40.0
+    xy = np.stack([radius * np.sin(8 * T / radius), radius * (1 - np.cos(8 * T / radius))], 1)
+    status, tr = smoother.smooth(xy, 0.1, VehicleNow(8, 0, 1 / radius))
+    assert status is SmoothStatus.OK
+    assert np.abs(tr.kappa - 1 / radius).max() < 0.003
+    assert np.hypot(tr.x[-1] - xy[-1, 0], tr.y[-1] - xy[-1, 1]) < 2.0
+
+
+def test_never_worse_than_an_initial_state_outside_the_limits():
+    # Entering a 30 m curve at 10 m/s is 3.3 m/s^2 lateral, over the 3.0 limit.
+    smoother = TrajectorySmoother()
+    xy = np.stack([30 * np.sin(10 * T / 30), 30 * (1 - np.cos(10 * T / 30))], 1)
+    status, tr = smoother.smooth(xy, 0.1, VehicleNow(10, 0, 1 / 30))
+    assert status is SmoothStatus.OK
+    lat = tr.v ** 2 * np.abs(tr.kappa)
+    assert lat.max() <= lat[0] * 1.02 and lat[-1] <= smoother.limits.max_lat_accel
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "short", "shape"])
+def test_invalid_plans_are_rejected(bad):
+    xy = np.stack([10 * T, 0 * T], 1)
+    if bad == "nan":
+        xy[7, 1] = np.nan
+    elif bad == "inf":
+        xy[3, 0] = np.inf
+    elif bad == "short":
+        xy = xy[:2]
+    else:
+        xy = xy[:, :1]
+    status, tr = TrajectorySmoother().smooth(xy, 0.1, VehicleNow(10, 0, 0))
+    assert status is SmoothStatus.INVALID_PLAN and tr is None
+
+
+def test_nan_vehicle_state_is_rejected():
+    status, _ = TrajectorySmoother().smooth(np.stack([10 * T, 0 * T], 1), 0.1,
+                                            VehicleNow(float("nan"), 0, 0))
+    assert status is SmoothStatus.INVALID_PLAN
+
+
+def test_tight_limits_are_respected_too():
+    limits = SmootherLimits(max_speed=15, max_accel=1.0, min_accel=-2.0, max_jerk=1.0,
+                            max_lat_accel=1.5, max_curvature=0.1, max_curvature_rate=0.05)
+    smoother = TrajectorySmoother(limits)
+    for name in ("zigzag", "hard_accel_step", "tight_uturn", "random_walk"):
+        xy, now = PLANS[name]
+        status, tr = smoother.smooth(xy, 0.1, now)
+        assert status is SmoothStatus.OK, name
+        _check_limits(tr, limits, smoother.dt)
+
+
+def test_safe_stop_profile_is_jerk_limited_and_holds_curvature():
+    stop = safe_stop_trajectory(VehicleNow(20, 0.5, 0.01), start_time=0.0)
+    assert stop.v[-1] == pytest.approx(0.0, abs=1e-6)
+    assert stop.a.min() >= -3.0 - 1e-9
+    assert np.abs(np.diff(stop.a) / 0.05).max() <= 2.5 + 1e-9
+    assert np.all(stop.kappa == 0.01)
+    # Starting at +0.5 m/s^2 the speed can only rise by a0^2 / (2 jerk) before it falls.
+    assert stop.v.max() <= 20 + 0.5 ** 2 / (2 * 2.5) + 1e-9
+    peak = int(np.argmax(stop.v))
+    assert np.all(np.diff(stop.v[peak:]) <= 1e-9)
+
+
+def test_sample_interpolates_and_holds_the_end():
+    _, tr = TrajectorySmoother().smooth(np.stack([10 * T, 0 * T], 1), 0.1, VehicleNow(10, 0, 0))
+    tr = tr.shifted(100.0)
+    accel, kappa, speed = tr.sample(100.0)
+    assert speed == pytest.approx(10.0)
+    assert tr.sample(1e6)[2] == pytest.approx(tr.v[-1])
+    assert tr.sample(0.0)[2] == pytest.approx(tr.v[0])
