@@ -154,7 +154,7 @@ class TrajectorySmoother:
             speed_cap = lim.max_speed
             if kappa_reach > 1e-6:
                 speed_cap = min(speed_cap, math.sqrt(lat_target / kappa_reach))
-            s_ref = float(np.interp(tk + self.dt, t_plan, s_plan))
+            s_ref = float(np.interp(tk, t_plan, s_plan))  # where the plan is now (s[k-1] is at tk)
             v_ref = float(np.interp(tk + self.dt, t_plan, v_plan))
             v_target = min(max(v_ref + self.position_gain * (s_ref - s[k - 1]), 0.0), speed_cap)
             kappa_cap = lim.max_curvature

@@ -1,0 +1,147 @@
+"""RX side of the runtime: a python-can Listener that keeps the latest value of every message.
+
+Frames are received on python-can's Notifier thread, never inside the planning loop. Each frame
+is E2E-checked by the Decoder, then range-checked against the DBC (a value outside a signal's
+[min, max] or not finite is rejected and counted, never fed to the model). The cache keeps, per
+message, the latest accepted values with the monotonic receive time, and assembles sensor cycles
+(OBJECT_LIST_HEADER followed by OBJECT_GENERAL/OBJECT_EXTENDED pairs) into complete object lists
+for the tracker.
+"""
+from __future__ import annotations
+
+import math
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable
+
+import can
+
+from ..bus.codec import Decoder, FreshnessMonitor
+from ..bus.dbc import load_database
+
+# The inputs the planner needs fresh before it may engage or keep driving.
+REQUIRED_INPUTS = ("VEHICLE_STATE", "EGO_POSE", "OBJECT_LIST_HEADER", "ECU_STATUS")
+
+
+@dataclass
+class Latest:
+    values: dict[str, float]
+    rx_time: float  # [s] monotonic, on the cache's clock
+
+
+@dataclass
+class ObjectCycle:
+    """One complete (or, if cut short, partial) sensor cycle."""
+
+    rx_time: float  # [s] when the header arrived
+    meas_cycle: int
+    latency: float  # [s] MEAS_LATENCY: measurement happened this long before rx_time
+    sensor_status: int
+    expected: int
+    objects: list[dict] = field(default_factory=list)  # merged GENERAL + EXTENDED signals
+    ego_pose: dict | None = None  # EGO_POSE values current at rx_time
+
+    @property
+    def complete(self) -> bool:
+        return len(self.objects) == self.expected
+
+
+class InputCache(can.Listener):
+    def __init__(self, clock: Callable[[], float], decoder: Decoder | None = None,
+                 stale_factor: float = 3.0, max_cycles: int = 8):
+        self._clock = clock
+        self.freshness = FreshnessMonitor(clock=clock, factor=stale_factor)
+        self.decoder = decoder or Decoder()
+        self.decoder.freshness = None  # freshness is marked here, after the range check
+        self._ranges = {m.name: {s.name: (s.minimum, s.maximum) for s in m.signals}
+                        for m in load_database().messages}
+        self._lock = threading.Lock()
+        self._latest: dict[str, Latest] = {}
+        self._cycle: ObjectCycle | None = None
+        self._pending_general: dict[int, dict] = {}
+        self._cycles: deque[ObjectCycle] = deque(maxlen=max_cycles)
+        self.rejected_out_of_range: dict[str, int] = {}
+        self.incomplete_cycles = 0
+        self.frames = 0
+
+    # --- Notifier thread -----------------------------------------------------------------------
+    def on_message_received(self, msg: can.Message) -> None:
+        decoded = self.decoder.decode_message(msg)
+        with self._lock:
+            self.frames += 1
+            if not decoded.usable:
+                return
+            name, values = decoded.name, decoded.values
+            bad = self._out_of_range(name, values)
+            if bad:
+                self.rejected_out_of_range[name] = self.rejected_out_of_range.get(name, 0) + 1
+                return
+            now = self._clock()
+            self.freshness.mark(name)
+            self._latest[name] = Latest(values, now)
+            if name == "OBJECT_LIST_HEADER":
+                self._start_cycle(values, now)
+            elif name == "OBJECT_GENERAL":
+                self._pending_general[int(values["OBJ_ID"])] = values
+            elif name == "OBJECT_EXTENDED":
+                self._add_object(values)
+
+    def _out_of_range(self, name: str, values: dict) -> bool:
+        ranges = self._ranges[name]
+        for signal, value in values.items():
+            low, high = ranges[signal]
+            if not math.isfinite(value) or (low is not None and value < low - 1e-9) \
+                    or (high is not None and value > high + 1e-9):
+                return True
+        return False
+
+    def _start_cycle(self, header: dict, now: float) -> None:
+        self._close_cycle()
+        pose = self._latest.get("EGO_POSE")
+        self._cycle = ObjectCycle(rx_time=now, meas_cycle=int(header["MEAS_CYCLE"]),
+                                  latency=header["MEAS_LATENCY"],
+                                  sensor_status=int(header["SENSOR_STATUS"]),
+                                  expected=int(header["NUM_OBJECTS"]),
+                                  ego_pose=dict(pose.values) if pose else None)
+        self._pending_general.clear()
+        if self._cycle.expected == 0:
+            self._close_cycle()
+
+    def _add_object(self, extended: dict) -> None:
+        cycle = self._cycle
+        general = self._pending_general.pop(int(extended["OBJ_ID"]), None)
+        if cycle is None or general is None:
+            return  # a pair without its header or its general half: not a usable object
+        merged = dict(general)
+        merged.update(extended)
+        cycle.objects.append(merged)
+        if cycle.complete:
+            self._close_cycle()
+
+    def _close_cycle(self) -> None:
+        if self._cycle is not None:
+            if not self._cycle.complete:
+                self.incomplete_cycles += 1
+            self._cycles.append(self._cycle)
+            self._cycle = None
+
+    # --- planning-loop side --------------------------------------------------------------------
+    def latest(self, name: str) -> Latest | None:
+        with self._lock:
+            return self._latest.get(name)
+
+    def take_object_cycles(self) -> list[ObjectCycle]:
+        """Sensor cycles completed since the last call, oldest first."""
+        with self._lock:
+            cycles = list(self._cycles)
+            self._cycles.clear()
+            return cycles
+
+    def stale(self, names=REQUIRED_INPUTS) -> list[str]:
+        with self._lock:
+            return self.freshness.stale(names)
+
+    def age(self, name: str) -> float:
+        with self._lock:
+            return self.freshness.age(name)

@@ -1,0 +1,232 @@
+"""The fixed-budget planning loop: one `step()` is exactly one 10 Hz cycle.
+
+    inputs (RX cache) → tracker → scene snapshot → features → planner (K proposals)
+      → selection → ruckig smoothing → setpoint stream
+
+Degradation policy (DESIGN.md, timing):
+- a cycle that overruns its budget, or whose plan is invalid, is a miss: the plan is discarded
+  (it was made from old inputs) and the previous plan keeps running, time-shifted, while it is
+  younger than `max_plan_age_s` (state DEGRADED, PLAN_REUSED on the bus);
+- `misses_to_safe_stop` consecutive misses, a plan too old to reuse, or a stale or invalid input
+  switch to a jerk-limited safe-stop trajectory (state SAFE_STOP, FALLBACK_ACTIVE);
+- the next on-time plan with valid inputs recovers to ACTIVE without disengaging;
+- the runtime requests engagement only while every input is valid and the ECU is ready.
+The clock is injectable; with a FakeClock the whole loop is deterministic.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..features import build_features
+from ..features.snapshot import EgoState, LanePolyline, SceneSnapshot, StaticObject
+from .inputs import REQUIRED_INPUTS, InputCache
+from .selection import select_proposal
+from .setpoints import (MODE_DRIVE, MODE_OFF, MODE_SAFE_STOP, STATE_ACTIVE, STATE_DEGRADED,
+                        STATE_SAFE_STOP, STATE_STANDBY, PlannerStatus, SetpointStream)
+from .smoothing import (SmoothedTrajectory, SmoothStatus, TrajectorySmoother, VehicleNow,
+                        safe_stop_trajectory)
+from .timing import Clock
+from .tracking import MultiObjectTracker, detections_from_ego_frame
+from .watchdog import CycleRecord, LatencyWatchdog
+
+# PLANNER_STATUS.FAULT_CODE values (DBC value table).
+FAULT_NONE, FAULT_STALE_VEHICLE_STATE, FAULT_STALE_EGO_POSE, FAULT_STALE_OBJECTS = 0, 1, 2, 3
+FAULT_E2E, FAULT_INVALID_INPUT, FAULT_DEADLINE_MISSES, FAULT_MODEL_ERROR, FAULT_ECU_NOT_READY = 4, 5, 6, 7, 8
+_STALE_FAULT = {"VEHICLE_STATE": FAULT_STALE_VEHICLE_STATE, "EGO_POSE": FAULT_STALE_EGO_POSE,
+                "OBJECT_LIST_HEADER": FAULT_STALE_OBJECTS, "ECU_STATUS": FAULT_ECU_NOT_READY}
+ECU_STANDBY, ECU_ENGAGED = 1, 2
+PLAN_DT = 0.1  # [s] the model's waypoint spacing
+
+# features → [K, T, >=2] ego-frame future ego positions (x, y, ...), first row 0.1 s ahead.
+PlanFn = Callable[[dict], np.ndarray]
+
+
+@dataclass
+class LoopConfig:
+    budget_s: float = 0.060  # [s] a plan later than this after the cycle start is a miss
+    max_plan_age_s: float = 1.0  # [s] oldest plan that may still be executed
+    misses_to_safe_stop: int = 5  # consecutive misses: half a second of stale plans
+    auto_engage: bool = True  # request engagement as soon as everything is valid (bench rigs)
+    safe_stop_decel: float = -3.0  # [m/s^2]
+    safe_stop_jerk: float = 2.5  # [m/s^3]
+
+
+@dataclass
+class MapContext:
+    lanes: list[LanePolyline] = field(default_factory=list)
+    route_lane_ids: list = field(default_factory=list)
+    static_objects: list[StaticObject] = field(default_factory=list)
+
+
+class PlanningLoop:
+    def __init__(self, clock: Clock, inputs: InputCache, planner: PlanFn, map_context: MapContext,
+                 stream: SetpointStream, watchdog: LatencyWatchdog, config: LoopConfig | None = None,
+                 tracker: MultiObjectTracker | None = None,
+                 smoother: TrajectorySmoother | None = None,
+                 features: Callable[[SceneSnapshot], dict] = build_features):
+        self.clock = clock
+        self.inputs = inputs
+        self.planner = planner
+        self.map = map_context
+        self.stream = stream
+        self.watchdog = watchdog
+        self.config = config or LoopConfig()
+        self.tracker = tracker or MultiObjectTracker()
+        self.smoother = smoother or TrajectorySmoother()
+        self.features = features
+        self.index = 0
+        self.state = STATE_STANDBY
+        self.trajectory: SmoothedTrajectory | None = None
+        self.plan_map_xy: np.ndarray | None = None  # [T, 2] selected plan, map frame (for logs)
+        self.miss_streak = 0
+        self.engaged = False  # whether we are requesting engagement
+        self.fault = FAULT_NONE
+        self.model_errors = 0
+
+    # --- helpers -------------------------------------------------------------------------------
+    def _vehicle_now(self) -> VehicleNow | None:
+        state = self.inputs.latest("VEHICLE_STATE")
+        if state is None:
+            return None
+        v = state.values
+        return VehicleNow(v["SPEED"], v["ACCEL"], v["CURVATURE"])
+
+    def _snapshot(self, now: float, vehicle: VehicleNow) -> SceneSnapshot:
+        pose = self.inputs.latest("EGO_POSE").values
+        dynamics = self.inputs.latest("VEHICLE_DYNAMICS")
+        yaw_rate = dynamics.values["YAW_RATE"] if dynamics else vehicle.speed * vehicle.curvature
+        lat_accel = dynamics.values["LAT_ACCEL"] if dynamics else vehicle.speed ** 2 * vehicle.curvature
+        steer = dynamics.values["STEER_ANGLE"] if dynamics else 0.0
+        ego = EgoState(x=pose["X"], y=pose["Y"], heading=pose["HEADING"], vx=vehicle.speed, vy=0.0,
+                       ax=vehicle.accel, ay=lat_accel, steer=steer, yaw_rate=yaw_rate)
+        return SceneSnapshot(timestamp=now, ego=ego, agents=self.tracker.agent_histories(now),
+                             lanes=self.map.lanes, route_lane_ids=self.map.route_lane_ids,
+                             static_objects=self.map.static_objects)
+
+    def _track(self) -> None:
+        for cycle in self.inputs.take_object_cycles():
+            if cycle.ego_pose is None:
+                continue
+            pose = cycle.ego_pose
+            detections = detections_from_ego_frame(cycle.objects, pose["X"], pose["Y"], pose["HEADING"])
+            self.tracker.step(cycle.rx_time - cycle.latency, detections)
+
+    def _publish(self, inputs_valid: bool, reused: bool) -> None:
+        ecu = self.inputs.latest("ECU_STATUS")
+        ecu_state = int(ecu.values["STATE"]) if ecu else 0
+        ecu_ready = ecu_state in (ECU_STANDBY, ECU_ENGAGED)
+        if not ecu_ready or self.trajectory is None or not self.config.auto_engage:
+            # An ECU in SAFE_STOP returns to STANDBY only once the request is withdrawn.
+            self.engaged = False
+        elif inputs_valid:
+            self.engaged = True
+        # Otherwise (inputs invalid, ECU ready) engagement stays as it was: never newly
+        # requested on invalid inputs, and a running safe stop is driven to the end, not dropped.
+        mode = MODE_SAFE_STOP if self.state == STATE_SAFE_STOP else (MODE_DRIVE if self.engaged else MODE_OFF)
+        last = self.watchdog.records[-1].total * 1e3 if self.watchdog.records else 0.0
+        self.stream.update(self.trajectory, PlannerStatus(
+            state=self.state, engage_request=self.engaged, mode=mode,
+            fallback_active=self.state == STATE_SAFE_STOP, inputs_valid=inputs_valid,
+            plan_reused=reused, fault_code=self.fault, last_cycle_time_ms=min(last, 655.0),
+            deadline_misses=self.watchdog.deadline_misses))
+
+    def _enter_safe_stop(self, now: float, vehicle: VehicleNow | None) -> None:
+        if self.state == STATE_SAFE_STOP and self.trajectory is not None:
+            return  # keep the stop already running: restarting it would break the jerk limit
+        accel, curvature, speed = self.stream.last_command
+        start = vehicle if vehicle is not None else VehicleNow(speed, accel, curvature)
+        if self.trajectory is not None and self.engaged:
+            # Continue from what we were commanding, so the profile is continuous.
+            start = VehicleNow(max(start.speed, 0.0), accel, curvature)
+        self.trajectory = safe_stop_trajectory(start, start_time=now,
+                                               decel=self.config.safe_stop_decel,
+                                               jerk=self.config.safe_stop_jerk)
+        self.state = STATE_SAFE_STOP
+
+    # --- one cycle -----------------------------------------------------------------------------
+    def step(self) -> CycleRecord:
+        clock = self.clock
+        start = clock.now()
+        stages: dict[str, float] = {}
+        ages = [self.inputs.age(name) for name in REQUIRED_INPUTS]
+        stages["input_age"] = max(a for a in ages) if all(math.isfinite(a) for a in ages) else float("nan")
+        t = clock.now()
+        self._track()
+        stages["tracking"] = clock.now() - t
+        vehicle = self._vehicle_now()
+        stale = self.inputs.stale()
+        if stale or vehicle is None:
+            self.fault = _STALE_FAULT.get(stale[0], FAULT_INVALID_INPUT) if stale else FAULT_INVALID_INPUT
+            if self.engaged:
+                self._enter_safe_stop(start, vehicle)
+                outcome = "safe_stop"
+            else:
+                self.state, self.trajectory, outcome = STATE_STANDBY, None, "idle"
+            self._publish(inputs_valid=False, reused=False)
+            return self._record(start, stages, missed=False, outcome=outcome)
+
+        t = clock.now()
+        snapshot = self._snapshot(start, vehicle)
+        feats = self.features(snapshot)
+        stages["features"] = clock.now() - t
+        t = clock.now()
+        try:
+            proposals = np.asarray(self.planner(feats), dtype=float)
+            valid_output = proposals.ndim == 3 and proposals.shape[-1] >= 2 and np.all(np.isfinite(proposals))
+        except Exception:  # noqa: BLE001 - a model failure is a status for the loop to act on
+            proposals, valid_output = None, False
+        stages["inference"] = clock.now() - t
+        smoothed, status = None, SmoothStatus.INVALID_PLAN
+        if valid_output:
+            t = clock.now()
+            choice = select_proposal(proposals, snapshot.agents, self.map.lanes,
+                                     (snapshot.ego.x, snapshot.ego.y), snapshot.ego.heading)
+            stages["selection"] = clock.now() - t
+            t = clock.now()
+            plan = np.concatenate([np.zeros((1, 2)), proposals[choice.index, :, :2]], axis=0)
+            status, smoothed = self.smoother.smooth(plan, PLAN_DT, vehicle)
+            stages["smoothing"] = clock.now() - t
+        else:
+            self.model_errors += 1
+
+        elapsed = clock.now() - start
+        on_time = elapsed <= self.config.budget_s
+        if status is SmoothStatus.OK and on_time:
+            self.trajectory = smoothed.shifted(start)
+            self.plan_map_xy = _ego_to_map(proposals[choice.index, :, :2], snapshot.ego)
+            self.state, self.fault, self.miss_streak, outcome = STATE_ACTIVE, FAULT_NONE, 0, "planned"
+            reused = False
+        else:
+            self.miss_streak += 1
+            self.fault = FAULT_MODEL_ERROR if not valid_output else FAULT_DEADLINE_MISSES
+            plan_age = start - self.trajectory.start_time if self.trajectory is not None else math.inf
+            if self.state == STATE_SAFE_STOP or self.miss_streak >= self.config.misses_to_safe_stop \
+                    or plan_age > self.config.max_plan_age_s:
+                self._enter_safe_stop(start, vehicle)
+                outcome = "safe_stop"
+            else:
+                self.state, outcome = STATE_DEGRADED, "reused"
+            reused = outcome == "reused"
+        t = clock.now()
+        self._publish(inputs_valid=True, reused=reused)
+        stages["transmit"] = clock.now() - t
+        return self._record(start, stages, missed=not on_time or status is not SmoothStatus.OK,
+                            outcome=outcome)
+
+    def _record(self, start: float, stages: dict, missed: bool, outcome: str) -> CycleRecord:
+        end = self.clock.now()
+        age = stages.get("input_age", float("nan"))
+        record = CycleRecord(index=self.index, start=start, stages=stages, total=end - start,
+                             missed=missed, end_to_end_age=age + (end - start), outcome=outcome)
+        self.watchdog.record(record)
+        self.index += 1
+        return record
+
+
+def _ego_to_map(xy: np.ndarray, ego: EgoState) -> np.ndarray:
+    c, s = math.cos(ego.heading), math.sin(ego.heading)
+    return np.stack([ego.x + c * xy[:, 0] - s * xy[:, 1], ego.y + s * xy[:, 0] + c * xy[:, 1]], 1)

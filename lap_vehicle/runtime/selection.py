@@ -1,0 +1,98 @@
+"""Pick one of the model's K proposals with the expert's metrics (PDM-Closed style).
+
+score = collision x drivable x (5 progress + 5 ttc + 2 comfort) / 12, all in the ego frame:
+- collision (multiplier): ego footprint (three discs) against each agent predicted at constant
+  velocity, over the first `collision_horizon_s`;
+- drivable (multiplier): every point within the half lane width + 0.3 m of some lane centreline;
+- progress (weight 5): arc length, relative to the longest proposal;
+- ttc (weight 5): no agent within 0.95 s at constant velocity along the plan;
+- comfort (weight 2): finite-difference accelerations and jerk within nuPlan's bounds.
+All vectorised over proposals; a few milliseconds for K = 8.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..features.snapshot import AgentHistory, LanePolyline
+
+DT = 0.1  # [s] plan step
+EGO_LENGTH, EGO_WIDTH = 4.6, 1.9  # [m]
+
+
+@dataclass(frozen=True)
+class SelectionResult:
+    index: int
+    scores: np.ndarray  # [K]
+    collision: np.ndarray  # [K] bool
+    offroad: np.ndarray  # [K] bool
+
+
+def _to_ego(points: np.ndarray, ego_xy, ego_heading: float) -> np.ndarray:
+    c, s = np.cos(ego_heading), np.sin(ego_heading)
+    d = points - np.asarray(ego_xy)
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def select_proposal(proposals: np.ndarray, agents: list[AgentHistory], lanes: list[LanePolyline],
+                    ego_xy, ego_heading: float, collision_horizon_s: float = 4.0) -> SelectionResult:
+    """`proposals`: [K, T, >=2] ego-frame positions at 10 Hz (first step 0.1 s ahead)."""
+    xy = np.asarray(proposals, dtype=float)[..., :2]  # [K, T, 2]
+    k, steps, _ = xy.shape
+    finite = np.all(np.isfinite(xy), axis=(1, 2))
+    xy = np.where(np.isfinite(xy), xy, 0.0)
+    path = np.concatenate([np.zeros((k, 1, 2)), xy], axis=1)
+    seg = np.diff(path, axis=1)
+    heading = np.arctan2(seg[..., 1], seg[..., 0])  # [K, T]
+    # Three discs cover the ego box.
+    offsets = np.array([-EGO_LENGTH / 3, 0.0, EGO_LENGTH / 3])
+    discs = xy[:, :, None, :] + offsets[None, None, :, None] * np.stack(
+        [np.cos(heading), np.sin(heading)], -1)[:, :, None, :]  # [K, T, 3, 2]
+    ego_radius = np.hypot(EGO_LENGTH / 6, EGO_WIDTH / 2)
+    horizon = min(steps, int(round(collision_horizon_s / DT)))
+    times = DT * np.arange(1, steps + 1)
+    collision = np.zeros(k, dtype=bool)
+    ttc_bad = np.zeros(k, dtype=bool)
+    for agent in agents:
+        if not agent.valid[-1]:
+            continue
+        pos = _to_ego(agent.xy[-1], ego_xy, ego_heading)
+        vel = _to_ego(agent.xy[-1] + agent.velocity[-1], ego_xy, ego_heading) - pos
+        future = pos + times[:, None] * vel  # [T, 2]
+        radius = ego_radius + 0.5 * np.hypot(agent.length, agent.width) * 0.8
+        dist = np.linalg.norm(discs - future[None, :, None, :], axis=-1).min(axis=2)  # [K, T]
+        collision |= (dist[:, :horizon] < radius).any(axis=1)
+        # Time to collision: keep moving at the current plan velocity for 0.95 s.
+        ahead = xy + 0.95 * seg / DT
+        future_ttc = future + 0.95 * vel
+        ttc_bad |= (np.linalg.norm(ahead - future_ttc[None], axis=-1)[:, :horizon] < radius).any(axis=1)
+    offroad = np.zeros(k, dtype=bool)
+    if lanes:
+        centre = [_to_ego(np.asarray(lane.centerline, float), ego_xy, ego_heading) for lane in lanes]
+        widths = [_half_width(lane) for lane in lanes]
+        points = xy.reshape(-1, 2)
+        best = np.full(points.shape[0], np.inf)
+        for line, half in zip(centre, widths):
+            near = np.linalg.norm(points[:, None, :] - line[None, :, :], axis=-1).min(axis=1)
+            best = np.minimum(best, near - half)
+        offroad = (best.reshape(k, steps) > 0.3).any(axis=1)
+    arc = np.linalg.norm(seg, axis=-1).sum(axis=1)
+    progress = arc / max(arc.max(), 1e-3)
+    speed = np.linalg.norm(seg, axis=-1) / DT
+    accel = np.diff(speed, axis=1) / DT
+    jerk = np.diff(accel, axis=1) / DT
+    yaw_rate = np.diff(np.unwrap(heading, axis=1), axis=1) / DT
+    comfort = ((accel.min(axis=1) > -4.05) & (accel.max(axis=1) < 2.4)
+               & (np.abs(jerk).max(axis=1) < 4.13) & (np.abs(yaw_rate).max(axis=1) < 0.95))
+    scores = (~collision) * (~offroad) * finite * (5 * progress + 5 * (~ttc_bad) + 2 * comfort) / 12
+    return SelectionResult(int(np.argmax(scores)), scores, collision, offroad)
+
+
+def _half_width(lane: LanePolyline) -> float:
+    left, right = np.asarray(lane.left_boundary, float), np.asarray(lane.right_boundary, float)
+    if len(left) and len(right):
+        # Boundaries may be sampled differently: nearest left point for every right point.
+        gap = np.linalg.norm(right[:, None, :] - left[None, :, :], axis=-1).min(axis=1)
+        return float(np.median(gap) / 2)
+    return 1.75  # [m] half of a 3.5 m lane when the map has no boundaries

@@ -1,0 +1,150 @@
+"""The 50 Hz setpoint stream and the 10 Hz heartbeat, independent of inference.
+
+The planning loop hands over a `SmoothedTrajectory` (and the status to report); this stream
+samples it at the current time every 20 ms and sends PLANNER_COMMAND, and every 100 ms
+PLANNER_STATUS. It runs on its own thread and its own deadlines, so a slow plan never delays a
+setpoint. Counter and CRC come from the Encoder, i.e. from this loop: if the stream stalls, the
+ECU sees a frozen counter and a timeout, never resent stale data.
+
+Its own guard: a trajectory older than `max_plan_age_s` is replaced by a jerk-limited safe stop
+from the last commanded state, so even a hung planning loop ends in a controlled stop.
+"""
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, replace
+
+import can
+
+from ..bus.codec import Encoder
+from .smoothing import SmoothedTrajectory, VehicleNow, safe_stop_trajectory
+from .timing import CONTROL_PERIOD_S, HEARTBEAT_PERIOD_S, Clock, DeadlineScheduler
+
+MODE_OFF, MODE_DRIVE, MODE_SAFE_STOP, MODE_HOLD = 0, 1, 2, 3
+STATE_INIT, STATE_STANDBY, STATE_ACTIVE, STATE_DEGRADED, STATE_SAFE_STOP, STATE_FAULT = range(6)
+
+
+@dataclass(frozen=True)
+class PlannerStatus:
+    state: int = STATE_INIT
+    engage_request: bool = False
+    mode: int = MODE_OFF
+    fallback_active: bool = False
+    inputs_valid: bool = False
+    plan_reused: bool = False
+    fault_code: int = 0
+    last_cycle_time_ms: float = 0.0
+    deadline_misses: int = 0
+
+
+class SetpointStream:
+    def __init__(self, bus: can.BusABC | None, clock: Clock, encoder: Encoder | None = None,
+                 max_plan_age_s: float = 1.0, safe_stop_decel: float = -3.0,
+                 safe_stop_jerk: float = 2.5):
+        self.bus = bus
+        self.clock = clock
+        self.encoder = encoder or Encoder()
+        self.max_plan_age_s = max_plan_age_s
+        self.safe_stop_decel = safe_stop_decel  # [m/s^2]
+        self.safe_stop_jerk = safe_stop_jerk  # [m/s^3]
+        self._lock = threading.Lock()
+        self._trajectory: SmoothedTrajectory | None = None
+        self._status = PlannerStatus()
+        self._own_safe_stop = False
+        self._last = (0.0, 0.0, 0.0)  # accel, curvature, speed last commanded
+        self.sent_commands = 0
+        self.sent_status = 0
+        self.send_errors = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._ticks = 0
+        self._heartbeat_every = max(1, round(HEARTBEAT_PERIOD_S / CONTROL_PERIOD_S))
+
+    # --- planning-loop side --------------------------------------------------------------------
+    def update(self, trajectory: SmoothedTrajectory | None, status: PlannerStatus) -> None:
+        with self._lock:
+            self._trajectory = trajectory
+            self._status = status
+            self._own_safe_stop = False
+
+    @property
+    def status(self) -> PlannerStatus:
+        with self._lock:
+            return self._status
+
+    @property
+    def last_command(self) -> tuple[float, float, float]:
+        with self._lock:
+            return self._last
+
+    # --- one 20 ms tick (the thread calls this; lock-step tests call it directly) --------------
+    def tick(self) -> can.Message:
+        now = self.clock.now()
+        with self._lock:
+            trajectory, status = self._trajectory, self._status
+            if trajectory is not None and status.engage_request and not self._own_safe_stop \
+                    and now - trajectory.start_time > self.max_plan_age_s:
+                # The planning loop stopped delivering: stop under our own jerk limit.
+                accel, curvature, speed = self._last
+                trajectory = safe_stop_trajectory(
+                    VehicleNow(speed, accel, curvature), start_time=now,
+                    decel=self.safe_stop_decel, jerk=self.safe_stop_jerk)
+                self._trajectory = trajectory
+                self._own_safe_stop = True
+                status = replace(status, state=STATE_SAFE_STOP, mode=MODE_SAFE_STOP,
+                                 fallback_active=True)
+                self._status = status
+            if trajectory is not None and status.engage_request:
+                accel, curvature, speed = trajectory.sample(now)
+            else:
+                accel, curvature, speed = 0.0, 0.0, 0.0
+            self._last = (accel, curvature, speed)
+        command = self.encoder.message("PLANNER_COMMAND", {
+            "ENGAGE_REQUEST": int(status.engage_request), "MODE": status.mode,
+            "TARGET_ACCEL": accel, "TARGET_CURVATURE": curvature, "TARGET_SPEED": speed,
+        }, clamp=True)
+        self._send(command)
+        self.sent_commands += 1
+        if self._ticks % self._heartbeat_every == 0:
+            plan_age = now - trajectory.start_time if trajectory is not None else 0.0
+            self._send(self.encoder.message("PLANNER_STATUS", {
+                "STATE": status.state, "FALLBACK_ACTIVE": int(status.fallback_active),
+                "INPUTS_VALID": int(status.inputs_valid), "PLAN_REUSED": int(status.plan_reused),
+                "FAULT_CODE": status.fault_code, "LAST_CYCLE_TIME": status.last_cycle_time_ms,
+                "DEADLINE_MISSES": status.deadline_misses % 65536, "PLAN_AGE": plan_age,
+            }, clamp=True))
+            self.sent_status += 1
+        self._ticks += 1
+        return command
+
+    def _send(self, msg: can.Message) -> None:
+        if self.bus is None:
+            return
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError):
+            self.send_errors += 1  # counted; the ECU's timeout covers a bus that stays down
+
+    # --- thread --------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="setpoints", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        scheduler = DeadlineScheduler(CONTROL_PERIOD_S, self.clock)
+        while not self._stop.is_set():
+            scheduler.wait()
+            if self._stop.is_set():
+                break
+            self.tick()
+        self.skipped_ticks = scheduler.skipped_total
+
+    def stop(self, disengage: bool = True) -> None:
+        if disengage:
+            with self._lock:
+                self._status = replace(self._status, engage_request=False, mode=MODE_OFF)
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        if disengage:
+            self.tick()  # one last frame that withdraws the engage request

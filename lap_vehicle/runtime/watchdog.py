@@ -1,0 +1,160 @@
+"""Latency watchdog: every planning cycle, per stage, against the budget.
+
+The loop hands over one `CycleRecord` per cycle (stage durations measured on its clock); the
+watchdog keeps them all (a 10 Hz loop makes 36,000 per hour, a few MB), counts deadline misses
+and the longest run of consecutive misses, and writes:
+
+- `report.json`: {"cycles", "deadline_misses", "longest_miss_streak", "budget_ms",
+  "stages": {NAME: {"p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms", "mean_ms"}}, ...}
+- `report.html` with two PNGs (matplotlib): a histogram of cycle time and a timeline of cycle
+  time against the budget.
+
+No timing is asserted anywhere in tests: budgets live here and in the benchmarks.
+"""
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+STAGES = ("input_age", "tracking", "features", "inference", "selection", "smoothing", "transmit")
+
+
+@dataclass
+class CycleRecord:
+    index: int
+    start: float  # [s] monotonic time the cycle started
+    stages: dict[str, float]  # [s] per stage; input_age is the age of the newest input used
+    total: float  # [s] cycle wall time, start to plan handed to the setpoint stream
+    missed: bool  # total exceeded the budget (or no plan was produced in time)
+    end_to_end_age: float = float("nan")  # [s] oldest input age when the plan went out
+    outcome: str = "planned"  # planned / reused / safe_stop / idle
+
+
+def _percentiles(values_s: np.ndarray) -> dict[str, float]:
+    if values_s.size == 0:
+        return {k: float("nan") for k in ("p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms", "mean_ms")}
+    ms = values_s * 1e3
+    p50, p90, p99, p999 = np.percentile(ms, [50, 90, 99, 99.9])
+    return {"p50_ms": float(p50), "p90_ms": float(p90), "p99_ms": float(p99),
+            "p99_9_ms": float(p999), "max_ms": float(ms.max()), "mean_ms": float(ms.mean())}
+
+
+@dataclass
+class LatencyWatchdog:
+    budget_s: float
+    records: list[CycleRecord] = field(default_factory=list)
+    deadline_misses: int = 0
+    longest_miss_streak: int = 0
+    _streak: int = 0
+
+    def record(self, cycle: CycleRecord) -> None:
+        self.records.append(cycle)
+        if cycle.missed:
+            self.deadline_misses += 1
+            self._streak += 1
+            self.longest_miss_streak = max(self.longest_miss_streak, self._streak)
+        else:
+            self._streak = 0
+
+    @property
+    def current_miss_streak(self) -> int:
+        return self._streak
+
+    def summary(self) -> dict:
+        totals = np.array([r.total for r in self.records])
+        stages = {name: _percentiles(np.array([r.stages[name] for r in self.records
+                                               if name in r.stages and math.isfinite(r.stages[name])]))
+                  for name in STAGES}
+        stages["cycle"] = _percentiles(totals)
+        ages = np.array([r.end_to_end_age for r in self.records if math.isfinite(r.end_to_end_age)])
+        outcomes: dict[str, int] = {}
+        for r in self.records:
+            outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
+        return {"cycles": len(self.records), "deadline_misses": self.deadline_misses,
+                "longest_miss_streak": self.longest_miss_streak,
+                "budget_ms": self.budget_s * 1e3, "stages": stages,
+                "end_to_end_age": _percentiles(ages), "outcomes": outcomes}
+
+    def console_line(self) -> str:
+        if not self.records:
+            return "watchdog: no cycles yet"
+        last = self.records[-1]
+        recent = np.array([r.total for r in self.records[-100:]]) * 1e3
+        return (f"cycle {last.index:6d} {last.outcome:9s} {last.total * 1e3:6.1f} ms "
+                f"(p50 {np.median(recent):5.1f}, max {recent.max():6.1f} of {self.budget_s * 1e3:.0f} ms) "
+                f"misses {self.deadline_misses} (streak {self.longest_miss_streak})")
+
+    def write_report(self, directory: str | os.PathLike, extra: dict | None = None) -> Path:
+        """Write report.json and report.html into `directory`; returns the JSON path."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        summary = self.summary()
+        if extra:
+            summary.update(extra)
+        json_path = directory / "report.json"
+        tmp = json_path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(summary, indent=2, default=float))
+        tmp.replace(json_path)  # atomic: a reader never sees half a report
+        (directory / "report.html").write_text(self._html(summary))
+        return json_path
+
+    def _figures(self) -> tuple[str, str]:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        totals = np.array([r.total for r in self.records]) * 1e3
+        budget = self.budget_s * 1e3
+        pictures = []
+        fig, ax = plt.subplots(figsize=(7, 3.2), dpi=100)
+        if totals.size:
+            ax.hist(totals, bins=60, color="#4477aa")
+        ax.axvline(budget, color="#cc3311", label=f"budget {budget:.0f} ms")
+        ax.set_xlabel("planning cycle time [ms]")
+        ax.set_ylabel("cycles")
+        ax.legend()
+        fig.tight_layout()
+        pictures.append(fig)
+        fig, ax = plt.subplots(figsize=(7, 3.2), dpi=100)
+        if totals.size:
+            ax.plot(np.arange(totals.size), totals, lw=0.8, color="#4477aa", label="cycle")
+            missed = np.array([r.missed for r in self.records])
+            ax.scatter(np.flatnonzero(missed), totals[missed], s=10, color="#cc3311", label="miss")
+        ax.axhline(budget, color="#cc3311", ls="--", lw=1)
+        ax.set_xlabel("cycle")
+        ax.set_ylabel("time [ms]")
+        ax.legend(loc="upper right")
+        fig.tight_layout()
+        pictures.append(fig)
+        encoded = []
+        for fig in pictures:
+            buffer = io.BytesIO()
+            fig.savefig(buffer, format="png")
+            plt.close(fig)
+            encoded.append(base64.b64encode(buffer.getvalue()).decode())
+        return encoded[0], encoded[1]
+
+    def _html(self, summary: dict) -> str:
+        histogram, timeline = self._figures()
+        rows = "".join(
+            f"<tr><td>{name}</td>" + "".join(f"<td>{stats[k]:.2f}</td>" for k in
+                                             ("p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms"))
+            + "</tr>" for name, stats in summary["stages"].items())
+        outcomes = ", ".join(f"{k}: {v}" for k, v in summary["outcomes"].items())
+        return f"""<!doctype html><html><head><meta charset="utf-8"><title>lap-vehicle latency report</title>
+<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}</style></head>
+<body><h1>Latency watchdog</h1>
+<p>{summary['cycles']} cycles, budget {summary['budget_ms']:.0f} ms, {summary['deadline_misses']} deadline misses,
+longest miss streak {summary['longest_miss_streak']}. Outcomes: {outcomes}.</p>
+<table><tr><th>stage</th><th>p50 ms</th><th>p90 ms</th><th>p99 ms</th><th>p99.9 ms</th><th>max ms</th></tr>{rows}</table>
+<h2>Cycle time</h2><img alt="histogram" src="data:image/png;base64,{histogram}">
+<h2>Timeline</h2><img alt="timeline" src="data:image/png;base64,{timeline}">
+</body></html>"""

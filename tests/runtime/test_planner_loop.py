@@ -1,0 +1,183 @@
+"""The planning loop in lock-step with a fake clock: miss → reuse → safe stop → recovery."""
+import numpy as np
+import pytest
+
+from lap_vehicle.bus import Decoder, Encoder
+from lap_vehicle.features.snapshot import LanePolyline
+from lap_vehicle.runtime.inputs import InputCache
+from lap_vehicle.runtime.planner_loop import LoopConfig, MapContext, PlanningLoop
+from lap_vehicle.runtime.setpoints import (MODE_DRIVE, MODE_SAFE_STOP, STATE_ACTIVE,
+                                           STATE_DEGRADED, STATE_SAFE_STOP, STATE_STANDBY,
+                                           SetpointStream)
+from lap_vehicle.runtime.timing import FakeClock
+from lap_vehicle.runtime.watchdog import LatencyWatchdog
+
+SPEED = 10.0  # [m/s]
+
+
+class SleepyPlanner:
+    """A straight 10 m/s plan; on the cycles listed in `slow`, inference takes `delay` s."""
+
+    def __init__(self, clock, slow=(), delay=0.08, nan_on=()):
+        self.clock, self.slow, self.delay, self.nan_on = clock, set(slow), delay, set(nan_on)
+        self.calls = 0
+
+    def __call__(self, features):
+        call, self.calls = self.calls, self.calls + 1
+        if call in self.slow:
+            self.clock.advance(self.delay)
+        t = 0.1 * np.arange(1, 81)
+        plan = np.stack([SPEED * t, 0 * t, np.ones_like(t), 0 * t], -1)[None].repeat(2, 0)
+        if call in self.nan_on:
+            plan[:] = np.nan
+        return plan
+
+
+def _straight_lane():
+    x = np.linspace(-50, 500, 111)
+    return LanePolyline(id=1, centerline=np.stack([x, 0 * x], 1),
+                        left_boundary=np.stack([x, 0 * x + 1.75], 1),
+                        right_boundary=np.stack([x, 0 * x - 1.75], 1), speed_limit=15.0)
+
+
+class Rig:
+    """Feeds the input cache with valid frames at the fake time, as the ECU and sensor would."""
+
+    def __init__(self, planner_slow=(), nan_on=(), config=None):
+        self.clock = FakeClock()
+        self.encoder = Encoder()
+        self.inputs = InputCache(clock=self.clock.now)
+        self.stream = SetpointStream(bus=None, clock=self.clock)
+        self.watchdog = LatencyWatchdog(budget_s=0.06)
+        self.planner = SleepyPlanner(self.clock, planner_slow, nan_on=nan_on)
+        self.loop = PlanningLoop(self.clock, self.inputs, self.planner,
+                                 MapContext(lanes=[_straight_lane()], route_lane_ids=[1]),
+                                 self.stream, self.watchdog, config or LoopConfig())
+        self.x = 0.0
+        self.feed_vehicle = True
+
+    def feed(self):
+        enc, put = self.encoder, self.inputs.on_message_received
+        if self.feed_vehicle:
+            put(enc.message("VEHICLE_STATE", {"ENGAGED": 1, "STANDSTILL": 0, "FAULT": 0,
+                                              "SPEED": SPEED, "ACCEL": 0.0, "CURVATURE": 0.0}))
+        put(enc.message("EGO_POSE", {"X": self.x, "Y": 0.0, "HEADING": 0.0}))
+        put(enc.message("ECU_STATUS", {"STATE": 2, "REASON": 1, "ACCEL_CLAMPS": 0, "JERK_CLAMPS": 0,
+                                       "CURVATURE_CLAMPS": 0, "CURVATURE_RATE_CLAMPS": 0,
+                                       "LAT_ACCEL_CLAMPS": 0}))
+        put(enc.message("OBJECT_LIST_HEADER", {"SENSOR_STATUS": 0, "NUM_OBJECTS": 1,
+                                               "MEAS_CYCLE": 0, "MEAS_LATENCY": 0.0}))
+        put(enc.message("OBJECT_GENERAL", {"OBJ_ID": 7, "X": 30.0, "Y": 3.5, "VX": 10.0, "VY": 0.0}))
+        put(enc.message("OBJECT_EXTENDED", {"OBJ_ID": 7, "OBJ_INDEX": 0, "CLASS": 1, "LENGTH": 4.5,
+                                            "WIDTH": 1.9, "HEADING": 0.0, "EXIST_PROB": 1.0}))
+
+    def cycle(self):
+        self.feed()
+        record = self.loop.step()
+        command = Decoder().decode_message(self.stream.tick())
+        # Next cycle starts on the next 100 ms deadline (the slow model may have used some).
+        start = record.start
+        self.clock.sleep_until(start + 0.1)
+        self.x += SPEED * 0.1
+        return record, command
+
+
+def test_miss_reuse_safe_stop_recovery_sequence():
+    # Calls 3..7 are slow: 4 reuses, then the 5th consecutive miss is a safe stop; 8 recovers.
+    rig = Rig(planner_slow=range(3, 8))
+    outcomes, states, commands = [], [], []
+    for _ in range(10):
+        record, command = rig.cycle()
+        outcomes.append(record.outcome)
+        states.append(rig.loop.state)
+        commands.append(command.values)
+    assert outcomes == ["planned"] * 3 + ["reused"] * 4 + ["safe_stop"] + ["planned"] * 2
+    assert states == [STATE_ACTIVE] * 3 + [STATE_DEGRADED] * 4 + [STATE_SAFE_STOP] + [STATE_ACTIVE] * 2
+    assert rig.watchdog.deadline_misses == 5 and rig.watchdog.longest_miss_streak == 5
+    # Engaged all along: the stall never disengaged, the safe stop was flagged on the bus.
+    assert all(c["ENGAGE_REQUEST"] == 1 for c in commands)
+    assert commands[7]["MODE"] == MODE_SAFE_STOP and commands[8]["MODE"] == MODE_DRIVE
+    assert commands[2]["TARGET_ACCEL"] == pytest.approx(0.0, abs=0.01)  # cruise plan
+
+
+def test_safe_stop_brakes_within_its_jerk_limit():
+    rig = Rig(planner_slow=range(2, 20))
+    for _ in range(8):
+        rig.cycle()
+    assert rig.loop.state == STATE_SAFE_STOP
+    accels = []
+    for _ in range(100):
+        rig.clock.advance(0.02)
+        accels.append(Decoder().decode_message(rig.stream.tick()).values["TARGET_ACCEL"])
+    assert min(accels) == pytest.approx(-3.0, abs=0.01)
+    assert np.abs(np.diff(accels) / 0.02).max() <= 2.5 + 0.1  # encoding resolution 1 mm/s^2
+
+
+def test_reused_plan_is_time_shifted():
+    rig = Rig(planner_slow=[2])
+    rig.cycle()
+    rig.cycle()
+    first_plan_start = rig.loop.trajectory.start_time
+    record, _ = rig.cycle()
+    assert record.outcome == "reused"
+    assert rig.loop.trajectory.start_time == first_plan_start  # same plan, sampled later
+    assert rig.stream.status.plan_reused
+
+
+def test_invalid_model_output_is_never_executed():
+    rig = Rig(nan_on=[1])
+    rig.cycle()
+    plan_before = rig.loop.trajectory
+    record, _ = rig.cycle()
+    assert record.outcome == "reused" and rig.loop.trajectory is plan_before
+    assert rig.loop.model_errors == 1
+
+
+def test_stale_vehicle_state_leads_to_safe_stop():
+    rig = Rig()
+    for _ in range(3):
+        rig.cycle()
+    rig.feed_vehicle = False
+    record, command = rig.cycle()
+    assert record.outcome == "safe_stop" and rig.loop.state == STATE_SAFE_STOP
+    assert command.values["MODE"] == MODE_SAFE_STOP and command.values["ENGAGE_REQUEST"] == 1
+    assert rig.stream.status.fault_code == 1  # STALE_VEHICLE_STATE
+    # The stop profile continues across cycles rather than restarting.
+    stop = rig.loop.trajectory
+    rig.cycle()
+    assert rig.loop.trajectory is stop
+
+
+def test_never_engages_without_valid_inputs():
+    rig = Rig()
+    rig.feed_vehicle = False
+    for _ in range(5):
+        record, command = rig.cycle()
+        assert record.outcome == "idle" and rig.loop.state == STATE_STANDBY
+        assert command.values["ENGAGE_REQUEST"] == 0
+
+
+def test_stream_safe_stops_by_itself_when_the_loop_hangs():
+    rig = Rig()
+    rig.cycle()
+    for _ in range(60):  # 1.2 s of setpoints without a new plan: the loop is hung
+        rig.clock.advance(0.02)
+        command = Decoder().decode_message(rig.stream.tick())
+    assert command.values["MODE"] == MODE_SAFE_STOP
+    assert rig.stream.status.fallback_active
+    assert command.values["TARGET_ACCEL"] < 0
+
+
+def test_watchdog_report_contents(tmp_path):
+    rig = Rig(planner_slow=[4])
+    for _ in range(8):
+        rig.cycle()
+    path = rig.watchdog.write_report(tmp_path)
+    import json
+    report = json.loads(path.read_text())
+    assert report["cycles"] == 8 and report["deadline_misses"] == 1 and report["budget_ms"] == 60.0
+    for stage in ("input_age", "tracking", "features", "inference", "selection", "smoothing", "transmit"):
+        assert {"p50_ms", "p99_ms", "max_ms"} <= set(report["stages"][stage])
+    assert report["stages"]["inference"]["max_ms"] == pytest.approx(80.0, abs=1.0)
+    html = (tmp_path / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 2
