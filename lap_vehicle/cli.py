@@ -1,0 +1,271 @@
+"""`lap-vehicle`: the on-vehicle runtime, and `lap-vehicle replay` against a recorded bus log.
+
+    lap-vehicle --can SPEC [--model FILE] [--map FILE] [--route IDS] [--config FILE]
+                [--report-dir DIR] [--duration S] [--log-bus FILE]
+    lap-vehicle replay LOG --map FILE [--model FILE] [--config FILE] [--out DIR]
+
+`main()` only wires things up; `PlanningLoop.step()` is one cycle (see planner_loop.py).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import gc
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+from .bus import BusError, open_bus
+from .bus.recorder import BusRecorder
+from .config import ConfigError, load_config
+from .features import build_features
+from .features.snapshot import EgoState, SceneSnapshot
+from .mapfile import MapFileError, load_map
+from .runtime.inputs import InputCache
+from .runtime.planner_loop import LoopConfig, MapContext, PlanningLoop
+from .runtime.setpoints import SetpointStream
+from .runtime.smoothing import SmootherLimits, TrajectorySmoother
+from .runtime.timing import (CONTROL_PERIOD_S, PLANNING_PERIOD_S, DeadlineScheduler, FakeClock,
+                             MonotonicClock)
+from .runtime.tracking import MultiObjectTracker, TrackerConfig
+from .runtime.watchdog import LatencyWatchdog
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_MODEL = REPO / "model" / "artifacts" / "lap.pt"
+
+
+class StartupError(RuntimeError):
+    pass
+
+
+def _load_planner(path: Path, config: dict, seed: int):
+    """The artifact as a PlanFn: features → [K, 80, 4] ego futures (x, y, cos, sin)."""
+    import torch  # imported here so `--help` and bad-argument errors stay instant
+
+    from .planner_artifact import ArtifactError, load_planner
+
+    torch.set_num_threads(int(config["runtime"]["torch_threads"]))
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:
+        pass  # already set in this process (tests); it only can be set once
+    torch.manual_seed(seed)
+    try:
+        artifact = load_planner(path)
+    except ArtifactError as exc:
+        raise StartupError(str(exc)) from exc
+
+    def plan(features: dict) -> np.ndarray:
+        return artifact.plan(features)["trajectories"][:, 0]
+
+    return artifact, plan
+
+
+def _warm_up(plan, map_context: MapContext, ego_start: dict, count: int) -> None:
+    ego = EgoState(x=float(ego_start.get("x", 0.0)), y=float(ego_start.get("y", 0.0)),
+                   heading=float(ego_start.get("heading", 0.0)), vx=float(ego_start.get("speed", 0.0)))
+    features = build_features(SceneSnapshot(timestamp=0.0, ego=ego, lanes=map_context.lanes,
+                                            route_lane_ids=map_context.route_lane_ids))
+    for _ in range(count):
+        plan(features)
+
+
+def _components(config: dict, clock, bus, plan, map_context):
+    loop_cfg = config["loop"]
+    inputs = InputCache(clock=clock.now, stale_factor=config["inputs"]["stale_factor"])
+    stream = SetpointStream(bus, clock, max_plan_age_s=loop_cfg["max_plan_age_s"],
+                            safe_stop_decel=loop_cfg["safe_stop_decel"],
+                            safe_stop_jerk=loop_cfg["safe_stop_jerk"])
+    watchdog = LatencyWatchdog(budget_s=loop_cfg["budget_ms"] / 1e3)
+    tracker_cfg = config["tracker"]
+    loop = PlanningLoop(
+        clock, inputs, plan, map_context, stream, watchdog,
+        LoopConfig(budget_s=loop_cfg["budget_ms"] / 1e3, max_plan_age_s=loop_cfg["max_plan_age_s"],
+                   misses_to_safe_stop=loop_cfg["misses_to_safe_stop"],
+                   auto_engage=loop_cfg["auto_engage"] and bool(map_context.lanes),
+                   safe_stop_decel=loop_cfg["safe_stop_decel"], safe_stop_jerk=loop_cfg["safe_stop_jerk"]),
+        tracker=MultiObjectTracker(TrackerConfig(**tracker_cfg)),
+        smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])))
+    return inputs, stream, watchdog, loop
+
+
+def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream, **more) -> dict:
+    return {"inputs": {"frames": inputs.frames, "e2e": inputs.decoder.summary(),
+                       "rejected_out_of_range": inputs.rejected_out_of_range,
+                       "incomplete_object_cycles": inputs.incomplete_cycles,
+                       "stale_at_end": inputs.stale()},
+            "setpoints": {"commands_sent": stream.sent_commands, "status_sent": stream.sent_status,
+                          "send_errors": stream.send_errors},
+            "model_errors": loop.model_errors, "final_state": loop.state, **more}
+
+
+def run(args) -> int:
+    config = load_config(args.config)
+    map_context, ego_start = (load_map(args.map, args.route) if args.map else (MapContext(), {}))
+    if not args.map:
+        print("lap-vehicle: no --map given: planning is disabled and the runtime will not engage",
+              file=sys.stderr)
+    model_path = Path(args.model)
+    artifact, plan = _load_planner(model_path, config, config["runtime"]["seed"])
+    bus = open_bus(args.can)
+    clock = MonotonicClock()
+    _warm_up(plan, map_context, ego_start, config["runtime"]["warmup_inferences"])
+    inputs, stream, watchdog, loop = _components(config, clock, bus, plan, map_context)
+    recorder = BusRecorder(bus, args.log_bus, extra_listeners=[inputs]) if args.log_bus else None
+    notifier = None if recorder else can.Notifier(bus, [inputs], timeout=0.1)
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    gc.collect()
+    gc.freeze()  # everything allocated so far is permanent: the collector skips it each cycle
+    report_dir = Path(args.report_dir)
+    stream.start()
+    scheduler = DeadlineScheduler(PLANNING_PERIOD_S, clock)
+    started = clock.now()
+    next_report = started + config["runtime"]["report_every_s"]
+    next_console = started
+    print(f"lap-vehicle: planner {model_path.name} ({artifact.metadata.get('planner', '?')}, "
+          f"K={artifact.num_proposals}) on {args.can}, budget {config['loop']['budget_ms']:.0f} ms",
+          flush=True)
+    try:
+        while not stop.is_set():
+            if args.duration is not None and clock.now() - started >= args.duration:
+                break
+            scheduler.wait()
+            loop.step()
+            now = clock.now()
+            if now >= next_console:
+                stale = inputs.stale()
+                note = f" stale: {','.join(stale)}" if stale else ""
+                print(f"\r{watchdog.console_line()} state {loop.state}{note}   ", end="", flush=True)
+                next_console = now + 1.0
+            if now >= next_report:
+                watchdog.write_report(report_dir, _report_extra(loop, inputs, stream))
+                next_report = now + config["runtime"]["report_every_s"]
+    finally:
+        stream.stop(disengage=True)
+        if recorder is not None:
+            recorder.stop()
+        if notifier is not None:
+            notifier.stop()
+        bus.shutdown()
+        path = watchdog.write_report(report_dir, _report_extra(
+            loop, inputs, stream, skipped_deadlines=scheduler.skipped_total))
+        print(f"\nlap-vehicle: {len(watchdog.records)} cycles, {watchdog.deadline_misses} deadline "
+              f"misses; report in {path.parent}/report.html", flush=True)
+    return 0
+
+
+def replay(args) -> int:
+    """Run the planner offline on a candump log, on the log's clock: deterministic."""
+    config = load_config(args.config)
+    map_context, _ = load_map(args.map, args.route)
+    _, plan = _load_planner(Path(args.model), config, config["runtime"]["seed"])
+    frames = list(can.LogReader(str(args.log)))
+    if not frames:
+        raise StartupError(f"{args.log}: no frames in the log")
+    clock = FakeClock(frames[0].timestamp)
+    inputs, stream, watchdog, loop = _components(config, clock, None, plan, map_context)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    next_plan = frames[0].timestamp + PLANNING_PERIOD_S
+    next_tick = frames[0].timestamp + CONTROL_PERIOD_S
+    rows = []
+
+    def advance(until: float) -> None:
+        nonlocal next_plan, next_tick
+        while min(next_plan, next_tick) <= until:
+            if next_tick <= next_plan:
+                clock.sleep_until(next_tick)
+                command = stream.tick()
+                a, k, v = stream.last_command
+                status = stream.status
+                rows.append((f"{next_tick:.3f}", int(status.engage_request), status.mode,
+                             f"{a:.4f}", f"{k:.6f}", f"{v:.3f}", status.state, command.data.hex()))
+                next_tick += CONTROL_PERIOD_S
+            else:
+                clock.sleep_until(next_plan)
+                loop.step()
+                next_plan += PLANNING_PERIOD_S
+
+    for msg in frames:
+        advance(msg.timestamp)
+        clock.sleep_until(msg.timestamp)
+        inputs.on_message_received(msg)
+    advance(frames[-1].timestamp)
+    with open(out / "setpoints.csv", "w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["t_s", "engage_request", "mode", "accel_mps2", "curvature_1pm", "speed_mps",
+                         "planner_state", "frame_hex"])
+        writer.writerows(rows)
+    watchdog.write_report(out, _report_extra(loop, inputs, stream, replayed_frames=len(frames)))
+    print(f"lap-vehicle replay: {len(frames)} frames, {len(watchdog.records)} planning cycles, "
+          f"{len(rows)} setpoints → {out / 'setpoints.csv'}", flush=True)
+    return 0
+
+
+def _parser_run() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="lap-vehicle",
+        description="Run the LAP planner on a CAN bus: reads vehicle state, ego pose and the sensor "
+                    "object list, tracks objects, plans at 10 Hz within a fixed budget, smooths the plan "
+                    "under jerk limits and streams setpoints at 50 Hz. `lap-vehicle replay --help` "
+                    "for offline replay of a bus log.")
+    p.add_argument("--can", required=True, metavar="SPEC",
+                   help="the bus: vcan0 / can0 (SocketCAN), socketcand://HOST:PORT/CHANNEL (e.g. the "
+                        "loopback hub lap-vcan), virtual:NAME or INTERFACE:CHANNEL")
+    _common(p)
+    p.add_argument("--report-dir", default="reports/lap-vehicle", metavar="DIR",
+                   help="where report.json and report.html go (default reports/lap-vehicle)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: run until SIGINT/SIGTERM)")
+    p.add_argument("--log-bus", default=None, metavar="FILE",
+                   help="also log every frame on the bus to this candump .log file")
+    return p
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default=str(DEFAULT_MODEL), metavar="FILE",
+                   help=f"TorchScript planner artifact (default: the shipped {DEFAULT_MODEL.relative_to(REPO)})")
+    p.add_argument("--map", default=None, metavar="FILE",
+                   help="scenario or map file (JSON or JSON.gz, docs/scenario-format.md) with lanes and route")
+    p.add_argument("--route", default=None, metavar="IDS",
+                   type=lambda s: [int(x) for x in s.split(",") if x],
+                   help="comma-separated lane ids overriding the file's route")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="TOML configuration (defaults and documentation: lap_vehicle/default_config.toml)")
+
+
+def _parser_replay() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lap-vehicle replay",
+                                description="Run the planner offline against a recorded candump log, on "
+                                            "the log's timestamps. Deterministic: the same log gives the "
+                                            "same setpoints. Writes setpoints.csv and the watchdog report.")
+    p.add_argument("log", type=Path, help="candump-format .log file (e.g. from --log-bus)")
+    _common(p)
+    p.add_argument("--out", default="reports/replay", metavar="DIR", help="output directory")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    is_replay = bool(argv) and argv[0] == "replay"
+    args = (_parser_replay() if is_replay else _parser_run()).parse_args(argv[1:] if is_replay else argv)
+    if is_replay and args.map is None:
+        print("lap-vehicle replay: --map FILE is required (the scenario the log was recorded on)",
+              file=sys.stderr)
+        return 2
+    try:
+        return replay(args) if is_replay else run(args)
+    except (BusError, MapFileError, ConfigError, StartupError) as exc:
+        print(f"lap-vehicle: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,39 @@
+"""Runtime configuration: TOML, with every default in `default_config.toml` beside this file."""
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+DEFAULT_CONFIG = Path(__file__).with_name("default_config.toml")
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def load_config(path: str | Path | None = None) -> dict:
+    """Defaults overlaid with `path`; an unknown section or key, or a wrong type, names the field."""
+    with open(DEFAULT_CONFIG, "rb") as handle:
+        config = tomllib.load(handle)
+    if path is None:
+        return config
+    path = Path(path)
+    try:
+        with open(path, "rb") as handle:
+            user = tomllib.load(handle)
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{path}: no such config file") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
+    for section, values in user.items():
+        if section not in config or not isinstance(values, dict):
+            raise ConfigError(f"{path}: unknown section [{section}]; known: {sorted(config)}")
+        for key, value in values.items():
+            if key not in config[section]:
+                raise ConfigError(f"{path}: [{section}] {key}: unknown key; known: {sorted(config[section])}")
+            default = config[section][key]
+            if isinstance(default, bool) != isinstance(value, bool) or not isinstance(value, type(default)) \
+                    and not (isinstance(default, float) and isinstance(value, int)):
+                raise ConfigError(f"{path}: [{section}] {key}: expected {type(default).__name__}, got {value!r}")
+            config[section][key] = type(default)(value)
+    return config
