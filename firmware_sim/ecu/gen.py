@@ -14,6 +14,7 @@ regenerates into a temporary folder and fails on any difference.
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -92,8 +93,10 @@ def e2e_header_text(dbc_path: Path = DBC) -> str:
 
 def generate(out_dir: Path = OUT, dbc_path: Path = DBC) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
+    # The sanitizer test run preloads the ASan runtime; cantools itself must run without it.
+    env = {k: v for k, v in os.environ.items() if k != "LD_PRELOAD"}
     subprocess.run([sys.executable, "-m", "cantools", "generate_c_source", "--use-round",
-                    "-o", str(out_dir), str(dbc_path)], check=True, stdout=subprocess.DEVNULL)
+                    "-o", str(out_dir), str(dbc_path)], check=True, stdout=subprocess.DEVNULL, env=env)
     (out_dir / E2E_HEADER).write_text(e2e_header_text(dbc_path))
     return [out_dir / "lap_vehicle.c", out_dir / "lap_vehicle.h", out_dir / E2E_HEADER]
 

@@ -1,28 +1,24 @@
 """ECU test fixtures. LAP_ECU_SANITIZE=1 runs the suite against the ASan/UBSan library; the ASan
-runtime has to be the first library in the process, so pytest is re-executed with it preloaded."""
+runtime has to be the first library in the process, so pytest re-executes itself with it
+preloaded (before any test runs, with output capture released so nothing is lost)."""
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 
 import pytest
 
-from tests.ecu import harness
+import ecu_harness as harness
 
 
-def _asan_runtime() -> str:
-    return subprocess.run(["gcc", "-print-file-name=libasan.so"], capture_output=True, text=True,
-                          check=True).stdout.strip()
-
-
-if harness.sanitized() and "libasan" not in os.environ.get("LD_PRELOAD", ""):
-    env = dict(os.environ)
-    env["LD_PRELOAD"] = _asan_runtime()
-    # CPython keeps its allocations until exit by design: leak reports would only be noise.
-    env.setdefault("ASAN_OPTIONS", "detect_leaks=0:abort_on_error=1")
-    env.setdefault("UBSAN_OPTIONS", "print_stacktrace=1:halt_on_error=1")
-    os.execve(sys.executable, [sys.executable, "-m", "pytest", *sys.argv[1:]], env)
+def pytest_configure(config):
+    if harness.sanitized() and "libasan" not in os.environ.get("LD_PRELOAD", ""):
+        capture = config.pluginmanager.getplugin("capturemanager")
+        if capture is not None:
+            capture.stop_global_capturing()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execve(sys.executable, [sys.executable, "-m", "pytest", *config.invocation_params.args], harness.asan_env())
 
 
 @pytest.fixture

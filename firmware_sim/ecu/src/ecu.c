@@ -677,13 +677,14 @@ int ecu_run_until(ecu_t *e, uint64_t t_end_us)
         if (now >= e->next_deadline_us) {
             ecu_step(e, now);
             e->next_deadline_us += e->period_us;
-            const uint64_t behind = (now > e->next_deadline_us) ? ((now - e->next_deadline_us) / e->period_us) : 0u;
-            if (behind > ECU_CATCHUP_PERIODS) {
-                /* Too far behind to replay: skip to the next deadline and count what was lost. */
-                for (uint64_t i = 0u; (i < behind) && (e->n.overruns < UINT32_MAX); i++) {
-                    e->n.overruns++;
-                }
-                e->next_deadline_us += behind * e->period_us;
+            /* Deadlines already past: next_deadline_us and `behind` more periods after it. */
+            const uint64_t behind = (now >= e->next_deadline_us) ? ((now - e->next_deadline_us) / e->period_us) : 0u;
+            if (behind >= ECU_CATCHUP_PERIODS) {
+                /* Too far behind to replay: skip to the next future deadline, count what was lost. */
+                const uint64_t skipped = behind + 1u;
+                const uint64_t total = (uint64_t)e->n.overruns + skipped;
+                e->n.overruns = (total < UINT32_MAX) ? (uint32_t)total : UINT32_MAX;
+                e->next_deadline_us += skipped * e->period_us;
             }
         } else {
             uint64_t wake = (e->next_deadline_us < t_end_us) ? e->next_deadline_us : t_end_us;

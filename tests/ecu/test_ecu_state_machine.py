@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from firmware_sim.ecu import frames
-from tests.ecu.harness import CMD_ID, REASON, STATE, Ecu, PlannerSim
+from ecu_harness import CMD_ID, REASON, STATE, Ecu, PlannerSim
 
 
 def status(ecu: Ecu) -> dict:
@@ -122,7 +122,8 @@ def test_engaged_to_safe_stop_on_e2e_faults_beyond_threshold():
         if ecu.state != STATE["ENGAGED"]:
             break
     assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["E2E_FAULT"]
-    assert errors[-1] == 5 and errors == sorted(errors)
+    # It reached the saturation value 5 on a bad frame (the good frame after it paid one back).
+    assert errors == sorted(errors) and errors[-1] == 4 and len(errors) == 4
     assert ecu.snapshot().cmd_fresh == 1  # it was the errors, not a timeout
 
 
@@ -188,6 +189,27 @@ def test_spoofer_copying_the_counter_is_a_sequence_conflict():
     assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["SEQUENCE_CONFLICT"]
 
 
+def test_spoofer_running_one_counter_ahead_is_a_sequence_conflict():
+    ecu = Ecu(speed=10.0)
+    planner = PlannerSim(ecu)
+    planner.engage(TARGET_ACCEL=0.0)
+    # Right after each genuine frame the spoofer sends the next counter: its frames are in
+    # sequence and get through, but every genuine frame then repeats a counter with other contents.
+    applied = []
+    for _ in range(4):
+        planner.run_ms(10)  # genuine frame (counter c) was sent at the start of this tick
+        ecu.push(CMD_ID, frames.encode("PLANNER_COMMAND", {**planner.command, "TARGET_ACCEL": 2.0},
+                                       planner.cmd_counter))
+        planner.run_ms(10)
+        applied.append(ecu.snapshot().accel_request)
+        if ecu.state != STATE["ENGAGED"]:
+            break
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["SEQUENCE_CONFLICT"]
+    # Detected on the second clash, ~60 ms in; what got through before was bounded by the jerk
+    # limit (0.1 m/s^2 per 10 ms period), not the spoofed 2 m/s^2.
+    assert len(applied) <= 3 and max(applied) <= 3 * 0.1 + 1e-9
+
+
 def test_sequence_conflict_blocks_engagement(ecu, planner):
     spoof_counter = 9
     for _ in range(25):
@@ -246,3 +268,4 @@ def test_dead_planner_ends_in_standby_at_standstill():
     assert s.state == STATE["STANDBY"] and s.reason == REASON["STOPPED"] and s.speed == 0.0
     vs = ecu.take_tx("VEHICLE_STATE")[-1].decode()
     assert vs["STANDSTILL"] == 1 and vs["ENGAGED"] == 0
+    assert ecu.take_tx("ECU_DIAG")[-1].decode()["TIMEOUT_COUNT"] == 2  # command and heartbeat

@@ -4,7 +4,7 @@ from __future__ import annotations
 import random
 
 from firmware_sim.ecu import frames
-from tests.ecu.harness import CMD_ID, HB_ID, REASON, STATE, Ecu, PlannerSim
+from ecu_harness import CMD_ID, HB_ID, REASON, STATE, Ecu, PlannerSim
 
 DIAG_MAX = {"BAD_CRC_COUNT": 4095, "SEQUENCE_ERROR_COUNT": 4095, "BAD_LENGTH_COUNT": 255, "UNKNOWN_ID_COUNT": 4095}
 

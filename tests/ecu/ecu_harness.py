@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import subprocess
 from dataclasses import dataclass, field
 
 from firmware_sim.ecu import build, frames
@@ -53,6 +54,18 @@ def sanitized() -> bool:
     return os.environ.get("LAP_ECU_SANITIZE", "") not in ("", "0")
 
 
+def asan_env() -> dict:
+    env = dict(os.environ)
+    runtime = subprocess.run(["gcc", "-print-file-name=libasan.so"], capture_output=True, text=True,
+                             check=True).stdout.strip()
+    env["LD_PRELOAD"] = runtime
+    env["LAP_ECU_SANITIZE"] = "1"
+    # CPython keeps allocations until exit by design: leak reports would be noise, not findings.
+    env.setdefault("ASAN_OPTIONS", "detect_leaks=0:abort_on_error=1")
+    env.setdefault("UBSAN_OPTIONS", "print_stacktrace=1:halt_on_error=1")
+    return env
+
+
 _LIB = None
 
 
@@ -70,6 +83,7 @@ def lib() -> ctypes.CDLL:
                                        ctypes.POINTER(u64)]
         so.hal_fake_tx_pending.restype = u32
         so.hal_fake_set_send_fails.argtypes = [u32]
+        so.hal_fake_set_now.argtypes = [u64]
         so.ecu_init.argtypes = [p, ctypes.POINTER(Config), p]
         so.ecu_rx.argtypes = [p, p, u64]
         so.ecu_step.argtypes = [p, u64]
