@@ -66,6 +66,28 @@ def _load_planner(path: Path, config: dict, seed: int):
     return artifact, plan
 
 
+class InferenceStall:
+    """Fault injection for HIL tests: `cycles` consecutive inferences overrun the budget, starting
+    `at_s` seconds after the runtime first requests engagement. Off unless asked for."""
+
+    def __init__(self, plan, clock, budget_s: float, cycles: int, at_s: float):
+        self.plan, self.clock = plan, clock
+        self.stall_s = budget_s + 0.03  # [s] clearly past the budget, well inside a period + budget
+        self.remaining, self.at_s = cycles, at_s
+        self.loop = None
+        self.engaged_at = None
+
+    def __call__(self, features):
+        result = self.plan(features)
+        if self.remaining > 0 and self.loop is not None and self.loop.engaged:
+            now = self.clock.now()
+            self.engaged_at = now if self.engaged_at is None else self.engaged_at
+            if now - self.engaged_at >= self.at_s:
+                time.sleep(self.stall_s)
+                self.remaining -= 1
+        return result
+
+
 def _warm_up(plan, map_context: MapContext, ego_start: dict, count: int) -> None:
     ego = EgoState(x=float(ego_start.get("x", 0.0)), y=float(ego_start.get("y", 0.0)),
                    heading=float(ego_start.get("heading", 0.0)), vx=float(ego_start.get("speed", 0.0)))
@@ -77,7 +99,8 @@ def _warm_up(plan, map_context: MapContext, ego_start: dict, count: int) -> None
 
 def _components(config: dict, clock, bus, plan, map_context):
     loop_cfg = config["loop"]
-    inputs = InputCache(clock=clock.now, stale_factor=config["inputs"]["stale_factor"])
+    inputs = InputCache(clock=clock.now, stale_factor=config["inputs"]["stale_factor"],
+                        timeouts_s={"OBJECT_LIST_HEADER": config["inputs"]["object_list_timeout_s"]})
     stream = SetpointStream(bus, clock, max_plan_age_s=loop_cfg["max_plan_age_s"],
                             safe_stop_decel=loop_cfg["safe_stop_decel"],
                             safe_stop_jerk=loop_cfg["safe_stop_jerk"])
@@ -115,7 +138,14 @@ def run(args) -> int:
     bus = open_bus(args.can)
     clock = MonotonicClock()
     _warm_up(plan, map_context, ego_start, config["runtime"]["warmup_inferences"])
+    stall = None
+    if args.fault_stall_inference:
+        stall = InferenceStall(plan, clock, config["loop"]["budget_ms"] / 1e3,
+                               args.fault_stall_inference, args.fault_stall_at)
+        plan = stall
     inputs, stream, watchdog, loop = _components(config, clock, bus, plan, map_context)
+    if stall is not None:
+        stall.loop = loop
     recorder = BusRecorder(bus, args.log_bus, extra_listeners=[inputs]) if args.log_bus else None
     notifier = None if recorder else can.Notifier(bus, [inputs], timeout=0.1)
     stop = threading.Event()
@@ -226,6 +256,10 @@ def _parser_run() -> argparse.ArgumentParser:
                    help="stop after S seconds (default: run until SIGINT/SIGTERM)")
     p.add_argument("--log-bus", default=None, metavar="FILE",
                    help="also log every frame on the bus to this candump .log file")
+    p.add_argument("--fault-stall-inference", type=int, default=0, metavar="CYCLES",
+                   help="fault injection (HIL tests): make CYCLES consecutive inferences overrun the budget")
+    p.add_argument("--fault-stall-at", type=float, default=2.0, metavar="S",
+                   help="start the stall S seconds after the runtime first engages (default 2)")
     return p
 
 

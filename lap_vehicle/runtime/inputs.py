@@ -49,9 +49,12 @@ class ObjectCycle:
 
 class InputCache(can.Listener):
     def __init__(self, clock: Callable[[], float], decoder: Decoder | None = None,
-                 stale_factor: float = 3.0, max_cycles: int = 8):
+                 stale_factor: float = 3.0, max_cycles: int = 8,
+                 timeouts_s: dict[str, float] | None = None):
         self._clock = clock
-        self.freshness = FreshnessMonitor(clock=clock, factor=stale_factor)
+        # timeouts_s overrides k x cycle time per message (e.g. a longer one for the object list,
+        # whose tracks coast through a short sensor dropout).
+        self.freshness = FreshnessMonitor(clock=clock, factor=stale_factor, timeouts_s=timeouts_s)
         self.decoder = decoder or Decoder()
         self.decoder.freshness = None  # freshness is marked here, after the range check
         self._ranges = {m.name: {s.name: (s.minimum, s.maximum) for s in m.signals}

@@ -24,7 +24,7 @@ import numpy as np
 from ..features import build_features
 from ..features.snapshot import EgoState, LanePolyline, SceneSnapshot, StaticObject
 from .inputs import REQUIRED_INPUTS, InputCache
-from .selection import select_proposal
+from .selection import DrivableIndex, select_proposal
 from .setpoints import (MODE_DRIVE, MODE_OFF, MODE_SAFE_STOP, STATE_ACTIVE, STATE_DEGRADED,
                         STATE_SAFE_STOP, STATE_STANDBY, PlannerStatus, SetpointStream)
 from .smoothing import (SmoothedTrajectory, SmoothStatus, TrajectorySmoother, VehicleNow,
@@ -53,6 +53,9 @@ class LoopConfig:
     auto_engage: bool = True  # request engagement as soon as everything is valid (bench rigs)
     safe_stop_decel: float = -3.0  # [m/s^2]
     safe_stop_jerk: float = 2.5  # [m/s^3]
+    # Engagement needs an object list this fresh; once engaged, a silent sensor is tolerated up
+    # to the input cache's (longer) object-list timeout while the tracks coast.
+    engage_max_object_age_s: float = 0.15
 
 
 @dataclass
@@ -78,6 +81,7 @@ class PlanningLoop:
         self.tracker = tracker or MultiObjectTracker()
         self.smoother = smoother or TrajectorySmoother()
         self.features = features
+        self.drivable = DrivableIndex(map_context.lanes)
         self.index = 0
         self.state = STATE_STANDBY
         self.trajectory: SmoothedTrajectory | None = None
@@ -122,7 +126,8 @@ class PlanningLoop:
         if not ecu_ready or self.trajectory is None or not self.config.auto_engage:
             # An ECU in SAFE_STOP returns to STANDBY only once the request is withdrawn.
             self.engaged = False
-        elif inputs_valid:
+        elif inputs_valid and (self.engaged or self.inputs.age("OBJECT_LIST_HEADER")
+                               <= self.config.engage_max_object_age_s):
             self.engaged = True
         # Otherwise (inputs invalid, ECU ready) engagement stays as it was: never newly
         # requested on invalid inputs, and a running safe stop is driven to the end, not dropped.
@@ -183,7 +188,7 @@ class PlanningLoop:
         smoothed, status = None, SmoothStatus.INVALID_PLAN
         if valid_output:
             t = clock.now()
-            choice = select_proposal(proposals, snapshot.agents, self.map.lanes,
+            choice = select_proposal(proposals, snapshot.agents, self.drivable,
                                      (snapshot.ego.x, snapshot.ego.y), snapshot.ego.heading)
             stages["selection"] = clock.now() - t
             t = clock.now()

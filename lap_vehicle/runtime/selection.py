@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..features.snapshot import AgentHistory, LanePolyline
 
@@ -35,7 +36,35 @@ def _to_ego(points: np.ndarray, ego_xy, ego_heading: float) -> np.ndarray:
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
 
 
-def select_proposal(proposals: np.ndarray, agents: list[AgentHistory], lanes: list[LanePolyline],
+class DrivableIndex:
+    """Lane centrelines resampled every 0.5 m in a k-d tree, with each point's half lane width.
+
+    Built once per map (the map is static), queried every cycle in well under a millisecond.
+    """
+
+    SPACING = 0.5  # [m] resampling step; the distance error it adds is at most a quarter of it
+
+    def __init__(self, lanes: list[LanePolyline]):
+        points, half = [], []
+        for lane in lanes:
+            line = np.asarray(lane.centerline, float)
+            seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+            cum = np.concatenate([[0.0], np.cumsum(seg)])
+            s = np.arange(0.0, cum[-1] + 1e-9, self.SPACING)
+            points.append(np.stack([np.interp(s, cum, line[:, 0]), np.interp(s, cum, line[:, 1])], 1))
+            half.append(np.full(len(s), _half_width(lane)))
+        self.empty = not points
+        if not self.empty:
+            self.half_width = np.concatenate(half)
+            self.tree = cKDTree(np.concatenate(points))
+
+    def outside(self, points_map: np.ndarray) -> np.ndarray:
+        """[m] how far each point lies outside the nearest lane (negative: inside)."""
+        distance, index = self.tree.query(points_map, k=1)
+        return distance - self.half_width[index]
+
+
+def select_proposal(proposals: np.ndarray, agents: list[AgentHistory], drivable: DrivableIndex | None,
                     ego_xy, ego_heading: float, collision_horizon_s: float = 4.0) -> SelectionResult:
     """`proposals`: [K, T, >=2] ego-frame positions at 10 Hz (first step 0.1 s ahead)."""
     xy = np.asarray(proposals, dtype=float)[..., :2]  # [K, T, 2]
@@ -68,15 +97,12 @@ def select_proposal(proposals: np.ndarray, agents: list[AgentHistory], lanes: li
         future_ttc = future + 0.95 * vel
         ttc_bad |= (np.linalg.norm(ahead - future_ttc[None], axis=-1)[:, :horizon] < radius).any(axis=1)
     offroad = np.zeros(k, dtype=bool)
-    if lanes:
-        centre = [_to_ego(np.asarray(lane.centerline, float), ego_xy, ego_heading) for lane in lanes]
-        widths = [_half_width(lane) for lane in lanes]
+    if drivable is not None and not drivable.empty:
+        c, s = np.cos(ego_heading), np.sin(ego_heading)
         points = xy.reshape(-1, 2)
-        best = np.full(points.shape[0], np.inf)
-        for line, half in zip(centre, widths):
-            near = np.linalg.norm(points[:, None, :] - line[None, :, :], axis=-1).min(axis=1)
-            best = np.minimum(best, near - half)
-        offroad = (best.reshape(k, steps) > 0.3).any(axis=1)
+        points_map = np.stack([ego_xy[0] + c * points[:, 0] - s * points[:, 1],
+                               ego_xy[1] + s * points[:, 0] + c * points[:, 1]], 1)
+        offroad = (drivable.outside(points_map).reshape(k, steps) > 0.3).any(axis=1)
     arc = np.linalg.norm(seg, axis=-1).sum(axis=1)
     progress = arc / max(arc.max(), 1e-3)
     speed = np.linalg.norm(seg, axis=-1) / DT

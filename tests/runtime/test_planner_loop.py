@@ -43,10 +43,11 @@ def _straight_lane():
 class Rig:
     """Feeds the input cache with valid frames at the fake time, as the ECU and sensor would."""
 
-    def __init__(self, planner_slow=(), nan_on=(), config=None):
+    def __init__(self, planner_slow=(), nan_on=(), config=None, object_timeout_s=None):
         self.clock = FakeClock()
         self.encoder = Encoder()
-        self.inputs = InputCache(clock=self.clock.now)
+        timeouts = {"OBJECT_LIST_HEADER": object_timeout_s} if object_timeout_s else None
+        self.inputs = InputCache(clock=self.clock.now, timeouts_s=timeouts)
         self.stream = SetpointStream(bus=None, clock=self.clock)
         self.watchdog = LatencyWatchdog(budget_s=0.06)
         self.planner = SleepyPlanner(self.clock, planner_slow, nan_on=nan_on)
@@ -55,6 +56,7 @@ class Rig:
                                  self.stream, self.watchdog, config or LoopConfig())
         self.x = 0.0
         self.feed_vehicle = True
+        self.feed_objects = True
 
     def feed(self):
         enc, put = self.encoder, self.inputs.on_message_received
@@ -65,6 +67,8 @@ class Rig:
         put(enc.message("ECU_STATUS", {"STATE": 2, "REASON": 1, "ACCEL_CLAMPS": 0, "JERK_CLAMPS": 0,
                                        "CURVATURE_CLAMPS": 0, "CURVATURE_RATE_CLAMPS": 0,
                                        "LAT_ACCEL_CLAMPS": 0}))
+        if not self.feed_objects:
+            return
         put(enc.message("OBJECT_LIST_HEADER", {"SENSOR_STATUS": 0, "NUM_OBJECTS": 1,
                                                "MEAS_CYCLE": 0, "MEAS_LATENCY": 0.0}))
         put(enc.message("OBJECT_GENERAL", {"OBJ_ID": 7, "X": 30.0, "Y": 3.5, "VX": 10.0, "VY": 0.0}))
@@ -181,3 +185,22 @@ def test_watchdog_report_contents(tmp_path):
     assert report["stages"]["inference"]["max_ms"] == pytest.approx(80.0, abs=1.0)
     html = (tmp_path / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 2
+
+
+def test_a_silent_sensor_is_coasted_through_once_engaged_but_blocks_engaging():
+    rig = Rig(object_timeout_s=1.0)
+    for _ in range(3):
+        rig.cycle()
+    assert rig.loop.engaged
+    rig.feed_objects = False
+    outcomes = [rig.cycle()[0].outcome for _ in range(12)]
+    # Tracks coast for up to 1 s without phantom braking, then the stale sensor means a stop.
+    assert outcomes[:9] == ["planned"] * 9 and outcomes[-1] == "safe_stop"
+
+    fresh = Rig(object_timeout_s=1.0)
+    fresh.feed()
+    fresh.clock.advance(0.2)  # the object list is now 0.2 s old: fine to drive on, not to engage on
+    fresh.feed_objects = False
+    for _ in range(3):
+        record, command = fresh.cycle()
+        assert record.outcome == "planned" and command.values["ENGAGE_REQUEST"] == 0

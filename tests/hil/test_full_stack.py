@@ -1,0 +1,261 @@
+"""HIL: the whole stack. lap-vehicle (shipped model), lap-ecu and lap-sim run as processes on one bus.
+
+Driving scenarios and the faults of issue 7 that need the planner. Behaviour is judged from the
+bus log (motion, comfort, ECU state) and the world's ground truth (collisions, route), never from
+the planner's own report, except where the issue asks about the planner's own budget (the
+watchdog's deadline misses). Each test skips, with the reason, while a part is missing.
+
+All of these run in real time: lap-vehicle has no lock-step mode on a live bus.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_sim.rig import cli as rig
+from firmware_sim.rig.buslog import SPECS
+from firmware_sim.world.generator import SCENARIO_TYPES
+from firmware_sim.world.scenario import save_scenario
+from firmware_sim.world.cli import resolve_scenario
+
+from conftest import HilBench
+
+pytestmark = pytest.mark.hil
+
+# LAP_HIL_MODEL=FILE runs the suite against another artifact (a candidate export, say).
+MODEL = Path(os.environ.get("LAP_HIL_MODEL", rig.DEFAULT_MODEL))
+_MISSING = rig.prerequisites(MODEL)
+needs_stack = pytest.mark.skipif(bool(_MISSING), reason="; ".join(_MISSING) or "ok")
+
+COMMAND_PERIOD_S = SPECS["PLANNER_COMMAND"].cycle_time_s  # 20 ms
+ECU_PERIOD_S = SPECS["VEHICLE_STATE"].cycle_time_s  # 10 ms
+ENGAGED, SAFE_STOP = 2, 3
+SAFE_STOP_DECEL = -3.0  # [m/s^2] the ECU's safe-stop deceleration (docs/ecu.md)
+ECU_JERK_LIMIT = 10.0  # [m/s^3] the ECU's command jerk limit
+SAFE_STOP_JERK_BOUND = 5.0  # [m/s^3] the safe stop's specified bound (issue 3)
+LON_SETTLE_S = 0.24  # [s] longitudinal transport delay + lag time constant
+SEED = 4_000_000  # the smoke set's seed base: short, checked scenes
+DURATION_S = 8  # [s] per driving scenario: short, for CI
+
+# Issue 7's driving cases and the world's scenario types that hold them.
+DRIVING = {
+    "lane following on a curve": "curvy_road",
+    "following, then stopping behind a lead": "stop_behind_traffic",
+    "intersection turn along the route": "left_turn",
+    "a cut-in": "cut_in",
+}
+
+
+def _scenario(kind: str, tmp_path: Path, seed: int = SEED, duration_s: int = DURATION_S):
+    if kind not in SCENARIO_TYPES:
+        pytest.skip(f"the world has no {kind!r} scenario type (firmware_sim/world/generator.py SCENARIO_TYPES)")
+    scn = resolve_scenario(f"{kind}-{seed}-{duration_s}")
+    path = save_scenario(scn, tmp_path / "scenario.json.gz")
+    return scn, path
+
+
+def _world(run_dir: Path) -> dict:
+    return json.loads((run_dir / "world.json").read_text())
+
+
+def _wait_world(bench, world, scn):
+    bench.wait_for(lambda: world.process.poll() is not None, scn.duration * 3 + 60, "the scenario to end", world)
+    assert world.process.returncode == 0, world.log_path.read_text()[-2000:]
+    world.expected_exit = True
+
+
+def _no_collision(w: dict) -> None:
+    assert w["collision"] == 1.0 and not w["details"]["collisions"], w["details"]["collisions"]
+
+
+def _engaged_throughout(log, t_end: float) -> None:
+    """ENGAGED once, and no SAFE_STOP before the scenario's end (t_end, log time)."""
+    engaged = log.first_state("ENGAGED")
+    assert engaged is not None, log.ecu_timeline()
+    stop = log.first_state("SAFE_STOP", after=engaged.t)
+    assert stop is None or stop.t >= t_end, log.ecu_timeline()
+
+
+def _scenario_end(log) -> float:
+    """Log time of the world's last object-list frame: where the scenario ended on the bus."""
+    return max(f.t for f in log.frames if f.name == "OBJECT_LIST_HEADER")
+
+
+def _bounded_stop(log, t_fault: float) -> None:
+    k = log.kinematics(t_from=t_fault)
+    assert k["accel"].min() >= SAFE_STOP_DECEL - 0.01, k["accel"].min()
+    assert np.abs(k["jerk_ecu"]).max() <= ECU_JERK_LIMIT + 0.2
+    settled = log.kinematics(t_from=t_fault + LON_SETTLE_S)
+    assert np.abs(settled["jerk_ecu"]).max() <= SAFE_STOP_JERK_BOUND + 0.2, np.abs(settled["jerk_ecu"]).max()
+    assert k["speed"][-1] == 0.0
+
+
+@needs_stack
+@pytest.mark.parametrize("case", list(DRIVING))
+def test_driving_scenario(case, bench, tmp_path):
+    """No collision (ground truth), comfort within NOTES.md's bounds (bus), engaged to the end."""
+    scn, path = _scenario(DRIVING[case], tmp_path)
+    _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
+    _wait_world(bench, world, scn)
+    r = bench.finish(first=("lap-vehicle",), world_json=tmp_path / "world.json")
+    w, log = r.world, r.log
+    _no_collision(w)
+    t_end = _scenario_end(log)
+    _engaged_throughout(log, t_end)
+    engaged = log.first_state("ENGAGED")
+    comfort = log.comfort(t_from=engaged.t, t_to=t_end)
+    assert comfort.ok, comfort
+    assert w["drivable"] == 1.0 and w["direction"] == 1.0, w
+    if DRIVING[case] == "stop_behind_traffic":
+        assert log.last("VEHICLE_STATE", before=t_end)["SPEED"] < 0.5  # it stopped behind the lead
+    if DRIVING[case] == "left_turn":
+        assert w["making_progress"] == 1.0 and w["progress"] > 0.5, w  # along the route, through the turn
+
+
+@needs_stack
+def test_planner_sigkill_mid_run(bench, tmp_path):
+    """lap-vehicle SIGKILLed while driving: SAFE_STOP within 3 command periods (ECU clock, from the
+    log), then a stop within the ECU's deceleration and jerk bounds, and no collision."""
+    scn, path = _scenario("curvy_road", tmp_path, duration_s=12)  # engage, 2 s of driving, a ~4 s stop
+    vehicle, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
+    bench.wait_for(lambda: bench.ecu_state() == ENGAGED, 30, "the planner to engage")
+    time.sleep(2.0)
+    bench.group.kill("lap-vehicle", signal.SIGKILL)
+    bench.wait_for(lambda: (bench.watch.get("VEHICLE_STATE") or {}).get("STANDSTILL") == 1, 30, "standstill")
+    _wait_world(bench, world, scn)
+    r = bench.finish(killed_ids=(0x100, 0x110), world_json=tmp_path / "world.json")
+    log = r.log
+    t_last = max(f.t for f in log.frames if f.name == "PLANNER_COMMAND")
+    fault = log.first_vehicle_fault_after(t_last)
+    periods = log.ecu_periods_between(t_last, fault.t)
+    assert periods <= 3 * COMMAND_PERIOD_S / ECU_PERIOD_S + 2, (periods, fault.t - t_last)
+    assert log.first_state("SAFE_STOP").reason == "COMMAND_TIMEOUT"
+    _bounded_stop(log, fault.t)
+    _no_collision(r.world)
+
+
+@needs_stack
+def test_ten_percent_command_loss_scenario_completes(tmp_path, bus_spec):
+    """lap-vehicle on segment A, ECU + world + recorder on B, a relay losing 10 % of PLANNER_COMMAND
+    on the way (seeded): the scenario still completes, engaged, without a collision."""
+    if bus_spec is not None:
+        pytest.skip("the lossy relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
+    scn, path = _scenario("curvy_road", tmp_path)
+    bench = HilBench(tmp_path)
+    bench.start()
+    try:
+        spec_a = bench.second_hub()
+        bench.node("relay", "--can-b", bench.spec, "--drop", "0.1", "--seed", "7", spec=spec_a)
+        _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL, vehicle_spec=spec_a)
+        _wait_world(bench, world, scn)
+        r = bench.finish(first=("lap-vehicle", "relay"), senders=("relay",), world_json=tmp_path / "world.json")
+    finally:
+        bench.stop()
+    relay = r.nodes["relay"]["events"]
+    assert 0.05 < relay["dropped"] / relay["seen"] < 0.15
+    _no_collision(r.world)
+    _engaged_throughout(r.log, _scenario_end(r.log))
+
+
+@needs_stack
+def test_sensor_dropout_one_second(tmp_path, bus_spec):
+    """The world's object list lost for 1 s (relay, all OBJECT_* frames): tracks coast and
+    recover, no phantom braking on a free road, no collision, still engaged at the end."""
+    if bus_spec is not None:
+        pytest.skip("the relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
+    scn, path = _scenario("curvy_road", tmp_path)
+    bench = HilBench(tmp_path)
+    bench.start()
+    try:
+        spec_a = bench.second_hub()
+        bench.node("relay", "--can-b", bench.spec, "--drop-id", "0x300,0x310,0x311", "--drop-window", "3.0", "4.0",
+                   spec=spec_a)
+        _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL, world_spec=spec_a)
+        _wait_world(bench, world, scn)
+        r = bench.finish(first=("lap-vehicle", "relay"), senders=("relay", "lap-vehicle"))
+    finally:
+        bench.stop()
+    log, relay = r.log, r.nodes["relay"]["events"]
+    assert relay["dropped"] > 0
+    w = json.loads((tmp_path / "world.json").read_text())
+    _no_collision(w)
+    _engaged_throughout(log, _scenario_end(log))
+    headers = [f.t for f in log.frames if f.name == "OBJECT_LIST_HEADER"]
+    gap = np.diff(headers).max()
+    assert 0.9 < gap < 1.2, gap  # the dropout is on the bus the planner sees
+    engaged = log.first_state("ENGAGED")
+    k = log.kinematics(t_from=engaged.t)
+    assert k["accel"].min() > -1.0, k["accel"].min()  # no phantom braking on a free road
+
+
+@needs_stack
+def test_flood_planner_holds_deadlines(bench, tmp_path):
+    """Unknown IDs at the full rate of the contract's 500 kbit/s bus for 3 s while the stack
+    drives: the ECU is unaffected and the planner's watchdog shows no deadline miss."""
+    rate = 500_000 / 114.0  # [frames/s] 8-byte standard frames at the DBC's Baudrate (see test_bus_faults)
+    scn, path = _scenario("curvy_road", tmp_path)
+    _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
+    frames = int(3.0 * rate)
+    bench.node("flood", "--frames", str(frames), "--wait-engaged", "--python-can", "--rate", f"{rate:.0f}",
+               "--delay", "2.0")
+    _wait_world(bench, world, scn)
+    r = bench.finish(first=("lap-vehicle",), senders=("flood", "lap-vehicle"), world_json=tmp_path / "world.json")
+    assert r.counts.ecu["unknown"] == frames
+    _engaged_throughout(r.log, _scenario_end(r.log))
+    watchdog = json.loads((tmp_path / "watchdog" / "report.json").read_text())
+    assert watchdog["deadline_misses"] == 0, watchdog["deadline_misses"]
+    _no_collision(r.world)
+
+
+STALL_OPTION = "--fault-stall-inference"
+
+
+def _vehicle_has_option(option: str) -> bool:
+    # --help is instant: lap-vehicle imports torch only when it loads the model.
+    out = subprocess.run([sys.executable, "-m", "lap_vehicle.cli", "--help"], capture_output=True, text=True, timeout=60)
+    return option in out.stdout
+
+
+@needs_stack
+@pytest.mark.parametrize("cycles", [3, 8])
+def test_inference_stall(cycles, bench, tmp_path):
+    """Inference stalled past the budget for `cycles` consecutive planning cycles.
+
+    3 cycles (< 5 misses to safe stop): the watchdog shows the misses, the previous plan is reused
+    (PLAN_REUSED on the bus) and the runtime recovers without disengaging. 8 cycles: the planner
+    goes to its jerk-limited safe stop (PLANNER_STATUS STATE SAFE_STOP, FALLBACK_ACTIVE) and the
+    ECU follows (PLANNER_SAFE_STOP).
+    """
+    if not _vehicle_has_option(STALL_OPTION):
+        pytest.skip(f"lap-vehicle has no {STALL_OPTION} option yet (requested: {STALL_OPTION} CYCLES "
+                    "--fault-stall-at S: delay the inference of CYCLES consecutive planning cycles past the "
+                    "budget, starting S seconds after the runtime first engages)")
+    scn, path = _scenario("curvy_road", tmp_path)
+    _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL,
+                               vehicle_args=(STALL_OPTION, str(cycles), "--fault-stall-at", "2.0"))
+    _wait_world(bench, world, scn)
+    r = bench.finish(first=("lap-vehicle",), world_json=tmp_path / "world.json")
+    log = r.log
+    watchdog = json.loads((tmp_path / "watchdog" / "report.json").read_text())
+    status = log.of("PLANNER_STATUS")
+    assert watchdog["deadline_misses"] >= min(cycles, 5)
+    if cycles < 5:
+        assert watchdog["longest_miss_streak"] == cycles
+        assert any(f.values["PLAN_REUSED"] == 1 for f in status)
+        assert not any(f.values["STATE"] == 4 for f in status)
+        _engaged_throughout(log, _scenario_end(log))
+        _no_collision(r.world)
+    else:
+        stopping = [f for f in status if f.values["STATE"] == 4]
+        assert stopping and stopping[0].values["FALLBACK_ACTIVE"] == 1
+        stop = log.first_state("SAFE_STOP")
+        assert stop is not None and stop.reason == "PLANNER_SAFE_STOP", log.ecu_timeline()
+        assert log.kinematics(t_from=stopping[0].t)["accel"].min() >= SAFE_STOP_DECEL - 0.01

@@ -1,0 +1,171 @@
+"""HIL: `lap-rig` itself. Its report from a real bus run, its refusal to start without its parts,
+and, once the planner artifact and the world process exist, a full run that leaves nothing behind.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from firmware_sim.rig import cli as rig_cli
+from firmware_sim.rig.report import write_report
+from firmware_sim.world.cli import resolve_scenario
+from firmware_sim.world.scenario import save_scenario
+
+from conftest import HilBench
+
+pytestmark = pytest.mark.hil
+
+SCENARIO = "start_from_stop-4000002-8"  # the ego starts at rest, so a straight drive stays plausible
+
+
+def test_report_from_a_real_bus_run(tmp_path):
+    """ECU + planner-side driver on the hub, ECU placed at a scenario's start: the report shows
+    the ECU timeline, limiter counts, motion plot, animation and links, all decoded from bus.log."""
+    scn = resolve_scenario(SCENARIO)
+    run_dir = tmp_path / scn.id
+    run_dir.mkdir()
+    save_scenario(scn, run_dir / "scenario.json.gz")
+    bench = HilBench(run_dir)
+    bench.start()
+    try:
+        e = scn.ego
+        bench.start_ecu(x=e.x, y=e.y, heading=e.heading, speed=e.speed)
+        bench.node("planner", "--accel", "1.0")
+        bench.wait_for(lambda: bench.ecu_state() == 2, 30, "the ECU to engage")
+        time.sleep(2.0)
+        bench.group.stop("planner")  # a clean stop of the planner side: the ECU times out and stops
+        bench.wait_for(lambda: bench.ecu_state() == 1, 15, "STANDBY after the safe stop")
+        bench.finish()
+    finally:
+        bench.stop()
+    (run_dir / "run.json").write_text(json.dumps({"outcome": "completed", "detail": "test drive", "crashes": []}))
+    path = write_report(tmp_path, [run_dir], {"command": "test"})
+    page = path.read_text()
+    assert "ENGAGED" in page and "ENGAGE_REQUESTED" in page and "COMMAND_TIMEOUT" in page and "STOPPED" in page
+    assert (run_dir / "motion.png").stat().st_size > 1000
+    assert (run_dir / "run.gif").stat().st_size > 1000
+    assert f"{scn.id}/run.gif" in page and f"{scn.id}/bus.log" in page and f"{scn.id}/logs/lap-ecu.log" in page
+    analysis = json.loads((run_dir / "analysis.json").read_text())
+    assert analysis["motion"]["max_speed_mps"] > 1.5  # ~1 m/s^2 for 2 s
+    assert [c["state"] for c in analysis["bus"]["ecu_timeline"]] == ["STANDBY", "ENGAGED", "SAFE_STOP", "STANDBY"]
+    rig = json.loads((tmp_path / "rig.json").read_text())
+    assert rig["cls"] is None  # no world ran, so nothing was scored, and the report says so
+    assert "no scored scenarios" in page
+
+
+def test_lap_rig_names_what_is_missing_and_starts_nothing(tmp_path):
+    missing = rig_cli.prerequisites(tmp_path / "no-such-model.pt")
+    assert any("no-such-model.pt" in m for m in missing)
+    proc = subprocess.run([sys.executable, "-m", "firmware_sim.rig.cli", "--model", str(tmp_path / "nope.pt"),
+                           "--report-dir", str(tmp_path / "out")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "nope.pt does not exist" in proc.stderr
+    assert not (tmp_path / "out").exists()  # refused before anything was started or written
+
+
+def test_lap_rig_fast_mode_is_refused_with_the_reason():
+    proc = subprocess.run([sys.executable, "-m", "firmware_sim.rig.cli", "--fast"], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2 and "lock-step" in proc.stderr
+
+
+def _children_of(pid: int) -> list[int]:
+    """All live descendants of pid, from /proc (the rig starts each child in its own session)."""
+    parents: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as handle:
+                    fields = handle.read().rsplit(")", 1)[1].split()
+                if fields[0] != "Z":
+                    parents.setdefault(int(fields[1]), []).append(int(entry))
+            except OSError:
+                continue
+    out, todo = [], [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+MODEL = Path(os.environ.get("LAP_HIL_MODEL", rig_cli.DEFAULT_MODEL))  # LAP_HIL_MODEL: another artifact
+RIG_SCENARIO = "follow_lead-4000000-8"
+
+
+def _start_rig(tmp_path: Path) -> subprocess.Popen:
+    missing = rig_cli.prerequisites(MODEL)
+    if missing:
+        pytest.skip("lap-rig prerequisites missing: " + "; ".join(missing))
+    return subprocess.Popen([sys.executable, "-m", "firmware_sim.rig.cli", "--scenario", RIG_SCENARIO, "--model",
+                             str(MODEL), "--report-dir", str(tmp_path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def _watch(proc: subprocess.Popen, seen: set[int], until=lambda: False, timeout_s: float = 300.0) -> None:
+    end = time.monotonic() + timeout_s
+    while proc.poll() is None and not until() and time.monotonic() < end:
+        seen.update(_children_of(proc.pid))
+        time.sleep(0.2)
+
+
+def _assert_none_left(seen: set[int]) -> None:
+    time.sleep(0.5)
+    alive = [pid for pid in seen if os.path.exists(f"/proc/{pid}")]
+    assert not alive, f"left behind: {alive}"
+
+
+def _log_says(run_dir: Path, name: str, text: str) -> bool:
+    log = run_dir / "logs" / f"{name}.log"
+    return log.exists() and text in log.read_text(errors="replace")
+
+
+def test_lap_rig_one_scenario_end_to_end_leaves_no_process(tmp_path):
+    proc = _start_rig(tmp_path)
+    seen: set[int] = set()
+    _watch(proc, seen)
+    out = proc.stdout.read()
+    assert proc.returncode == 0, out
+    assert "report in" in out and (tmp_path / "report.html").exists()
+    run = json.loads((tmp_path / RIG_SCENARIO.rsplit("-", 1)[0] / "run.json").read_text())
+    assert run["outcome"] == "completed" and run["sender_counts"]["hub_dropped"] == 0
+    assert seen, "the rig started no processes?"
+    _assert_none_left(seen)
+
+
+def test_lap_rig_ctrl_c_stops_everything_and_still_reports(tmp_path):
+    proc = _start_rig(tmp_path)
+    run_dir = tmp_path / RIG_SCENARIO.rsplit("-", 1)[0]
+    seen: set[int] = set()
+    _watch(proc, seen, until=lambda: _log_says(run_dir, "lap-sim", "lap-sim run:"))
+    proc.send_signal(signal.SIGINT)
+    _watch(proc, seen, timeout_s=60)
+    out = proc.stdout.read()
+    assert proc.returncode == 130, out
+    assert "interrupted" in out and (tmp_path / "report.html").exists()
+    _assert_none_left(seen)
+
+
+def test_lap_rig_reports_a_child_crash(tmp_path):
+    proc = _start_rig(tmp_path)
+    run_dir = tmp_path / RIG_SCENARIO.rsplit("-", 1)[0]
+    seen: set[int] = set()
+    _watch(proc, seen, until=lambda: _log_says(run_dir, "lap-sim", "lap-sim run:"))
+    # The ECU dies under the rig (SIGKILL from outside, as a segfault would end it).
+    ecu = [p for p in _children_of(proc.pid) if "lap-ecu" in open(f"/proc/{p}/cmdline", "rb").read().decode(errors="replace")]
+    assert ecu, "no lap-ecu process found"
+    os.kill(ecu[0], signal.SIGKILL)
+    _watch(proc, seen, timeout_s=60)
+    out = proc.stdout.read()
+    assert proc.returncode == 1, out
+    run = json.loads((run_dir / "run.json").read_text())
+    assert run["outcome"] == "crash" and any(c["name"] == "lap-ecu" and c["returncode"] == -9 for c in run["crashes"])
+    assert "lap-ecu exited with code -9" in (tmp_path / "report.html").read_text()
+    _assert_none_left(seen)

@@ -1,0 +1,53 @@
+"""Proposal selection: collisions and leaving the road are vetoed, progress wins otherwise."""
+import numpy as np
+
+from lap_vehicle.features.snapshot import AgentHistory, LanePolyline
+from lap_vehicle.runtime.selection import DrivableIndex, select_proposal
+
+T = 0.1 * np.arange(1, 81)
+
+
+def _lane():
+    x = np.linspace(-20, 300, 33)
+    return LanePolyline(1, np.stack([x, 0 * x], 1), np.stack([x, 0 * x + 1.75], 1),
+                        np.stack([x, 0 * x - 1.75], 1))
+
+
+def _stopped_car(x):
+    return AgentHistory(id=1, kind=0, length=4.5, width=1.9, xy=np.tile([x, 0.0], (21, 1)),
+                        heading=np.zeros(21), velocity=np.zeros((21, 2)), valid=np.ones(21, bool))
+
+
+def test_offroad_proposal_is_vetoed_even_if_it_goes_further():
+    straight = np.stack([10 * T, 0 * T], -1)
+    veering = np.stack([12 * T, 0.8 * T ** 2], -1)  # leaves the 3.5 m lane within 2 s
+    result = select_proposal(np.stack([veering, straight]), [], DrivableIndex([_lane()]), (0.0, 0.0), 0.0)
+    assert result.offroad.tolist() == [True, False] and result.index == 1
+
+
+def test_proposal_into_a_stopped_car_is_vetoed():
+    cruise = np.stack([10 * T, 0 * T], -1)
+    stop_at = 20.0  # [m] braking to stand 8 m behind the car's centre at 28 m
+    braking = np.stack([np.minimum(10 * T - 2.5 * T ** 2, stop_at) * (T < 2) + stop_at * (T >= 2), 0 * T], -1)
+    result = select_proposal(np.stack([cruise, braking]), [_stopped_car(28.0)], DrivableIndex([_lane()]),
+                             (0.0, 0.0), 0.0)
+    assert result.collision.tolist() == [True, False] and result.index == 1
+
+
+def test_map_frame_transform_of_the_ego():
+    # The ego stands at (100, 50) heading north; its lane runs north. Straight ahead is on the road.
+    y = np.linspace(0, 400, 41)
+    lane = LanePolyline(2, np.stack([0 * y + 100, y], 1), np.stack([0 * y + 98.25, y], 1),
+                        np.stack([0 * y + 101.75, y], 1))
+    ahead = np.stack([10 * T, 0 * T], -1)
+    sideways = np.stack([0 * T, -10 * T], -1)  # ego-frame right = map east: off the road
+    result = select_proposal(np.stack([sideways, ahead]), [], DrivableIndex([lane]), (100.0, 50.0), np.pi / 2)
+    assert result.offroad.tolist() == [True, False] and result.index == 1
+
+
+def test_nan_proposal_scores_zero():
+    good = np.stack([10 * T, 0 * T], -1)
+    bad = good.copy()
+    bad[5, 0] = np.nan
+    result = select_proposal(np.stack([bad, good]), [], DrivableIndex([_lane()]), (0.0, 0.0), 0.0)
+    assert result.scores[0] == 0 and result.index == 1
