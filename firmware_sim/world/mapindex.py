@@ -112,19 +112,33 @@ class MapIndex:
         self._build_raster()
         allpts = np.concatenate([self.lane_xy[i] for i in self.lane_xy])
         self.bbox = (allpts.min(0), allpts.max(0))
+        # a lane physically ends (lane drop, end of an acceleration lane) when it has no
+        # successor but a same-direction neighbour goes on; a lane without successors whose
+        # neighbours also stop just leaves the map
         self.dead_end = {}
         for ln in m.lanes:
-            end = self.lane_xy[ln.id][-1]
-            edge = min(end[0] - self.bbox[0][0], self.bbox[1][0] - end[0], end[1] - self.bbox[0][1], self.bbox[1][1] - end[1])
-            self.dead_end[ln.id] = (not ln.successors) and edge > 5.0
+            dead = False
+            if not ln.successors:
+                for side in ("left_neighbor", "right_neighbor"):
+                    cur = ln
+                    for _ in range(6):
+                        nb = getattr(cur, side)
+                        if nb is None:
+                            break
+                        cur = self.lanes[nb]
+                        if cur.successors:
+                            dead = True
+                            break
+            self.dead_end[ln.id] = dead
         self.conflicts = self._conflicts()
 
     # ------------------------------------------------------------------ construction helpers
     @staticmethod
     def _side_dist(c: np.ndarray, b: np.ndarray) -> np.ndarray:
-        bb = resample(b, 0.5)
-        d2 = ((c[:, None, :] - bb[None, :, :]) ** 2).sum(-1)
-        return np.sqrt(d2.min(1))
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(resample(b, 0.5)).query(c)
+        return d
 
     def _build_raster(self) -> None:
         polys = []
@@ -142,14 +156,15 @@ class MapIndex:
             q = (p - self.r_origin) / RASTER_RES
             draw.polygon([tuple(v) for v in q], fill=1, outline=1)
         mask = np.asarray(img, dtype=bool)  # [rows=y, cols=x]
-        # distance from each off-road cell to the nearest drivable cell [m]; 0 on the road.
-        # The polygon edge is half a cell beyond the outermost drivable cell centre.
-        dist = distance_transform_edt(~mask, sampling=RASTER_RES)
-        self.r_dist = np.maximum(dist - 0.5 * RASTER_RES, 0.0).astype(np.float32)
+        # distance from each off-road cell centre to the nearest drivable cell centre [m]; 0 on
+        # the road. PIL fills the cells the polygon edge touches, so the outermost drivable
+        # centres lie about on the edge and this is the distance to the edge (+-0.1 m).
+        self.r_dist = _tiled_distance(mask)
         self.r_dist[mask] = 0.0
         self.r_mask = mask
 
-    def _conflicts(self) -> dict[int, list[tuple[int, float, float]]]:
+    def _conflicts(self) -> dict[int, list[tuple[int, float, float, float]]]:
+        """connector -> [(other connector, s on me, s on other, s on other where it is clear)]."""
         conn = [ln for ln in self.map.lanes if ln.is_intersection]
         out: dict[int, list[tuple[int, float, float]]] = {ln.id: [] for ln in conn}
         for i, a in enumerate(conn):
@@ -158,11 +173,18 @@ class MapIndex:
                     continue  # they diverge from one lane: car following handles that
                 pa, pb = self.lane_xy[a.id], self.lane_xy[b.id]
                 d2 = ((pa[:, None, :] - pb[None, :, :]) ** 2).sum(-1)
-                k = np.unravel_index(np.argmin(d2), d2.shape)
-                if d2[k] < CONFLICT_DIST**2:
-                    sa, sb = self.lane_s[a.id][k[0]], self.lane_s[b.id][k[1]]
-                    out[a.id].append((b.id, float(sa), float(sb)))
-                    out[b.id].append((a.id, float(sb), float(sa)))
+                close = d2 < CONFLICT_DIST**2
+                if close.any():
+                    # the conflict starts where the centerlines first come close (merging lanes
+                    # converge long before they meet); a merge is cleared only at its end
+                    ia = int(np.argmax(close.any(1)))
+                    ib = int(np.argmax(close.any(0)))
+                    sa, sb = float(self.lane_s[a.id][ia]), float(self.lane_s[b.id][ib])
+                    merge = bool(set(a.successors) & set(b.successors))
+                    clear_a = float(self.lane_s[a.id][-1]) if merge else sa + 1.5
+                    clear_b = float(self.lane_s[b.id][-1]) if merge else sb + 1.5
+                    out[a.id].append((b.id, sa, sb, clear_b))
+                    out[b.id].append((a.id, sb, sa, clear_a))
         return out
 
     # ------------------------------------------------------------------ queries
@@ -187,10 +209,52 @@ class MapIndex:
         v = np.where(outside, 99.0, v)
         return v.reshape(sh)
 
-    def project(self, pts: np.ndarray, hd: np.ndarray | None = None, chunk: int = 256):
-        """Nearest lane segment per point: (lane id, s in lane, signed lateral d, lane heading,
-        half width). With hd, lanes whose direction disagrees by > 90 deg are penalised, so a
-        car on a two-way road matches its own direction of travel."""
+    def _tree(self):
+        t = getattr(self, "_kd", None)
+        if t is None:
+            from scipy.spatial import cKDTree
+
+            V, lid, sv, hv, wv = [], [], [], [], []
+            for ln in self.map.lanes:
+                c = self.lane_xy[ln.id]
+                V.append(c)
+                lid.append(np.full(len(c), ln.id))
+                sv.append(self.lane_s[ln.id])
+                hv.append(headings(c))
+                wv.append(self.lane_hw[ln.id])
+            self._kv = np.concatenate(V)
+            self._klane = np.concatenate(lid)
+            self._ks = np.concatenate(sv)
+            self._kh = np.concatenate(hv)
+            self._kw = np.concatenate(wv)
+            self._klen = np.array([self.lane_s[int(l)][-1] for l in self._klane])
+            t = self._kd = cKDTree(self._kv)
+        return t
+
+    def project(self, pts: np.ndarray, hd: np.ndarray | None = None, k: int = 24):
+        """Nearest lane per point: (lane id, s in lane, signed lateral d, lane heading, half
+        width). With hd, lanes whose direction disagrees by > 90 deg are penalised, so a car on
+        a two-way road matches its own direction of travel. KD-tree over 1 m lane vertices."""
+        pts = np.atleast_2d(np.asarray(pts, dtype=np.float64))
+        tree = self._tree()
+        k = min(k, len(self._kv))
+        dist, idx = tree.query(pts, k=k)
+        dist, idx = dist.reshape(len(pts), k), idx.reshape(len(pts), k)
+        cost = dist
+        if hd is not None:
+            dh = np.abs(wrap(np.asarray(hd, dtype=float)[:, None] - self._kh[idx]))
+            cost = dist + 4.0 * (dh > np.pi / 2) + 1.0 * dh
+        j = np.argmin(cost, axis=1)
+        v = idx[np.arange(len(pts)), j]
+        rel = pts - self._kv[v]
+        h = self._kh[v]
+        c, sn = np.cos(h), np.sin(h)
+        s = np.clip(self._ks[v] + rel[:, 0] * c + rel[:, 1] * sn, 0.0, self._klen[v])
+        d = -rel[:, 0] * sn + rel[:, 1] * c
+        return self._klane[v].astype(np.int64), s, d, h, self._kw[v]
+
+    def project_exact(self, pts: np.ndarray, hd: np.ndarray | None = None, chunk: int = 256):
+        """Like project, against every lane segment (slow; for checks)."""
         pts = np.atleast_2d(np.asarray(pts, dtype=np.float64))
         n = len(pts)
         out_lane = np.empty(n, dtype=np.int64)
@@ -377,6 +441,31 @@ class MapIndex:
             k = np.argmin(cost, axis=1)
             out[i0 : i0 + 256] = offs[k] + s0[k] + t[np.arange(len(p)), k]
         return out
+
+
+DIST_SATURATION = 3.2  # [m] distances beyond this are reported as this (only "far" matters)
+
+
+def _tiled_distance(mask: np.ndarray, tile: int = 256) -> np.ndarray:
+    """Euclidean distance [m] from off-road cells to the drivable area, saturated at
+    DIST_SATURATION. Computed per tile with a margin of the saturation distance, skipping tiles
+    that are all road or have no road within the margin: maps are mostly empty space."""
+    m = int(np.ceil(DIST_SATURATION / RASTER_RES))
+    H, W = mask.shape
+    out = np.full((H, W), DIST_SATURATION, dtype=np.float32)
+    for y0 in range(0, H, tile):
+        for x0 in range(0, W, tile):
+            y1, x1 = min(H, y0 + tile), min(W, x0 + tile)
+            ya, xa, yb, xb = max(0, y0 - m), max(0, x0 - m), min(H, y1 + m), min(W, x1 + m)
+            sub = mask[ya:yb, xa:xb]
+            if not sub.any():
+                continue
+            if sub[y0 - ya : y0 - ya + (y1 - y0), x0 - xa : x0 - xa + (x1 - x0)].all():
+                out[y0:y1, x0:x1] = 0.0
+                continue
+            d = distance_transform_edt(~sub, sampling=RASTER_RES)
+            out[y0:y1, x0:x1] = np.minimum(d[y0 - ya : y0 - ya + (y1 - y0), x0 - xa : x0 - xa + (x1 - x0)], DIST_SATURATION)
+    return out
 
 
 def map_index(scn: Scenario) -> MapIndex:

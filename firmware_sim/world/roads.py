@@ -48,6 +48,37 @@ def bezier(p0, h0, p1, h1, n: int = 30, k: float | None = None) -> np.ndarray:
     return (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * c0 + 3 * (1 - t) * t**2 * c1 + t**3 * p1
 
 
+def fillet(p0, h0, p1, h1, step: float = 0.5) -> np.ndarray:
+    """Turn from pose (p0, h0) to (p1, h1): straight, one circular arc of the largest radius
+    that fits, straight. Constant curvature keeps the turn drivable (a cubic Bezier has a
+    curvature peak of about twice the mean, beyond a car's steering lock on tight right turns)."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    th = math.atan2(math.sin(h1 - h0), math.cos(h1 - h0))
+    u0 = np.array([math.cos(h0), math.sin(h0)])
+    u1 = np.array([math.cos(h1), math.sin(h1)])
+    if abs(th) < 0.2:
+        return bezier(p0, h0, p1, h1, n=40)
+    # intersection of the two lane lines: p0 + t u0 = p1 - s u1
+    A = np.stack([u0, u1], 1)
+    t, s_ = np.linalg.solve(A, p1 - p0)
+    if t <= 0 or s_ <= 0:
+        return bezier(p0, h0, p1, h1, n=40)
+    T = min(t, s_)  # tangent length
+    R = T / math.tan(abs(th) / 2)
+    a = p0 + (t - T) * u0
+    b = p0 + t * u0 + T * u1
+    side = 1.0 if th > 0 else -1.0
+    n0 = side * np.array([-u0[1], u0[0]])
+    c = a + R * n0
+    ang0 = math.atan2(a[1] - c[1], a[0] - c[0])
+    n_arc = max(4, int(math.ceil(R * abs(th) / step)))
+    angs = ang0 + side * np.linspace(0, abs(th), n_arc + 1)
+    arc = np.stack([c[0] + R * np.cos(angs), c[1] + R * np.sin(angs)], 1)
+    pre = [p0 + u0 * d for d in np.arange(0.0, t - T, step)]
+    post = [b + u1 * d for d in np.arange(step, s_ - T, step)] + [p1]
+    return np.concatenate([np.array(pre).reshape(-1, 2), arc, np.array(post).reshape(-1, 2)])
+
+
 @dataclass
 class MapBuilder:
     lanes: dict[int, Lane] = field(default_factory=dict)
@@ -97,7 +128,7 @@ class MapBuilder:
         ca, cb = self.lanes[a].centerline, self.lanes[b].centerline
         h0 = math.atan2(ca[-1, 1] - ca[-2, 1], ca[-1, 0] - ca[-2, 0])
         h1 = math.atan2(cb[1, 1] - cb[0, 1], cb[1, 0] - cb[0, 0])
-        pts = bezier(ca[-1], h0, cb[0], h1, n=40)
+        pts = fillet(ca[-1], h0, cb[0], h1)
         lid = self.add_lane(pts, self.widths[a], limit, is_intersection=True, turn=turn, priority=priority)
         c = self.lanes[lid].centerline
         c[0], c[-1] = ca[-1], cb[0]
@@ -212,6 +243,12 @@ def add_junction(
                  np.array([cx, cy]) + u * r_in - nrm * a["n_out"] * width, np.array([cx, cy]) + u * r_in + nrm * n_in * width]
             )
             mb.areas.append(Area(id=len(mb.areas) + 1, polygon=strip, kind="crosswalk"))
+        # curb returns: the road flares by 1.5 m per side where it meets the box, so a car
+        # finishing a turn is not off-road while it aligns with its lane
+        o = np.array([cx, cy])
+        flare = np.stack([o + u * r_box + nrm * (n_in * width + 1.5), o + u * r_box - nrm * (a["n_out"] * width + 1.5),
+                          o + u * (r_in + 7.0) - nrm * a["n_out"] * width, o + u * (r_in + 7.0) + nrm * n_in * width])
+        mb.areas.append(Area(id=len(mb.areas) + 1, polygon=flare, kind="intersection"))
         arms.append(Arm(angle=th, inc=inc, out=out, left_only=bool(a.get("left_lane"))))
     # box
     c, s = math.cos(rot), math.sin(rot)

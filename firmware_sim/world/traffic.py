@@ -171,17 +171,18 @@ class IntersectionRules:
         if not conf:
             return False
         my_clear = None
-        for c2, s_me, s_other in conf:
+        for c2, s_me, s_other, s_clear in conf:
             for o in others:
                 if o.key == me.key or o.conn != c2:
                     continue
-                if o.dist < -0.3:  # inside: yield until its rear has passed the conflict point
-                    if o.s_on_conn < s_other + 1.5:
+                if o.dist < -0.3:  # inside: yield until its rear has cleared the conflict zone
+                    if o.s_on_conn < s_clear:
                         return True
                     continue
                 if o.blocked_by_light or o.dist > APPROACH_DIST:
                     continue
-                t_o = (o.dist + s_other) / max(o.v, 0.3)
+                # the same ETA model for both sides, so two road users agree on who is first
+                t_o = eta(o.dist + s_other, o.v)
                 if my_clear is None:
                     my_clear = eta(me.dist + s_me + me.length, me.v)
                 if o.priority > me.priority:
@@ -218,14 +219,9 @@ class Traffic:
         self.next_id = 1
         self.spawn_rate = spawn_rate  # [vehicles/s] per entry lane
         self.spawn_params = spawn_params  # callable(rng) -> (IDMParams, length, width, kind)
-        self.entries = [ln.id for ln in mi.map.lanes if not ln.predecessors and not ln.is_intersection and not mi.dead_end.get(ln.id)
-                        and self._near_edge(mi.lane_xy[ln.id][0])]
+        self.entries = [ln.id for ln in mi.map.lanes if not ln.predecessors and not ln.is_intersection and not mi.dead_end[ln.id]]
         self.replay: list[AgentTrack] = []  # agents replayed from a log (pedestrians in reactive eval)
         self.replay_offset = 0
-
-    def _near_edge(self, p) -> bool:
-        lo, hi = self.mi.bbox
-        return min(p[0] - lo[0], hi[0] - p[0], p[1] - lo[1], hi[1] - p[1]) < 5.0
 
     # ------------------------------------------------------------------ population
     def add_vehicle(self, lanes: list[int], s: float, v: float, p: IDMParams, length=4.6, width=1.9, kind="vehicle", vid=None) -> Vehicle:
@@ -289,42 +285,58 @@ class Traffic:
             return gaps, vl
         X, Y, H, V, L, W, OWN, ST = self.objects(ego)
         P = np.stack([X, Y], 1)
+        vx = np.array([v.x for v in self.vehicles])
+        vy = np.array([v.y for v in self.vehicles])
+        vh = np.array([v.hd for v in self.vehicles])
+        # candidate pairs first (cheap): near, not behind, not self; then project only those
+        dx = X[None, :] - vx[:, None]
+        dy = Y[None, :] - vy[:, None]
+        fwd = dx * np.cos(vh)[:, None] + dy * np.sin(vh)[:, None]
+        cand = (dx * dx + dy * dy < (WINDOW * PATH_DS) ** 2) & (fwd > -6.0) & (OWN[None, :] != np.arange(n)[:, None])
+        I, J = np.nonzero(cand)
+        self._objs = (X, Y, H, V, L, W, OWN, ST)
+        if len(I) == 0:
+            self._last_lead_idx = np.full(n, -1)
+            return gaps, vl
+        stride = 2  # window points every 2 m; the tangent refinement below restores precision
+        Wn = WINDOW // stride
         base = np.empty(n, dtype=int)
-        Q = np.empty((n, WINDOW, 2))
-        QH = np.empty((n, WINDOW))
+        Q = np.empty((n, Wn, 2))
+        QH = np.empty((n, Wn))
         for i, veh in enumerate(self.vehicles):
             k0 = int(veh.s / PATH_DS) - WINDOW_BACK
-            idx = np.clip(np.arange(k0, k0 + WINDOW), 0, len(veh.path.xy) - 1)
+            idx = np.clip(k0 + stride * np.arange(Wn), 0, len(veh.path.xy) - 1)
             base[i] = k0
             Q[i] = veh.path.xy[idx]
             QH[i] = veh.path.hd[idx]
-        d2 = ((P[None, :, None, :] - Q[:, None, :, :]) ** 2).sum(-1)  # [n, N, W]
-        k = np.argmin(d2, axis=2)
-        ii = np.arange(n)[:, None]
-        q = Q[ii, k]
-        qh = QH[ii, k]
-        rel = P[None] - q
-        c, s = np.cos(qh), np.sin(qh)
-        s_al = (base[:, None] + k) * PATH_DS + rel[..., 0] * c + rel[..., 1] * s
-        d_lat = -rel[..., 0] * s + rel[..., 1] * c
-        s_me = np.array([v.s for v in self.vehicles])
-        d_me = np.array([v.d for v in self.vehicles])
-        l_me = np.array([v.length for v in self.vehicles])
-        w_me = np.array([v.width for v in self.vehicles])
-        half = (w_me[:, None] + W[None]) / 2 + CORRIDOR_MARGIN
-        inc = (np.abs(d_lat - d_me[:, None]) < half) | (np.abs(d_lat) < half)
-        interior = (k > 0) & (k < WINDOW - 1)
-        ahead = s_al > s_me[:, None] + 0.1
-        notself = OWN[None, :] != np.arange(n)[:, None]
-        ok = inc & interior & ahead & notself
-        gap = s_al - s_me[:, None] - (l_me[:, None] + L[None]) / 2
-        gap = np.where(ok, gap, 1e3)
-        j = np.argmin(gap, axis=1)
-        gaps = gap[np.arange(n), j]
-        v_along = V[None] * np.cos(H[None] - qh)
-        vl = np.where(gaps < 1e3, v_along[np.arange(n), j], 0.0)
-        self._last_lead_idx = np.where(gaps < 1e3, j, -1)
-        self._objs = (X, Y, H, V, L, W, OWN, ST)
+        d2 = ((P[J][:, None, :] - Q[I]) ** 2).sum(-1)  # [pairs, Wn]
+        k = np.argmin(d2, axis=1)
+        q = Q[I, k]
+        qh = QH[I, k]
+        rel = P[J] - q
+        c, sn = np.cos(qh), np.sin(qh)
+        s_al = (base[I] + stride * k) * PATH_DS + rel[:, 0] * c + rel[:, 1] * sn
+        d_lat = -rel[:, 0] * sn + rel[:, 1] * c
+        s_me = np.array([v.s for v in self.vehicles])[I]
+        d_me = np.array([v.d for v in self.vehicles])[I]
+        l_me = np.array([v.length for v in self.vehicles])[I]
+        w_me = np.array([v.width for v in self.vehicles])[I]
+        half = (w_me + W[J]) / 2 + CORRIDOR_MARGIN
+        inc = (np.abs(d_lat - d_me) < half) | (np.abs(d_lat) < half)
+        interior = (k > 0) & (k < Wn - 1)
+        ahead = s_al > s_me + 0.1
+        ok = inc & interior & ahead
+        gap_p = np.where(ok, s_al - s_me - (l_me + L[J]) / 2, 1e3)
+        v_al = V[J] * np.cos(H[J] - qh)
+        # per vehicle: the nearest gap (scatter-min over pairs)
+        order = np.lexsort((gap_p, I))
+        Is, first = np.unique(I[order], return_index=True)
+        best = order[first]
+        gaps[Is] = gap_p[best]
+        vl[Is] = np.where(gap_p[best] < 1e3, v_al[best], 0.0)
+        j = np.full(n, -1)
+        j[Is] = np.where(gap_p[best] < 1e3, J[best], -1)
+        self._last_lead_idx = j
         return gaps, vl
 
     # ------------------------------------------------------------------ intersection bookkeeping
@@ -332,12 +344,19 @@ class Traffic:
         out = []
         for veh in self.vehicles:
             front = veh.s + veh.length / 2
+            rear = veh.s - veh.length / 2
+            # connectors it occupies now (others must see it there, entered or not)
+            for cid, s0, s1 in veh.path.connectors:
+                if s0 < front - 0.3 and rear < s1 and (cid in veh.entered or not veh.yielding):
+                    ln = self.mi.lanes[cid]
+                    out.append(Approach(key=veh.id, conn=cid, dist=s0 - front, v=veh.v, length=veh.length, priority=ln.priority,
+                                        blocked_by_light=False, s_on_conn=rear - s0))
             nc = next_connector(veh.path, front, veh.entered)
             if nc is None:
                 continue
             cid, s0, s1 = nc
             dist = s0 - front
-            if dist > APPROACH_DIST + 20:
+            if dist > APPROACH_DIST + 20 or any(a.key == veh.id and a.conn == cid for a in out[-3:]):
                 continue
             blocked = self.rules.stop_for_light(cid, self.step_i, dist, veh.v) or (veh.yielding and dist > 0.5 and veh.v < 0.5 and self.rules.light(cid, self.step_i) == LIGHT_RED)
             ln = self.mi.lanes[cid]
@@ -352,7 +371,10 @@ class Traffic:
         dt = self.dt
         gaps, vlead = self.leaders(ego)
         apps = self.approaches(ego)
-        by_key = {a.key: a for a in apps}
+        by_key = {}
+        for a in apps:  # a vehicle's own decision is about the connector it has not entered yet
+            if a.key not in by_key or a.dist > by_key[a.key].dist:
+                by_key[a.key] = a
         n = len(self.vehicles)
         acc = np.zeros(n)
         for i, veh in enumerate(self.vehicles):
@@ -363,8 +385,12 @@ class Traffic:
                 v0 = min(v0, veh.p.v_cap)
             gap, vl = gaps[i], vlead[i]
             stop_gap = 1e3
+            was_yielding = veh.yielding
             veh.yielding = False
             ap = by_key.get(veh.id)
+            if ap is not None and ap.dist <= -0.3 and was_yielding and ap.conn not in veh.entered:
+                # overshot the line while stopping for someone: still not allowed in
+                ap = Approach(**{**ap.__dict__, "dist": 0.0})
             if ap is not None and ap.dist > -0.3:
                 stop = ap.blocked_by_light or self.rules.stop_for_light(ap.conn, self.step_i, ap.dist, veh.v)
                 if not stop:
@@ -428,8 +454,9 @@ class Traffic:
         if lane.is_intersection:
             return
         front = veh.s + veh.length / 2
-        nc = next_connector(veh.path, front, veh.entered)
-        near_junction = nc is not None and nc[1] - front < 40.0
+        rear = veh.s - veh.length / 2
+        # no lane changes within 40 m of a junction or while any part of the car is in one
+        near_junction = any(s0 - front < 40.0 and s1 > rear - 5.0 for _, s0, s1 in veh.path.connectors)
         dead = veh.path.dead_end and veh.path.length - front < 250.0
         if near_junction and not dead:
             return

@@ -1,4 +1,4 @@
-"""Ego vehicle: kinematic bicycle and a trajectory tracker (pure pursuit + a position/speed law).
+"""Ego vehicle: kinematic bicycle and a trajectory tracker (pure pursuit + feed-forward speed law).
 
 Both are vectorised over a batch so the expert can simulate all its proposals at once with the
 same model the closed-loop simulator uses for the ego.
@@ -46,12 +46,13 @@ class EgoState:
 
 def bicycle_step(st: EgoState, a_cmd, kappa_cmd, dt: float) -> EgoState:
     """One step of the kinematic bicycle (rear-axle reference) with actuator limits."""
-    a_cmd = np.clip(a_cmd, A_MIN, A_MAX)
+    mn, mx = np.minimum, np.maximum  # (np.clip is several times slower on small arrays)
+    a_cmd = mn(mx(a_cmd, A_MIN), A_MAX)
     # jerk limit; braking may build up faster (as a real brake system does)
-    da = np.clip(a_cmd - st.a, -3.0 * JERK_MAX * dt, JERK_MAX * dt)
+    da = mn(mx(a_cmd - st.a, -3.0 * JERK_MAX * dt), JERK_MAX * dt)
     a = st.a + da
-    d_cmd = np.clip(np.arctan(kappa_cmd * WHEELBASE), -MAX_STEER, MAX_STEER)
-    steer = st.steer + np.clip(d_cmd - st.steer, -MAX_STEER_RATE * dt, MAX_STEER_RATE * dt)
+    d_cmd = mn(mx(np.arctan(kappa_cmd * WHEELBASE), -MAX_STEER), MAX_STEER)
+    steer = st.steer + mn(mx(d_cmd - st.steer, -MAX_STEER_RATE * dt), MAX_STEER_RATE * dt)
     v0 = st.v
     v1 = np.maximum(0.0, v0 + a * dt)
     # when stopping inside the step, the effective acceleration is smaller
@@ -62,7 +63,9 @@ def bicycle_step(st: EgoState, a_cmd, kappa_cmd, dt: float) -> EgoState:
     hm = st.hd + 0.5 * dh
     x = st.x + ds * np.cos(hm)
     y = st.y + ds * np.sin(hm)
-    return EgoState(x, y, wrap(st.hd + dh), v1, np.where(v1 <= 0.0, np.maximum(a_eff, a), a), steer)
+    hd = st.hd + dh
+    hd = np.where(np.abs(hd) > np.pi, wrap(hd), hd)
+    return EgoState(x, y, hd, v1, np.where(v1 <= 0.0, np.maximum(a_eff, a), a), steer)
 
 
 def track(st: EgoState, ref: np.ndarray, dt: float = 0.1):
@@ -84,7 +87,19 @@ def track(st: EgoState, ref: np.ndarray, dt: float = 0.1):
     dy = ref[:, :, 1] - st.y[:, None]
     xl = dx * c[:, None] + dy * s[:, None]
     yl = -dx * s[:, None] + dy * c[:, None]
-    a_cmd = 2.0 * (xl[:, h] - st.v * T) / (T * T)
+    # feed-forward speed/acceleration of the reference plus feedback on speed and position:
+    # a replanning planner (reference starts at the current state) is followed without lag
+    seg = np.hypot(np.diff(ref[:, :, 0], axis=1), np.diff(ref[:, :, 1], axis=1)) / dt  # [B, N-1] m/s
+    if N >= 3:
+        v_ref = seg[:, 0]  # speed around t + 1.5 dt
+        a_ref = (seg[:, 1] - seg[:, 0]) / dt
+        e_s = xl[:, 0] - 0.5 * (st.v + v_ref) * dt  # [m] along-track error of the first point
+        a_cmd = a_ref + 1.0 * (v_ref - st.v) + 0.5 * e_s
+        # if the reference jumps (not consistent with the state), fall back to the position law
+        far = np.abs(e_s) > 2.0
+        a_cmd = np.where(far, 2.0 * (xl[:, h] - st.v * T) / (T * T), a_cmd)
+    else:
+        a_cmd = 2.0 * (xl[:, h] - st.v * T) / (T * T)
     # pure pursuit on the rear axle
     Ld = np.maximum(4.0, 0.9 * st.v)
     dist = np.hypot(xl, yl)

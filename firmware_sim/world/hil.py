@@ -1,0 +1,229 @@
+"""`lap-sim run`: the world process of the hardware-in-the-loop rig.
+
+It reads EGO_POSE (and VEHICLE_STATE for speed) from the bus, steps reactive traffic, publishes
+the sensor object list (OBJECT_LIST_HEADER, then OBJECT_GENERAL + OBJECT_EXTENDED per object)
+at 20 Hz, logs ground truth, and at the end scores the run and writes a JSON result.
+
+Timing:
+  free-running  20 Hz on monotonic deadlines; the world uses the newest ego pose; traffic steps
+                every second sensor cycle (the scenario's 10 Hz).
+  --lockstep    scenario time is driven by the ECU: every EGO_POSE frame advances it by the
+                DBC's EGO_POSE cycle (20 ms). Poses are consumed in order from a queue, so a
+                run is reproducible whatever the wall-clock speed.
+"""
+from __future__ import annotations
+
+import json
+import math
+import queue
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mapindex import map_index
+from .metrics import RunLog, score_run
+from .sensors import SensorConfig, SensorModel
+from .traffic import EgoObj, ReactiveLogTraffic
+
+SENSOR_PERIOD = 0.05  # [s] object list at 20 Hz (DBC cycle time of OBJECT_LIST_HEADER)
+POSE_PERIOD = 0.02  # [s] EGO_POSE cycle (DBC), one lockstep tick
+
+
+@dataclass
+class Pose:
+    x: float
+    y: float
+    hd: float
+    t: float  # monotonic receive time
+
+
+class BusListener:
+    """Receive thread: decodes EGO_POSE / VEHICLE_STATE, never inside the world loop."""
+
+    def __init__(self, bus, decoder):
+        self.bus = bus
+        self.dec = decoder
+        self.poses: queue.Queue = queue.Queue()
+        self.latest: Pose | None = None
+        self.speed: float | None = None
+        self.bad = 0
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, name="lap-sim-rx", daemon=True)
+
+    def start(self):
+        self._th.start()
+        return self
+
+    def stop(self):
+        self._stop.set()
+        self._th.join(2.0)
+
+    def _run(self):
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(timeout=0.1)
+            except Exception:  # noqa: BLE001 - a broken bus ends the run through the timeout
+                time.sleep(0.05)
+                continue
+            if msg is None:
+                continue
+            d = self.dec.decode_message(msg)
+            if d.name == "EGO_POSE":
+                if not d.usable:
+                    self.bad += 1
+                    continue
+                p = Pose(float(d.values["X"]), float(d.values["Y"]), float(d.values["HEADING"]), time.monotonic())
+                self.latest = p
+                self.poses.put(p)
+            elif d.name == "VEHICLE_STATE" and d.usable:
+                self.speed = float(d.values["SPEED"])
+
+
+class HILWorld:
+    """State of the world process; step() is one sensor cycle."""
+
+    def __init__(self, scn, bus, encoder, sensor: SensorModel):
+        self.scn = scn
+        self.mi = map_index(scn)
+        self.bus = bus
+        self.enc = encoder
+        self.sensor = sensor
+        lights = {tl.lane_id: tl.states for tl in scn.traffic_lights}
+        self.traffic = ReactiveLogTraffic(scn, self.mi, scn.start_step, lights)
+        self.cycle = 0
+        self.ego_rows: list = []
+        self.agent_rows: list = []
+        self.prev_pose: Pose | None = None
+        self.ego_v = scn.ego.speed
+        self.frames_sent = 0
+        self._path = self.mi.path(self.mi.extend(list(scn.route), 1e9, prefer=set(scn.route)))
+        self._s = None
+
+    def ego_obj(self, pose: Pose) -> EgoObj:
+        s, _ = self._path.project(np.array([[pose.x, pose.y]]), s_hint=self._s, window=80.0)
+        self._s = float(s[0])
+        return EgoObj(x=pose.x, y=pose.y, hd=pose.hd, v=self.ego_v, length=self.scn.ego_length, width=self.scn.ego_width,
+                      path=self._path, s=self._s)
+
+    def world_step(self, pose: Pose, speed: float | None, dt_pose: float) -> None:
+        """Advance traffic one scenario step (0.1 s) with the ego where the ECU says it is."""
+        if speed is not None:
+            self.ego_v = speed
+        elif self.prev_pose is not None and dt_pose > 0:
+            self.ego_v = math.hypot(pose.x - self.prev_pose.x, pose.y - self.prev_pose.y) / dt_pose
+        self.prev_pose = pose
+        self.ego_rows.append((pose.x, pose.y, pose.hd, self.ego_v))
+        self.agent_rows.append(self.traffic.agent_states())
+        self.traffic.step(self.ego_obj(pose))
+
+    def publish(self, pose: Pose, extrapolate: float = 0.0) -> int:
+        """One object-list cycle from ground truth through the sensor model."""
+        rows = self.traffic.agent_states()
+        if extrapolate:
+            rows = [r[:4] + (r[4] + r[7] * extrapolate, r[5] + r[8] * extrapolate) + r[6:] for r in rows]
+        objs = self.sensor.measure(self.cycle, pose.x, pose.y, pose.hd, rows, self.scn.static_objects)
+        msgs = [self.enc.message("OBJECT_LIST_HEADER", {"SENSOR_STATUS": 0, "NUM_OBJECTS": len(objs),
+                                                        "MEAS_CYCLE": self.cycle % 65536, "MEAS_LATENCY": 0.01})]
+        for i, o in enumerate(objs):
+            msgs.append(self.enc.message("OBJECT_GENERAL", {"OBJ_ID": o.obj_id, "X": o.x, "Y": o.y, "VX": o.vx, "VY": o.vy}, clamp=True))
+            msgs.append(self.enc.message("OBJECT_EXTENDED", {"OBJ_ID": o.obj_id, "OBJ_INDEX": i, "CLASS": o.cls, "LENGTH": o.length,
+                                                             "WIDTH": o.width, "HEADING": o.heading, "EXIST_PROB": o.exist_prob},
+                                         clamp=True))
+        for m in msgs:
+            self.bus.send(m)
+        self.frames_sent += len(msgs)
+        self.cycle += 1
+        return len(objs)
+
+    def result(self) -> dict:
+        if len(self.ego_rows) < 2:
+            return {"scenario": self.scn.id, "error": "fewer than two world steps: no EGO_POSE received?", "steps": len(self.ego_rows)}
+        log = RunLog.from_steps(self.scn.dt, self.ego_rows, self.agent_rows, self.scn.ego_length, self.scn.ego_width, self.scn.static_objects)
+        sc = score_run(self.scn, log, self.mi)
+        self.log = log
+        return {"scenario": self.scn.id, "type": self.scn.type, "steps": len(self.ego_rows), "sensor_cycles": self.cycle,
+                "frames_sent": self.frames_sent, **sc}
+
+
+def run_hil(a) -> int:
+    from lap_vehicle.bus import Decoder, Encoder, open_bus
+
+    from .cli import resolve_scenario
+
+    scn = resolve_scenario(a.scenario)
+    bus = open_bus(a.can)
+    enc, dec = Encoder(), Decoder()
+    world = HILWorld(scn, bus, enc, SensorModel(SensorConfig(), seed=a.seed))
+    rx = BusListener(bus, dec).start()
+    e = scn.ego
+    print(f"lap-sim run: {scn.id} on {a.can}; ego start x={e.x:.2f} y={e.y:.2f} heading={e.heading:.4f} speed={e.speed:.2f}"
+          f" ({'lockstep' if a.lockstep else 'free-running'})", flush=True)
+    steps_left = scn.num_steps - 1 - scn.start_step
+    if a.duration:
+        steps_left = min(steps_left, int(round(a.duration / scn.dt)))
+    steps = 0
+    status = "completed"
+    try:
+        if a.lockstep:
+            # every EGO_POSE = 20 ms of scenario time; sensor every 50 ms; traffic every 100 ms
+            tick = 0
+            while steps < steps_left:
+                try:
+                    pose = rx.poses.get(timeout=a.timeout)
+                except queue.Empty:
+                    status = f"no EGO_POSE for {a.timeout} s"
+                    break
+                t_ms = tick * 20
+                if t_ms % 100 == 0:
+                    world.world_step(pose, rx.speed, 0.1)
+                    steps += 1
+                if tick == 0 or t_ms // 50 != (t_ms - 20) // 50:
+                    # the first pose tick at or after each 50 ms boundary carries a sensor cycle
+                    world.publish(pose)
+                tick += 1
+        else:
+            t0 = time.monotonic()
+            deadline = t0
+            k = 0
+            last_pose_t = time.monotonic()
+            while steps < steps_left:
+                pose = rx.latest
+                now = time.monotonic()
+                if pose is None or now - pose.t > a.timeout:
+                    if now - last_pose_t > a.timeout:
+                        status = f"no EGO_POSE for {a.timeout} s"
+                        break
+                else:
+                    last_pose_t = pose.t
+                    if k % 2 == 0:
+                        world.world_step(pose, rx.speed, 0.1)
+                        steps += 1
+                        world.publish(pose)
+                    else:
+                        world.publish(pose, extrapolate=SENSOR_PERIOD)
+                    k += 1
+                deadline += SENSOR_PERIOD
+                sleep = deadline - time.monotonic()
+                if sleep > 0:
+                    time.sleep(sleep)
+                else:
+                    deadline = time.monotonic()  # overrun: skip to the next deadline
+    except KeyboardInterrupt:
+        status = "interrupted"
+    finally:
+        rx.stop()
+    res = world.result()
+    res["status"] = status
+    res["bad_ego_pose_frames"] = rx.bad
+    with open(a.json, "w") as f:
+        json.dump(res, f, indent=1, default=float)
+    if a.log and hasattr(world, "log"):
+        L = world.log
+        np.savez_compressed(a.log, ego_x=L.ego_x, ego_y=L.ego_y, ego_hd=L.ego_hd, ego_v=L.ego_v, ids=L.ids, kinds=np.array(L.kinds),
+                            ax=L.ax, ay=L.ay, ah=L.ah, avx=L.avx, avy=L.avy, al=L.al, aw=L.aw, avalid=L.avalid)
+    bus.shutdown()
+    print(f"lap-sim run: {status}; {res.get('steps', 0)} steps, score {res.get('score', float('nan')):.3f}; wrote {a.json}", flush=True)
+    return 0 if status == "completed" else 2
