@@ -26,6 +26,7 @@ DEFAULT_OUT = REPO / "checkpoints"
 def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default="small", help="paper | small | tiny")
     p.add_argument("--data", default=str(REPO / "data"), help="directory of .npz shards")
+    p.add_argument("--val-data", default=None, help="separate validation shards (default: a seed-hash split of --data)")
     p.add_argument("--out", default=None, help="checkpoint directory (default checkpoints/<config>)")
     p.add_argument("--steps", type=int, default=None, help="override the stage's step count")
     p.add_argument("--batch-size", type=int, default=None)
@@ -44,6 +45,7 @@ def _export_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dp-steps", type=int, default=10)
     p.add_argument("--dp-name", default="dp")
     p.add_argument("--only", choices=("lap", "dp"), default=None)
+    p.add_argument("--note", default="", help="free text stored in the metadata (e.g. how far training got)")
 
 
 def _cfg(args):
@@ -65,7 +67,7 @@ def _train(stage: str, args) -> dict:
     from .train import train_stage
 
     t0 = time.time()
-    res = train_stage(stage, _cfg(args), args.data, _out(args), steps=args.steps, device=args.device,
+    res = train_stage(stage, _cfg(args), args.data, _out(args), steps=args.steps, val_dir=args.val_data, device=args.device,
                       progress=not args.no_progress)
     res["wall_s"] = round(time.time() - t0, 1)
     if int(os.environ.get("RANK", "0")) == 0:
@@ -74,7 +76,8 @@ def _train(stage: str, args) -> dict:
 
 
 def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2, lap_order: int = 1,
-           lap_name: str = "lap", dp_steps: int = 10, dp_name: str = "dp", only: str | None = None) -> list[Path]:
+           lap_name: str = "lap", dp_steps: int = 10, dp_name: str = "dp", only: str | None = None,
+           note: str = "") -> list[Path]:
     from .dpm_solver import DPMSolver
     from .export import LAPSampler, WaypointSampler, build_metadata, save_artifact
     from .train import load_stage
@@ -94,6 +97,7 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
         mod = LAPSampler(lap, vae, solver, proposals, lap_cfg.lap.cfg_scale, lap_cfg.lap.temperature)
         meta = build_metadata("lap", mod, lap_ck["config"], lap_ck["data_fingerprint"],
                               {"vae": vae_ck.get("metrics", {}), "lap": lap_ck.get("metrics", {})}, trained(vae_ck, lap_ck))
+        meta["note"] = note
         written.append(save_artifact(mod, art_dir / f"{lap_name}.pt", meta))
     if only in (None, "dp"):
         dp, dp_cfg, dp_ck = load_stage(ckpt_dir, "teacher")
@@ -101,6 +105,7 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
         mod = WaypointSampler(dp, solver, proposals, dp_cfg.teacher.noise_scale)
         meta = build_metadata("diffusion-planner", mod, dp_ck["config"], dp_ck["data_fingerprint"],
                               {"teacher": dp_ck.get("metrics", {})}, trained(dp_ck))
+        meta["note"] = note
         written.append(save_artifact(mod, art_dir / f"{dp_name}.pt", meta))
     for p in written:
         print(f"wrote {p} ({p.stat().st_size / 1e6:.1f} MB)")
@@ -125,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "export":
         ck = Path(args.ckpt) if args.ckpt else DEFAULT_OUT / args.config
         export(ck, Path(args.art_out), args.proposals, args.lap_steps, args.lap_order, args.lap_name, args.dp_steps,
-               args.dp_name, args.only)
+               args.dp_name, args.only, args.note)
         return 0
     stage = {"train-vae": "vae", "train-teacher": "teacher", "train": "lap"}.get(args.cmd)
     if stage:
@@ -135,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         _train(st, args)
     if int(os.environ.get("RANK", "0")) == 0:
         export(Path(args.ckpt) if args.ckpt else _out(args), Path(args.art_out), args.proposals, args.lap_steps,
-               args.lap_order, args.lap_name, args.dp_steps, args.dp_name, args.only)
+               args.lap_order, args.lap_name, args.dp_steps, args.dp_name, args.only, args.note)
     return 0
 
 

@@ -65,8 +65,8 @@ def get_config(name: str) -> Config:
         # VAE: the paper's 3 blocks x 128 x 4 heads, but 4 waypoints per token (20 tokens, not 80)
         # so it trains on 2 CPU cores; the paper config keeps one token per waypoint.
         return _make("small", 128, 4, 3, 64, 2, VAEConfig(patch=4), TrainConfig(
-            batch_size=32, steps=3000, vae_steps=3000, teacher_steps=2500, lap_steps=2500, warmup_steps=100,
-            val_every=250, ckpt_every=250, lr=1e-3))
+            batch_size=32, steps=1000, vae_steps=1500, teacher_steps=1000, lap_steps=700, warmup_steps=50,
+            val_every=100, ckpt_every=100, lr=1e-3))
     if name == "tiny":
         return _make("tiny", 32, 2, 2, 16, 1, VAEConfig(n_embd=32, n_head=2, n_layer=1, patch=4), TrainConfig(
             batch_size=8, steps=4, warmup_steps=1, val_every=2, val_batches=1, ckpt_every=2))

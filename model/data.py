@@ -1,15 +1,17 @@
 """Training data: shards of build_features + build_targets samples, split by scenario seed.
 
 A shard is an `.npz` file holding every key of FEATURE_SHAPES and TARGET_SHAPES stacked along a
-leading sample axis, plus `scenario_seed` [N] int64 (the generator seed of the scenario each sample
-came from). Extra keys are ignored. The split is by seed (a hash of it), so no scenario has samples
-in both train and validation.
+leading sample axis, plus `scenario_seed` [N] int64 or `scenario_id` [N] str (what `lap-sim
+gen-data` writes) naming the scenario each sample came from. Extra keys are ignored. The split is
+by a hash of the scenario, so no scenario has samples in both train and validation; with a
+separate validation directory (`--val-data`, e.g. gen-data's own val split) that one is used whole.
 
 Loading is sharded: rank r of W reads shards r, r+W, ... (DDP), one or two shards in memory at a
 time, rows shuffled within a small pool of shards. Nothing is held for the whole data set.
 """
 from __future__ import annotations
 
+import zlib
 from pathlib import Path
 from typing import Dict, Iterator, List
 
@@ -46,9 +48,17 @@ def load_shard(path: Path, split: str) -> Dict[str, np.ndarray]:
         if missing:
             raise KeyError(f"{path}: shard lacks {missing}")
         n = z["target"].shape[0]
-        seeds = z["scenario_seed"] if "scenario_seed" in z.files else np.zeros(n, dtype=np.int64)
-        val = is_validation_seed(seeds)
-        keep = val if split == "val" else ~val
+        if split == "all":
+            keep = np.ones(n, dtype=bool)
+        else:
+            if "scenario_seed" in z.files:
+                seeds = z["scenario_seed"].reshape(-1)
+            elif "scenario_id" in z.files:  # lap-sim gen-data: "<type>-<seed>" per sample
+                seeds = np.array([zlib.crc32(str(s).encode()) for s in z["scenario_id"]], dtype=np.int64)
+            else:  # no per-sample id: split whole shards by a hash of the file name
+                seeds = np.full(n, zlib.crc32(path.name.encode()), dtype=np.int64)
+            val = is_validation_seed(seeds)
+            keep = val if split == "val" else ~val
         return {k: z[k][keep] for k in KEYS}
 
 
@@ -64,18 +74,24 @@ class ShardLoader:
     """Endless shuffled batches from this rank's shards (train) or a fixed list of batches (val)."""
 
     def __init__(self, root: str | Path, batch_size: int, split: str = "train", rank: int = 0,
-                 world_size: int = 1, seed: int = 0, pool: int = 2):
-        self.files = shard_files(root)
-        self.mine = self.files[rank::world_size] or self.files  # fewer shards than ranks: share
+                 world_size: int = 1, seed: int = 0, pool: int = 2, refresh: bool = False):
+        self.root, self.rank, self.world_size, self.refresh = Path(root), rank, world_size, refresh
+        self._scan()
         self.batch_size = batch_size
         self.split = split
         self.seed = seed + 1000 * rank
         self.pool = pool
 
+    def _scan(self) -> None:
+        self.files = shard_files(self.root)
+        self.mine = self.files[self.rank :: self.world_size] or self.files  # fewer shards than ranks: share
+
     def __iter__(self) -> Iterator[Dict[str, torch.Tensor]]:
         rng = np.random.default_rng(self.seed)
         epoch = 0
         while True:
+            if self.refresh and epoch > 0:  # pick up shards a running generator has added since
+                self._scan()
             order = rng.permutation(len(self.mine))
             produced = False
             for i in range(0, len(order), self.pool):
@@ -92,22 +108,24 @@ class ShardLoader:
             epoch += 1
 
     def fixed_batches(self, n_batches: int) -> List[Dict[str, torch.Tensor]]:
-        """The first n batches in file order (deterministic; used for validation)."""
-        out: List[Dict[str, torch.Tensor]] = []
+        """n deterministic batches spread over all shards (validation: every scenario counts)."""
+        want = n_batches * self.batch_size
+        per_file = max(1, -(-want // len(self.files)))
         buf: Dict[str, list] = {k: [] for k in KEYS}
-        have = 0
         for f in self.files:
             part = load_shard(f, self.split)
+            n = part["target"].shape[0]
+            if n == 0:
+                continue
+            idx = np.linspace(0, n - 1, min(n, per_file)).round().astype(int)
             for k in KEYS:
-                buf[k].append(part[k])
-            have += part["target"].shape[0]
-            if have >= n_batches * self.batch_size:
-                break
-        data = {k: np.concatenate(v) for k, v in buf.items()}
+                buf[k].append(part[k][idx])
+        if not buf["target"]:
+            return []
+        data = {k: np.concatenate(v)[:want] for k, v in buf.items()}
         n = data["target"].shape[0]
-        for s in range(0, min(n, n_batches * self.batch_size), self.batch_size):
-            out.append(to_torch({k: v[s : s + self.batch_size] for k, v in data.items()}))
-        return out
+        return [to_torch({k: v[s : s + self.batch_size] for k, v in data.items()})
+                for s in range(0, n - self.batch_size + 1, self.batch_size)] or [to_torch(data)]
 
     def count(self) -> int:
         return sum(load_shard(f, self.split)["target"].shape[0] for f in self.files)

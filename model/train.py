@@ -226,8 +226,10 @@ def latent_std(vae: TrajectoryVAE, loader_iter, n_batches: int) -> float:
 
 # ----------------------------------------------------------------------------- the loop
 def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Path, steps: int | None = None,
-                device: str = "cpu", progress: bool = True, log: Callable[[str], None] = print) -> dict:
+                val_dir: str | Path | None = None,
+                device: str = "cpu", progress: bool = True, log: Callable[[str], None] | None = None) -> dict:
     assert stage in STAGES
+    log = log or (lambda msg: print(msg, flush=True))
     out_dir = Path(out_dir)
     distributed = maybe_init_distributed(device)
     rank, world = dist_info()
@@ -244,9 +246,12 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
     files = shard_files(data_dir)
     fingerprint = fingerprint_files(files)
 
-    train_loader = ShardLoader(data_dir, tc.batch_size, "train", rank, world, seed=tc.seed)
+    train_loader = ShardLoader(data_dir, tc.batch_size, "train", rank, world, seed=tc.seed, refresh=True)
     it = iter(train_loader)
-    val_batches = ShardLoader(data_dir, tc.batch_size, "val").fixed_batches(tc.val_batches)
+    if val_dir:
+        val_batches = ShardLoader(val_dir, tc.batch_size, "all").fixed_batches(tc.val_batches)
+    else:
+        val_batches = ShardLoader(data_dir, tc.batch_size, "val").fixed_batches(tc.val_batches)
     if not val_batches:
         log("warning: no validation samples (all seeds hashed to train); validating on train batches")
         val_batches = ShardLoader(data_dir, tc.batch_size, "train").fixed_batches(tc.val_batches)
@@ -300,6 +305,7 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
     def save(final: bool, metrics: dict | None = None):
         if rank != 0:
             return
+        fingerprint = fingerprint_files(shard_files(data_dir))  # the shards present now
         state = {"stage": stage, "config": config_to_dict(cfg), "model": model.state_dict(), "ema": ema.state_dict(),
                  "opt": opt.state_dict(), "step": step, "history": history, "rng": torch.get_rng_state(),
                  "data_fingerprint": fingerprint, "world_size": world}
@@ -335,6 +341,12 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
         if step % tc.ckpt_every == 0 or step == total:
             save(final=step == total, metrics=metrics)
     bar.close()
+    if not history or history[-1]["step"] != step or not (out_dir / f"{stage}.pt").exists():
+        # nothing ran (a finished or stopped-early run resumed with --steps <its step>): finalise
+        metrics = validate(stage, ema, val_batches, device, aux) if rank == 0 else {}
+        if rank == 0:
+            history.append({"step": step, "wall_s": 0.0, **metrics})
+        save(final=True, metrics=metrics)
     result = {"stage": stage, "step": step, "metrics": metrics, "out": str(out_dir), "world_size": world}
     if distributed:
         # the ranks must hold identical weights after every step; prove it at the end

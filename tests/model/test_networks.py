@@ -10,7 +10,7 @@ from model.dpm_solver import DPMSolver
 from model.export import LAPSampler, WaypointSampler, noise_shape
 from model.train import LatentTargets, vae_batch
 
-from .conftest import inputs_of
+from model_test_utils import inputs_of
 
 
 def samplers(models, k=2):
@@ -106,7 +106,7 @@ def _one_step_reduces(model, loss_fn, lr=1e-3):
     torch.manual_seed(123)  # same t, noise and dropout draws
     with torch.no_grad():
         l1, _ = loss_fn()
-    assert float(l1) < float(l0), (float(l0), float(l1))
+    assert float(l1) < float(l0.detach()), (float(l0.detach()), float(l1))
 
 
 def test_one_step_reduces_loss(tiny_models, scene_batch):

@@ -1,0 +1,119 @@
+"""TorchScript export: eager/script parity, metadata, version check, torch-only loading."""
+import json
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from lap_vehicle.features import FEATURE_SHAPES, FEATURE_SPEC_VERSION
+from lap_vehicle.planner_artifact import ArtifactError, load_planner, read_metadata
+from model.dpm_solver import DPMSolver
+from model.export import METADATA_FILE, LAPSampler, WaypointSampler, build_metadata, noise_shape, save_artifact, script
+from model_test_utils import batch_of, inputs_of, scenes
+
+
+@pytest.fixture(scope="module")
+def modules(tiny_models):
+    vae, teacher, lap = tiny_models
+    return {
+        "lap_o1s2": LAPSampler(lap, vae, DPMSolver(2, 1), 3),
+        "lap_o2s2_cfg": LAPSampler(lap, vae, DPMSolver(2, 2), 2, cfg_scale=2.0),
+        "dp": WaypointSampler(teacher, DPMSolver(10, 2, multistep=True), 2),
+    }
+
+
+@pytest.fixture(scope="module")
+def artifacts(modules, tmp_path_factory, tiny_cfg):
+    from model.configs import config_to_dict
+
+    d = tmp_path_factory.mktemp("art")
+    out = {}
+    for name in ("lap_o1s2", "dp"):
+        m = modules[name]
+        meta = build_metadata(name, m, config_to_dict(tiny_cfg), "sha256:test", {"loss": 1.0}, {})
+        out[name] = save_artifact(m, d / f"{name}.pt", meta)
+    return out
+
+
+def test_eager_vs_torchscript_parity_on_20_scenes(modules):
+    samples = scenes(20, seed=7)  # occupancy sweeps 0 ... 40 agents, 0 ... 6 static objects
+    for name, m in modules.items():
+        sm = script(m)
+        for i in range(0, 20, 5):  # batches of 5 scenes, each a different mix
+            f = inputs_of(batch_of(samples[i : i + 5]))
+            torch.manual_seed(i)
+            n = torch.randn(noise_shape(m, 5))
+            with torch.no_grad():
+                a, b = m(f, n)["trajectories"], sm(f, n)["trajectories"]
+            assert float((a - b).abs().max()) <= 1e-4, name
+        f1 = inputs_of(batch_of(samples[:1]))  # batch 1 and internal noise work too
+        assert sm(f1)["trajectories"].shape[0] == 1
+
+
+def test_artifact_metadata(artifacts):
+    meta = read_metadata(artifacts["lap_o1s2"])
+    assert meta["feature_spec_version"] == FEATURE_SPEC_VERSION
+    assert meta["sampler"]["steps"] == 2 and meta["sampler"]["order"] == 1 and meta["num_proposals"] == 3
+    assert {k: v["shape"][1:] for k, v in meta["inputs"].items()} == {k: list(s) for k, (s, _) in FEATURE_SHAPES.items()}
+    assert meta["outputs"]["trajectories"]["shape"] == ["B", 3, 11, 80, 4]
+    assert meta["data_fingerprint"] == "sha256:test" and meta["validation"] == {"loss": 1.0}
+    assert meta["config"]["lap"]["latent_dim"] == 10
+    art = load_planner(artifacts["dp"])
+    assert art.metadata["sampler"]["solver"] == "dpm-solver++(2M)"
+    out = art.plan({k: v for k, v in scenes(1)[0].items()})
+    assert out["trajectories"].shape == (2, 11, 80, 4)
+
+
+def test_mismatched_feature_version_is_rejected(artifacts, tmp_path):
+    with pytest.raises(ArtifactError, match="feature spec"):
+        load_planner(artifacts["lap_o1s2"], expected_feature_version="lap-features-0")
+    # an artifact whose metadata says another version, loaded by this runtime
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        files = {METADATA_FILE: ""}
+        m = torch.jit.load(str(artifacts["lap_o1s2"]), _extra_files=files)
+        meta = json.loads(files[METADATA_FILE])
+        meta["feature_spec_version"] = "lap-features-999"
+        bad = tmp_path / "bad.pt"
+        torch.jit.save(m, str(bad), _extra_files={METADATA_FILE: json.dumps(meta)})
+    with pytest.raises(ArtifactError, match="lap-features-999"):
+        load_planner(bad)
+    with pytest.raises(ArtifactError, match="no such"):
+        load_planner(tmp_path / "missing.pt")
+
+
+def test_loads_with_only_torch(artifacts):
+    code = (
+        "import sys, torch\n"
+        f"m = torch.jit.load({str(artifacts['lap_o1s2'])!r})\n"
+        "shapes = " + repr({k: (s, d) for k, (s, d) in FEATURE_SHAPES.items()}) + "\n"
+        "f = {k: (torch.zeros(1, *s, dtype=torch.bool) if d == 'bool' else torch.zeros(1, *s)) for k, (s, d) in shapes.items()}\n"
+        "out = m(f)\n"
+        "assert out['trajectories'].shape == (1, 3, 11, 80, 4)\n"
+        "assert not [n for n in sys.modules if n.split('.')[0] in ('model', 'lap_vehicle')]\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env={"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"}, cwd="/")
+    assert r.returncode == 0, r.stderr
+
+
+def test_loader_imports_no_model_code():
+    code = "import sys, lap_vehicle.planner_artifact\nassert not [n for n in sys.modules if n.split('.')[0] == 'model'], 'model imported'"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+
+
+def test_loader_hides_only_the_torchscript_deprecation(artifacts):
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        load_planner(artifacts["lap_o1s2"])
+    assert not [x for x in w if "torch.jit" in str(x.message)]
+    with warnings.catch_warnings(record=True) as w:  # and the filter does not outlive the call
+        warnings.simplefilter("always")
+        with warnings.catch_warnings():
+            pass
+        torch.jit.load(str(artifacts["lap_o1s2"]))
+    assert [x for x in w if issubclass(x.category, FutureWarning)]

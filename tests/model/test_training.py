@@ -1,0 +1,81 @@
+"""The training CLI end to end on a tiny config: train-all, resume, export; 2-process DDP on CPU."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lap_vehicle.planner_artifact import load_planner
+from model.cli import main
+from model.data import ShardLoader, is_validation_seed, write_shard
+from model.synthetic import random_sample
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    d = tmp_path_factory.mktemp("shards")
+    rng = np.random.default_rng(0)
+    for s in range(4):
+        write_shard(d / f"shard_{s}.npz", [random_sample(rng) for _ in range(16)], list(range(s * 16, s * 16 + 16)))
+    return d
+
+
+def test_split_by_seed_is_deterministic_and_disjoint(shards):
+    seeds = np.arange(10_000)
+    v = is_validation_seed(seeds)
+    assert 0.07 < v.mean() < 0.13 and np.array_equal(v, is_validation_seed(seeds))
+    tr, va = ShardLoader(shards, 4, "train"), ShardLoader(shards, 4, "val")
+    assert tr.count() + va.count() == 64
+    a, b = ShardLoader(shards, 4, "train", rank=0, world_size=2), ShardLoader(shards, 4, "train", rank=1, world_size=2)
+    assert not set(a.mine) & set(b.mine)
+
+
+def test_train_all_resume_and_export(shards, tmp_path):
+    out, art = tmp_path / "ck", tmp_path / "art"
+    args = ["--config", "tiny", "--data", str(shards), "--out", str(out), "--no-progress"]
+    assert main(["train-all", *args, "--artifacts", str(art)]) == 0
+    for st in ("vae", "teacher", "lap"):
+        ck = torch.load(out / f"{st}.pt", weights_only=False)
+        assert ck["step"] == 4 and ck["config"]["name"] == "tiny" and ck["metrics"]
+    assert main(["train-vae", *args, "--steps", "6"]) == 0  # resumes from step 4
+    ck = torch.load(out / "vae.ckpt", weights_only=False)
+    assert ck["step"] == 6 and [h["step"] for h in ck["history"]] == [2, 4, 6]
+    for name in ("lap", "dp"):
+        a = load_planner(art / f"{name}.pt")
+        assert a.metadata["data_fingerprint"].startswith("sha256:") and a.metadata["training"]
+        assert a.metadata["config"]["name"] == "tiny"
+
+
+def test_ddp_two_processes_stay_in_sync(shards, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "model.cli",
+           "train-teacher", "--config", "tiny", "--data", str(shards), "--out", str(out), "--steps", "3", "--no-progress"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env, cwd=REPO)
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "teacher.ddp.json").read_text())
+    assert res["world_size"] == 2 and res["step"] == 3
+    a, b = res["rank_checksums"]
+    assert a == b, res  # bitwise identical weights on both ranks
+
+
+def test_reads_gen_data_shards_with_scenario_ids(tmp_path):
+    # lap-sim gen-data writes `scenario_id` strings ("<type>-<seed>"), compressed, plus extra keys
+    from model.data import KEYS
+
+    rng = np.random.default_rng(1)
+    samples = [random_sample(rng) for _ in range(40)]
+    arrays = {k: np.stack([s[k] for s in samples]) for k in KEYS}
+    arrays["scenario_id"] = np.array([f"follow_lead-{i // 4}" for i in range(40)])
+    arrays["ego_pose"] = np.zeros((40, 3), np.float32)
+    np.savez_compressed(tmp_path / "shard_000000.npz", **arrays)
+    tr, va = ShardLoader(tmp_path, 4, "train"), ShardLoader(tmp_path, 4, "val")
+    assert tr.count() + va.count() == 40 and ShardLoader(tmp_path, 4, "all").count() == 40
+    batch = next(iter(tr))
+    assert batch["lanes"].dtype == torch.float32 and batch["lanes_mask"].dtype == torch.bool
