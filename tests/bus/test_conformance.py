@@ -9,6 +9,7 @@ import can
 import pytest
 
 from lap_vehicle.bus import Decoder, E2EStatus, Encoder, open_bus, socketcan_available
+from bus_helpers import receive
 from lap_vehicle.bus.hub import JOIN_HOLD_S, HubThread
 
 
@@ -46,15 +47,6 @@ def pair(request):
         hub.stop()
 
 
-def _receive(bus, n, timeout=5.0):
-    out, deadline = [], time.monotonic() + timeout
-    while len(out) < n and time.monotonic() < deadline:
-        msg = bus.recv(0.2)
-        if msg is not None:
-            out.append(msg)
-    return out
-
-
 def test_all_lengths_and_id_kinds_arrive_in_order(pair):
     a, b = pair
     sent = [can.Message(arbitration_id=0x100 + n, data=bytes(range(n)), is_extended_id=False)
@@ -63,7 +55,7 @@ def test_all_lengths_and_id_kinds_arrive_in_order(pair):
              can.Message(arbitration_id=0x000, data=b"\xff" * 8, is_extended_id=False)]
     for msg in sent:
         a.send(msg)
-    got = _receive(b, len(sent))
+    got = receive(b, len(sent))
     assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in got] == \
         [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in sent]
 
@@ -74,7 +66,7 @@ def test_e2e_stream_arrives_ok(pair):
     for i in range(200):
         a.send(encoder.message("VEHICLE_STATE", {"ENGAGED": 1, "STANDSTILL": 0, "FAULT": 0,
                                                  "SPEED": i * 0.1, "ACCEL": 0.5, "CURVATURE": 0.0}))
-    got = _receive(b, 200)
+    got = receive(b, 200)
     statuses = [decoder.decode_message(m).status for m in got]
     assert statuses == [E2EStatus.OK] * 200
 
@@ -83,5 +75,5 @@ def test_burst_of_1000_frames_is_not_lost(pair):
     a, b = pair
     for i in range(1000):
         a.send(can.Message(arbitration_id=0x321, data=i.to_bytes(2, "little"), is_extended_id=False))
-    got = _receive(b, 1000, timeout=20)
+    got = receive(b, 1000, timeout=20)
     assert [int.from_bytes(m.data, "little") for m in got] == list(range(1000))

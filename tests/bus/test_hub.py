@@ -11,6 +11,7 @@ import can
 import pytest
 
 from lap_vehicle.bus import open_bus
+from bus_helpers import receive
 from lap_vehicle.bus.hub import JOIN_HOLD_S
 
 PEER = Path(__file__).with_name("peer.py")
@@ -28,16 +29,6 @@ def _raw_client(port, channel=b"vcan0", rawmode=True):
     return sock
 
 
-def _recv_frames(bus, n, timeout=5.0):
-    out = []
-    deadline = time.monotonic() + timeout
-    while len(out) < n and time.monotonic() < deadline:
-        msg = bus.recv(0.2)
-        if msg is not None:
-            out.append(msg)
-    return out
-
-
 def test_python_can_clients_exchange_frames(hub):
     a, b = open_bus(hub.spec()), open_bus(hub.spec())
     try:
@@ -47,7 +38,7 @@ def test_python_can_clients_exchange_frames(hub):
                 can.Message(arbitration_id=0x1ABCDEF0, data=b"\x01", is_extended_id=True)]
         for msg in sent:
             a.send(msg)
-        got = _recv_frames(b, 3)
+        got = receive(b, 3)
         assert [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in got] == \
             [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in sent]
         assert a.recv(0.2) is None  # a sender does not hear itself, as on SocketCAN
@@ -69,7 +60,7 @@ def test_frames_right_after_join_do_not_break_the_handshake(hub):
         assert len(joined) >= 3
         time.sleep(JOIN_HOLD_S + 0.05)
         sender.sendall(b"< send 100 1 bb >")
-        assert all(_recv_frames(bus, 1) for bus in joined)
+        assert all(receive(bus, 1) for bus in joined)
     finally:
         for bus in joined:
             bus.shutdown()
@@ -91,7 +82,7 @@ def test_malformed_commands_get_errors_and_hub_survives(hub):
         assert replies.count(b"< error") >= 10
         assert hub.hub.stats.malformed >= 10
         sock.sendall(b"< send 321 2 de ad >")
-        got = _recv_frames(listener, 1)
+        got = receive(listener, 1)
         assert got and got[0].arbitration_id == 0x321 and bytes(got[0].data) == b"\xde\xad"
     finally:
         sock.close()
@@ -106,7 +97,7 @@ def test_commands_split_across_reads_and_packed_in_one(hub):
         sock.sendall(b"< send 101 1 01 >< send 102 1 02 >< se")
         time.sleep(0.05)
         sock.sendall(b"nd 103 1 03 >")
-        got = _recv_frames(listener, 3)
+        got = receive(listener, 3)
         assert [m.arbitration_id for m in got] == [0x101, 0x102, 0x103]
     finally:
         sock.close()
@@ -154,7 +145,7 @@ def test_abrupt_disconnects(hub):
     try:
         time.sleep(JOIN_HOLD_S + 0.05)
         a.send(can.Message(arbitration_id=0x55, data=b"\x01", is_extended_id=False))
-        assert _recv_frames(b, 1)
+        assert receive(b, 1)
     finally:
         a.shutdown()
         b.shutdown()
@@ -167,7 +158,7 @@ def test_channels_are_isolated(hub):
         time.sleep(JOIN_HOLD_S + 0.05)
         a.send(can.Message(arbitration_id=0x10, data=b"", is_extended_id=False))
         c.send(can.Message(arbitration_id=0x11, data=b"", is_extended_id=False))
-        got = _recv_frames(b, 2, timeout=1.0)
+        got = receive(b, 2, timeout=1.0)
         assert [m.arbitration_id for m in got] == [0x11]
     finally:
         for bus in (a, b, c):
