@@ -157,9 +157,22 @@ def test_lap_rig_reports_a_child_crash(tmp_path):
     proc = _start_rig(tmp_path)
     run_dir = tmp_path / RIG_SCENARIO.rsplit("-", 1)[0]
     seen: set[int] = set()
-    _watch(proc, seen, until=lambda: _log_says(run_dir, "lap-sim", "lap-sim run:"))
+
+    def ecu_pids() -> list[int]:
+        out = []
+        for pid in _children_of(proc.pid):
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as handle:
+                    if b"lap-ecu" in handle.read():
+                        out.append(pid)
+            except OSError:
+                pass  # exited between the listing and the read
+        return out
+
+    # The rig starts the world before the ECU: wait for both, not just the world's banner.
+    _watch(proc, seen, until=lambda: _log_says(run_dir, "lap-sim", "lap-sim run:") and bool(ecu_pids()))
     # The ECU dies under the rig (SIGKILL from outside, as a segfault would end it).
-    ecu = [p for p in _children_of(proc.pid) if "lap-ecu" in open(f"/proc/{p}/cmdline", "rb").read().decode(errors="replace")]
+    ecu = ecu_pids()
     assert ecu, "no lap-ecu process found"
     os.kill(ecu[0], signal.SIGKILL)
     _watch(proc, seen, timeout_s=60)

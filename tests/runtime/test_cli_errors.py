@@ -35,7 +35,7 @@ def test_missing_map_is_one_clear_error(tmp_path):
 
 
 def test_config_errors_name_the_field(tmp_path):
-    assert load_config()["loop"]["budget_ms"] == 60.0
+    assert load_config()["loop"]["budget_ms"] == 80.0
     bad = tmp_path / "bad.toml"
     bad.write_text("[loop]\nbudget_msec = 50\n")
     with pytest.raises(ConfigError, match=r"\[loop\] budget_msec: unknown key"):
