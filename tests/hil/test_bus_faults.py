@@ -82,7 +82,13 @@ def assert_bounded_stop(log, t_fault: float):
     assert np.abs(k["jerk_ecu"]).max() <= ECU_JERK_LIMIT + 0.2, np.abs(k["jerk_ecu"]).max()
     settled = log.kinematics(t_from=t_fault + LON_SETTLE_S)
     assert np.abs(settled["jerk_ecu"]).max() <= SAFE_STOP_JERK_BOUND + 0.2, np.abs(settled["jerk_ecu"]).max()
-    assert np.all(np.diff(k["speed"]) <= 0.011), "speed rose during the safe stop"  # 1 LSB = 0.01 m/s
+    # Entered while accelerating, the speed keeps rising until the lagged acceleration crosses
+    # zero: by at most a0 over the actuator's settle time plus a0^2 / (2 jerk) of the ramp down.
+    a0 = max(float(k["accel"][0]), 0.0)
+    rise_bound = a0 * LON_SETTLE_S + a0 ** 2 / (2 * SAFE_STOP_JERK_BOUND * 0.8) + 0.02
+    assert k["speed"].max() - k["speed"][0] <= rise_bound, (k["speed"].max() - k["speed"][0], rise_bound)
+    braking = int(np.argmax(k["accel"] <= 0.0))
+    assert np.all(np.diff(k["speed"][braking:]) <= 0.011), "speed rose during the safe stop"  # 1 LSB = 0.01 m/s
     assert k["speed"][-1] == 0.0
 
 

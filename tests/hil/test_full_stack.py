@@ -226,9 +226,10 @@ def test_sensor_dropout_one_second(tmp_path, bus_spec):
 
 @needs_stack
 @pytest.mark.xfail(strict=False, reason=(
-    "known limitation: at the hub's maximum rate (~130k frames/s) python-can's socketcand client "
-    "in lap-vehicle spends a core parsing the flood, its inputs go stale and it disengages; needs "
-    "receive filtering before Python (hub-side per-client filters or SocketCAN kernel filters)"))
+    "known limitation: passes on an idle machine, fails when other processes load the CPU: at the "
+    "hub's maximum rate (~130k frames/s) python-can's socketcand client in lap-vehicle spends a core "
+    "parsing the flood, its inputs go stale and it disengages; needs receive filtering before Python "
+    "(hub-side per-client filters, or SocketCAN kernel filters)"))
 def test_flood_planner_holds_deadlines(bench, tmp_path):
     """Unknown IDs at the full rate of the contract's 500 kbit/s bus for 3 s while the stack
     drives: the ECU is unaffected and the planner's watchdog shows no deadline miss."""
