@@ -15,7 +15,6 @@ from dataclasses import dataclass, field
 from typing import Callable, Mapping
 
 import can
-import cantools.database
 
 from .dbc import COUNTER_SIGNAL, CRC_SIGNAL, MessageSpec, load_database, message_specs
 from .e2e import COUNTER_MODULO, E2EStatus, classify_counter, frame_crc
@@ -75,10 +74,9 @@ class Encoder:
     def message(self, name: str, values: Mapping[str, float], *, clamp: bool = False,
                 timestamp: float = 0.0) -> can.Message:
         """A python-can Message ready for `bus.send()`."""
-        spec = self._specs[name] if name in self._specs else None
-        data = self.encode(name, values, clamp=clamp)
-        return can.Message(arbitration_id=spec.frame_id, data=data, is_extended_id=False,
-                           timestamp=timestamp)
+        data = self.encode(name, values, clamp=clamp)  # raises first for an unknown name
+        return can.Message(arbitration_id=self._specs[name].frame_id, data=data,
+                           is_extended_id=False, timestamp=timestamp)
 
 
 @dataclass
@@ -211,6 +209,3 @@ class FreshnessMonitor:
         names = self.timeout_s if names is None else names
         return [name for name in names if self.is_stale(name)]
 
-
-def database() -> cantools.database.can.Database:
-    return load_database()
