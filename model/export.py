@@ -61,6 +61,13 @@ class _VAEDecoder(nn.Module):
         return traj * self.traj_std + self.traj_mean
 
 
+def _per_proposal(K: int, scene: torch.Tensor, scene_mask: torch.Tensor, route: torch.Tensor,
+                  agent_mask: torch.Tensor, init_n: torch.Tensor):
+    """The scene context once per proposal: the encoder ran once, the K samples share it."""
+    return (scene.repeat_interleave(K, 0), scene_mask.repeat_interleave(K, 0), route.repeat_interleave(K, 0),
+            agent_mask.repeat_interleave(K, 0), init_n.repeat_interleave(K, 0))
+
+
 class LAPSampler(nn.Module):
     """Scene features -> K LAP proposals [B, K, 1+M, 80, 4] (ego frame, metres, cos/sin)."""
 
@@ -99,11 +106,7 @@ class LAPSampler(nn.Module):
         use_route = torch.ones(B, dtype=torch.bool, device=ego.device)
         scene, scene_mask, route, agent_mask, init_n = self.planner.context(inputs, use_route)
         null_route = self.planner.null_route.unsqueeze(0).expand(B * K, route.shape[1])
-        scene = scene.repeat_interleave(K, 0)
-        scene_mask = scene_mask.repeat_interleave(K, 0)
-        route = route.repeat_interleave(K, 0)
-        agent_mask_k = agent_mask.repeat_interleave(K, 0)
-        init_n = init_n.repeat_interleave(K, 0)
+        scene, scene_mask, route, agent_mask_k, init_n = _per_proposal(K, scene, scene_mask, route, agent_mask, init_n)
         if noise is None:
             x = torch.randn(B * K, self.A, self.L, dtype=ego.dtype, device=ego.device) * self.temperature
         else:
@@ -153,11 +156,7 @@ class WaypointSampler(nn.Module):
         K = self.K
         use_route = torch.ones(B, dtype=torch.bool, device=ego.device)
         scene, scene_mask, route, agent_mask, init_n = self.planner.context(inputs, use_route)
-        scene = scene.repeat_interleave(K, 0)
-        scene_mask = scene_mask.repeat_interleave(K, 0)
-        route = route.repeat_interleave(K, 0)
-        agent_mask_k = agent_mask.repeat_interleave(K, 0)
-        init_n = init_n.repeat_interleave(K, 0)
+        scene, scene_mask, route, agent_mask_k, init_n = _per_proposal(K, scene, scene_mask, route, agent_mask, init_n)
         shape = [B * K, self.A, 1 + self.T, 4]
         if noise is None:
             x = torch.randn(shape, dtype=ego.dtype, device=ego.device) * self.noise_scale
