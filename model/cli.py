@@ -5,6 +5,7 @@
     lap-model train         --config small --data data/ --out checkpoints/small
     lap-model train-all     --config small --data data/ --out checkpoints/small   (all three + export)
     lap-model export        --ckpt checkpoints/small --artifacts model/artifacts
+    lap-model results       --set test56 --val-data data/val4k   (model/RESULTS.md)
 
 Stages resume from <out>/<stage>.ckpt when it exists. Under `torchrun --nproc_per_node N` the
 training commands run DistributedDataParallel (gloo on CPU, nccl with --device cuda).
@@ -113,6 +114,11 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["results"]:  # its own parser (model/results.py)
+        from .results import main as results_main
+
+        return results_main(argv[1:])
     ap = argparse.ArgumentParser(prog="lap-model", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     for name, help_ in (("train-vae", "stage 1: trajectory VAE"), ("train-teacher", "waypoint-space teacher / baseline"),
@@ -125,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("export", help="write TorchScript artifacts")
     p.add_argument("--config", default="small", help="selects the default --ckpt directory")
     _export_args(p)
+    sub.add_parser("results", help="model/RESULTS.md from a real closed-loop run (lap-model results --help)")
     args = ap.parse_args(argv)
 
     if args.cmd == "export":

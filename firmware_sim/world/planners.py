@@ -75,5 +75,17 @@ def _idm():
     return IDMPlanner()
 
 
+def _artifact(name: str):
+    def make():
+        from model.closed_loop import factory
+
+        return factory(name)()
+
+    return make
+
+
 register("expert", _expert)
 register("idm", _idm)
+# The shipped TorchScript artifacts (model/artifacts; LAP_ARTIFACT_DIR overrides the folder).
+for _name in ("lap", "lap-o1s1", "lap-o1s2", "lap-o1s3", "lap-o2s2", "dp"):
+    register(_name, _artifact(_name))
