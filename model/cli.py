@@ -43,6 +43,8 @@ def _export_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lap-steps", type=int, default=2)
     p.add_argument("--lap-order", type=int, default=1)
     p.add_argument("--lap-name", default="lap")
+    p.add_argument("--lap-decode", type=int, default=1,
+                   help="agent slots LAP decodes to waypoints (1 = the ego, what the runtime drives; 0 = all 1+M)")
     p.add_argument("--dp-steps", type=int, default=10)
     p.add_argument("--dp-name", default="dp")
     p.add_argument("--only", choices=("lap", "dp"), default=None)
@@ -78,7 +80,7 @@ def _train(stage: str, args) -> dict:
 
 def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2, lap_order: int = 1,
            lap_name: str = "lap", dp_steps: int = 10, dp_name: str = "dp", only: str | None = None,
-           note: str = "") -> list[Path]:
+           note: str = "", lap_decode: int = 1) -> list[Path]:
     from .dpm_solver import DPMSolver
     from .export import LAPSampler, WaypointSampler, build_metadata, save_artifact
     from .train import load_stage
@@ -95,7 +97,7 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
     if only in (None, "lap"):
         lap, lap_cfg, lap_ck = load_stage(ckpt_dir, "lap")
         solver = DPMSolver(lap_steps, lap_order)
-        mod = LAPSampler(lap, vae, solver, proposals, lap_cfg.lap.cfg_scale, lap_cfg.lap.temperature)
+        mod = LAPSampler(lap, vae, solver, proposals, lap_cfg.lap.cfg_scale, lap_cfg.lap.temperature, lap_decode)
         meta = build_metadata("lap", mod, lap_ck["config"], lap_ck["data_fingerprint"],
                               {"vae": vae_ck.get("metrics", {}), "lap": lap_ck.get("metrics", {})}, trained(vae_ck, lap_ck))
         meta["note"] = note
@@ -137,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "export":
         ck = Path(args.ckpt) if args.ckpt else DEFAULT_OUT / args.config
         export(ck, Path(args.art_out), args.proposals, args.lap_steps, args.lap_order, args.lap_name, args.dp_steps,
-               args.dp_name, args.only, args.note)
+               args.dp_name, args.only, args.note, args.lap_decode)
         return 0
     stage = {"train-vae": "vae", "train-teacher": "teacher", "train": "lap"}.get(args.cmd)
     if stage:
@@ -147,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         _train(st, args)
     if int(os.environ.get("RANK", "0")) == 0:
         export(Path(args.ckpt) if args.ckpt else _out(args), Path(args.art_out), args.proposals, args.lap_steps,
-               args.lap_order, args.lap_name, args.dp_steps, args.dp_name, args.only, args.note)
+               args.lap_order, args.lap_name, args.dp_steps, args.dp_name, args.only, args.note, args.lap_decode)
     return 0
 
 

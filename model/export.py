@@ -69,10 +69,15 @@ def _per_proposal(K: int, scene: torch.Tensor, scene_mask: torch.Tensor, route: 
 
 
 class LAPSampler(nn.Module):
-    """Scene features -> K LAP proposals [B, K, 1+M, 80, 4] (ego frame, metres, cos/sin)."""
+    """Scene features -> K LAP proposals [B, K, D, 80, 4] (ego frame, metres, cos/sin).
+
+    The DiT denoises all 1+M agent latents jointly (the neighbours shape the ego's plan), but only
+    the first D slots are decoded to waypoints: the runtime drives slot 0, the ego, and the VAE
+    decoder would otherwise be two thirds of a plan's FLOPs (docs/performance.md). D = 0: all.
+    """
 
     def __init__(self, planner: LatentPlanner, vae: TrajectoryVAE, solver: DPMSolver, num_proposals: int,
-                 cfg_scale: float = 1.0, temperature: float = 1.0):
+                 cfg_scale: float = 1.0, temperature: float = 1.0, decode_agents: int = 0):
         super().__init__()
         planner = copy.deepcopy(planner).eval()
         planner.proj = nn.Identity()  # alignment head: training only
@@ -82,6 +87,7 @@ class LAPSampler(nn.Module):
         self.K = int(num_proposals)
         self.A = planner.cfg.n_predicted + 1
         self.L = planner.cfg.latent_dim
+        self.D = self.A if decode_agents <= 0 else min(int(decode_agents), self.A)
         self.latent_std = float(planner.cfg.latent_std)
         self.cfg_scale = float(cfg_scale)
         self.temperature = float(temperature)
@@ -126,10 +132,12 @@ class LAPSampler(nn.Module):
                 d = torch.zeros_like(x)
             x = self.solver.cx[i] * x + self.solver.c0[i] * x0a + self.solver.cd[i] * d
         z0 = x * self.latent_std
-        traj = self.vae(z0.reshape(B * K * self.A, self.L))
-        traj = traj.view(B, K, self.A, self.T, 4)
+        zd = z0.view(B, K, self.A, self.L)[:, :, : self.D]
+        traj = self.vae(zd.reshape(B * K * self.D, self.L))
+        traj = traj.view(B, K, self.D, self.T, 4)
         cs = traj[..., 2:4] / traj[..., 2:4].pow(2).sum(dim=-1, keepdim=True).sqrt().clamp(min=1e-6)
-        traj = torch.cat([traj[..., :2], cs], dim=-1) * agent_mask.to(traj.dtype)[:, None, :, None, None]
+        decoded_mask = agent_mask[:, : self.D].to(traj.dtype)
+        traj = torch.cat([traj[..., :2], cs], dim=-1) * decoded_mask[:, None, :, None, None]
         return {"trajectories": traj, "agent_mask": agent_mask, "latents": z0.view(B, K, self.A, self.L)}
 
 
@@ -202,7 +210,7 @@ def build_metadata(planner: str, module: nn.Module, config: dict, data_fingerpri
         "inputs": {k: {"shape": ["B", *s], "dtype": d} for k, (s, d) in FEATURE_SHAPES.items()},
         "noise": {"shape": ["B", *noise_shape(module, 1)[1:]], "dtype": "float32", "optional": True},
         "outputs": {
-            "trajectories": {"shape": ["B", module.K, module.A, FUTURE_STEPS, 4], "dtype": "float32",
+            "trajectories": {"shape": ["B", module.K, getattr(module, "D", module.A), FUTURE_STEPS, 4], "dtype": "float32",
                              "columns": ["x", "y", "cos", "sin"], "frame": "ego", "dt_s": 0.1},
             "agent_mask": {"shape": ["B", module.A], "dtype": "bool"},
         },

@@ -117,3 +117,19 @@ def test_loader_hides_only_the_torchscript_deprecation(artifacts):
             pass
         torch.jit.load(str(artifacts["lap_o1s2"]))
     assert [x for x in w if issubclass(x.category, FutureWarning)]
+
+
+def test_ego_only_decoding_is_slot_0_of_the_full_decode(tiny_models, tmp_path, tiny_cfg):
+    from model.configs import config_to_dict
+
+    vae, _, lap = tiny_models
+    full, ego = LAPSampler(lap, vae, DPMSolver(1, 1), 3), LAPSampler(lap, vae, DPMSolver(1, 1), 3, decode_agents=1)
+    f = inputs_of(batch_of(scenes(4, seed=3)))
+    n = torch.randn(noise_shape(full, 4))
+    with torch.no_grad():
+        a, b = full(f, n), script(ego)(f, n)
+    assert b["trajectories"].shape == (4, 3, 1, 80, 4)
+    assert float((a["trajectories"][:, :, :1] - b["trajectories"]).abs().max()) <= 1e-5
+    assert torch.equal(a["latents"], b["latents"])  # all agents are still denoised jointly
+    meta = build_metadata("lap", ego, config_to_dict(tiny_cfg), "sha256:test", {}, {})
+    assert meta["outputs"]["trajectories"]["shape"] == ["B", 3, 1, 80, 4]
