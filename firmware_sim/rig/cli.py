@@ -132,8 +132,9 @@ class Rig:
         self.interrupted_by = signal.Signals(signum).name
         self.stop_requested.set()
 
-    def run_scenario(self, scn, run_dir: Path) -> dict:
-        """One scenario on a fresh bench; returns the run record (also written to run.json)."""
+    def run_scenario(self, scn, run_dir: Path, vehicle_args: tuple[str, ...] = ()) -> dict:
+        """One scenario on a fresh bench; returns the run record (also written to run.json).
+        `vehicle_args` go to lap-vehicle as they are (lap-bench loop passes its --config)."""
         from firmware_sim.world.scenario import save_scenario
 
         a = self.args
@@ -146,7 +147,8 @@ class Rig:
         try:
             bench.start()
             record["bus"] = bench.spec
-            _, world = start_stack(bench, scn, scenario_file, run_dir, a.model, self.stop_requested)
+            _, world = start_stack(bench, scn, scenario_file, run_dir, a.model, self.stop_requested,
+                                   vehicle_args=vehicle_args)
             limit = scn.duration * a.timeout_factor + WORLD_GRACE_S
             while True:
                 if self.stop_requested.is_set():

@@ -1,0 +1,178 @@
+"""`lap-bench loop`: the runtime on the HIL rig, cycle times, deadline misses, setpoint jitter.
+
+Each scenario runs on a fresh bench exactly as `lap-rig` runs it (firmware_sim.rig: the hub,
+`lap-vehicle`, `lap-ecu` and `lap-sim run` as separate processes on one bus, the whole bus
+recorded to bus.log), with the planning budget set by a runtime config file (`--budget-ms`).
+Scenarios are run in turn, the list repeated, until at least `--cycles` planning cycles (cycles
+that had valid inputs, i.e. not idle before engagement) are on record. A TYPE-SEED scenario
+without a duration is generated long enough for all cycles in one run.
+
+Figures:
+- planning cycles, deadline misses and the longest miss streak: the runtime's latency watchdog
+  (watchdog/report.json of each run, summed);
+- planning-cycle time p50 / p99 / max: from the bus, PLANNER_STATUS.LAST_CYCLE_TIME of every
+  status frame with INPUTS_VALID = 1 (10 Hz, so about one sample per cycle; resolution 0.01 ms);
+  the watchdog's own per-run maxima are listed too;
+- setpoint jitter: the period error |dt - 20 ms| between consecutive PLANNER_COMMAND frames in
+  bus.log (log timestamps: the hub's relay time, or the kernel's on SocketCAN), p50 / p99 / max.
+"""
+from __future__ import annotations
+
+import json
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from . import percentiles_ms, scenario_for_spec
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def scenarios(name: str, cycles: int) -> list:
+    """Scenarios for a file, a directory, a named set or TYPE-SEED[-DURATION]."""
+    from firmware_sim.world.cli import resolve_scenario
+    from firmware_sim.world.scenario import load_scenario
+    from firmware_sim.world.sets import list_set, set_specs
+
+    path = Path(name)
+    if path.is_file():
+        return [load_scenario(path)]
+    if path.is_dir():
+        return [load_scenario(f) for f in list_set(str(path))]
+    try:
+        specs = set_specs(name)
+    except (KeyError, ValueError):
+        specs = None
+    if specs is not None:
+        return [scenario_for_spec(s) for s in specs]
+    return [resolve_scenario(name, duration=max(15.0, cycles / 10.0 + 2.0))]
+
+
+def _config_file(run_dir: Path, budget_ms: float) -> Path:
+    path = run_dir / "lap-vehicle.toml"
+    path.write_text(f"# written by lap-bench loop\n[loop]\nbudget_ms = {float(budget_ms)}\n")
+    return path
+
+
+def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_factor: float) -> dict:
+    """One scenario on a fresh bench, exactly as lap-rig runs it, with the given planning budget."""
+    from argparse import Namespace
+
+    from firmware_sim.rig.cli import Rig
+
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rig = Rig(Namespace(can=None, model=model, timeout_factor=timeout_factor))
+    record = rig.run_scenario(scn, run_dir, vehicle_args=("--config", str(_config_file(run_dir, budget_ms))))
+    report = run_dir / "watchdog" / "report.json"
+    record["watchdog"] = json.loads(report.read_text()) if report.is_file() else None
+    record["bus"] = bus_figures(run_dir / "bus.log")
+    return record
+
+
+def bus_figures(log_path: Path) -> dict:
+    """PLANNER_COMMAND periods and PLANNER_STATUS cycle times from a candump log."""
+    import can
+
+    from lap_vehicle.bus import Decoder, message_specs
+
+    specs = message_specs()
+    cmd_id, status_id = specs["PLANNER_COMMAND"].frame_id, specs["PLANNER_STATUS"].frame_id
+    period = specs["PLANNER_COMMAND"].cycle_time_s
+    decoder = Decoder()
+    t_cmd, cycle_s = [], []
+    if log_path.is_file():
+        for msg in can.LogReader(str(log_path)):
+            if msg.arbitration_id == cmd_id:
+                t_cmd.append(msg.timestamp)
+            elif msg.arbitration_id == status_id:
+                d = decoder.decode(msg.arbitration_id, msg.data)
+                if d.values is not None and d.usable and int(d.values["INPUTS_VALID"]) == 1:
+                    cycle_s.append(float(d.values["LAST_CYCLE_TIME"]) / 1e3)
+    dt = np.diff(np.asarray(t_cmd, dtype=float))
+    return {"setpoint_frames": len(t_cmd), "period_s": period, "period_errors_s": np.abs(dt - period).tolist(),
+            "late_ticks": int(np.sum(dt > 1.5 * period)), "status_cycle_times_s": cycle_s}
+
+
+def _run_row(r: dict) -> dict:
+    wd = r["watchdog"] or {}
+    stages = wd.get("stages", {})
+    return {"scenario": r["scenario"], "outcome": r["outcome"], "detail": r["detail"], "wall_s": r["wall_s"],
+            "planning_cycles": r["planning_cycles"], "cycles": wd.get("cycles"),
+            "deadline_misses": wd.get("deadline_misses"), "outcomes": wd.get("outcomes"),
+            "watchdog_cycle_ms": stages.get("cycle"), "watchdog_inference_ms": stages.get("inference"), "bus": r["bus"]}
+
+
+def run(args) -> dict:
+    from firmware_sim.rig.cli import prerequisites
+
+    model = Path(args.model)
+    missing = prerequisites(model)
+    if missing:
+        raise SystemExit("lap-bench loop: cannot start the rig:\n" + "\n".join(f"  - {m}" for m in missing))
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    out = Path(args.report_dir) if args.report_dir else REPO / "reports" / "lap-bench" / f"loop-{stamp}"
+    scns = scenarios(args.scenario, args.cycles)
+    runs, planning = [], 0
+    while planning < args.cycles and len(runs) < args.max_runs:
+        scn = scns[len(runs) % len(scns)]
+        print(f"lap-bench loop: run {len(runs) + 1}: {scn.id} ({planning}/{args.cycles} planning cycles so far)", flush=True)
+        rec = run_scenario(scn, out / f"{len(runs):03d}-{scn.id}", model, args.budget_ms, args.timeout_factor)
+        wd = rec["watchdog"] or {}
+        rec["planning_cycles"] = sum(n for k, n in wd.get("outcomes", {}).items() if k != "idle")
+        planning += rec["planning_cycles"]
+        runs.append(rec)
+        if rec["outcome"] != "completed" and rec["planning_cycles"] == 0:
+            print(f"lap-bench loop: {scn.id}: {rec['outcome']} ({rec['detail']}) without a planning cycle; stopping",
+                  flush=True)
+            break
+    errors = [e for r in runs for e in r["bus"].pop("period_errors_s")]
+    status = [c for r in runs for c in r["bus"].pop("status_cycle_times_s")]
+    wds = [r["watchdog"] for r in runs if r["watchdog"]]
+    res = {
+        "report_dir": str(out), "model": str(model), "budget_ms": args.budget_ms, "scenario": args.scenario,
+        "runs": len(runs), "cycles_requested": args.cycles,
+        "cycles": sum(w["cycles"] for w in wds), "planning_cycles": planning,
+        "deadline_misses": sum(w["deadline_misses"] for w in wds),
+        "longest_miss_streak": max((w["longest_miss_streak"] for w in wds), default=0),
+        "cycle_ms": percentiles_ms(status),
+        "cycle_max_ms_watchdog": max((w["stages"]["cycle"]["max_ms"] for w in wds), default=float("nan")),
+        "setpoint_jitter_ms": percentiles_ms(errors),
+        "setpoint_frames": sum(r["bus"]["setpoint_frames"] for r in runs),
+        "setpoint_late_ticks": sum(r["bus"]["late_ticks"] for r in runs),
+        "per_run": [_run_row(r) for r in runs],
+    }
+    res["targets"] = {f"0 deadline misses over >= 3000 planning cycles, budget {args.budget_ms:.0f} ms":
+                      res["deadline_misses"] == 0 and planning >= 3000 and args.budget_ms <= 60.0,
+                      "setpoint jitter p99 <= 2 ms": res["setpoint_jitter_ms"]["p99"] <= 2.0}
+    return res
+
+
+def table(res: dict) -> str:
+    c, j = res["cycle_ms"], res["setpoint_jitter_ms"]
+    lines = [f"lap-bench loop: {res['runs']} run(s) of {res['scenario']}, budget {res['budget_ms']:.0f} ms, "
+             f"report in {res['report_dir']}",
+             f"{'scenario':34s} {'outcome':10s} {'planning':>8s} {'misses':>6s} {'wd p50':>7s} {'wd p99':>7s} {'wd max':>7s}"]
+    for r in res["per_run"]:
+        w = {k: (r["watchdog_cycle_ms"] or {}).get(k, float("nan")) for k in ("p50_ms", "p99_ms", "max_ms")}
+        lines.append(f"{r['scenario']:34.34s} {r['outcome']:10s} {r['planning_cycles']:8d} {r['deadline_misses'] or 0:6d} "
+                     f"{w['p50_ms']:7.2f} {w['p99_ms']:7.2f} {w['max_ms']:7.2f}")
+    lines += [f"planning cycles {res['planning_cycles']} (of {res['cycles']} watchdog cycles), deadline misses "
+              f"{res['deadline_misses']}, longest streak {res['longest_miss_streak']}",
+              f"planning-cycle time (PLANNER_STATUS, inputs valid, n={c['n']}): p50 {c['p50']:.2f} ms, p99 {c['p99']:.2f} ms, "
+              f"max {c['max']:.2f} ms; watchdog max {res['cycle_max_ms_watchdog']:.2f} ms",
+              f"setpoint jitter |dt - 20 ms| over {res['setpoint_frames']} PLANNER_COMMAND frames: p50 {j['p50']:.3f} ms, "
+              f"p99 {j['p99']:.3f} ms, max {j['max']:.3f} ms; {res['setpoint_late_ticks']} gaps > 30 ms",
+              "targets (issue 8): " + "; ".join(f"{k}: {'met' if v else 'not met'}" for k, v in res["targets"].items())]
+    return "\n".join(lines)
+
+
+def add_args(p) -> None:
+    p.add_argument("--scenario", default="smoke", metavar="NAME|FILE|DIR|SET",
+                   help="as lap-rig: a scenario file, a directory, a named set, or TYPE-SEED[-DURATION] (default smoke)")
+    p.add_argument("--cycles", type=int, default=3000, help="planning cycles to collect (default 3000, issue 8's target)")
+    p.add_argument("--budget-ms", type=float, default=60.0, help="planning budget per cycle (default 60, issue 8's target)")
+    p.add_argument("--model", default=str(REPO / "model" / "artifacts" / "lap.pt"), metavar="FILE")
+    p.add_argument("--report-dir", default=None, metavar="DIR", help="default reports/lap-bench/loop-<UTC time>")
+    p.add_argument("--max-runs", type=int, default=200, help="stop after this many scenario runs in any case")
+    p.add_argument("--timeout-factor", type=float, default=3.0, help="as lap-rig --timeout-factor")

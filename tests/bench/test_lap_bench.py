@@ -1,0 +1,129 @@
+"""lap-bench (issue 8's harness): JSON schema, derived artifacts, peak measurement, hub delivery.
+
+No timing is asserted: these check that the harness measures the right things, not how fast.
+"""
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lap_vehicle.features import FEATURE_SHAPES
+from lap_vehicle.planner_artifact import load_planner, read_metadata
+
+REPO = Path(__file__).resolve().parents[2]
+LAP = REPO / "model" / "artifacts" / "lap.pt"
+DP = REPO / "model" / "artifacts" / "dp.pt"
+needs_artifacts = pytest.mark.skipif(not (LAP.is_file() and DP.is_file()),
+                                     reason="the shipped artifacts model/artifacts/lap.pt and dp.pt are not in this checkout")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    from model.synthetic import random_sample
+
+    s = random_sample(np.random.default_rng(3), n_agents=12, n_static=2)
+    return {k: s[k] for k in FEATURE_SHAPES}
+
+
+@pytest.fixture(scope="module")
+def derived(tmp_path_factory):
+    from lap_bench.latency import derive_artifact
+
+    torch.set_num_threads(1)
+    shipped = load_planner(LAP)
+    d = tmp_path_factory.mktemp("variants")
+    return shipped, {"o1s1": derive_artifact(shipped, d / "o1s1.pt", 1, 1, 3),
+                     "k8": derive_artifact(shipped, d / "k8.pt", 1, 1, 8)}
+
+
+@needs_artifacts
+def test_latency_json_schema(tmp_path):
+    from lap_bench.cli import main
+
+    out = tmp_path / "latency.json"
+    assert main(["latency", "--iters", "2", "--warmup", "1", "--scenes", "1", "--peak-size", "256",
+                 "--peak-repeats", "1", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    for key in ("lap_o1s1_ms", "lap_o1s2_ms", "lap_k8_ms", "dp_10step_ms"):
+        assert set(res[key]) >= {"p50", "p90", "p99"}, key
+        assert all(np.isfinite(v) and v > 0 for v in res[key].values()), key
+    for key in ("speedup_o1s1_vs_dp", "speedup_o1s2_vs_dp", "cost_k8_vs_o1s1_k3", "gflops_lap", "cpu_peak_gflops"):
+        assert isinstance(res[key], float) and res[key] > 0, key
+    assert res["method"]["iterations"] == 2 and res["method"]["threads"] == 1
+    p = res["planners"]
+    assert (p["lap_o1s1"]["steps"], p["lap_o1s2"]["steps"], p["dp_10step"]["steps"]) == (1, 2, 10)
+    assert (p["lap_o1s1"]["K"], p["lap_k8"]["K"], p["lap_o1s1_k1"]["K"]) == (3, 8, 1)
+    assert p["lap_o1s1"]["parameters"] == p["lap_k8"]["parameters"] > 0  # same network
+    assert p["lap_k8"]["gflops_per_plan"] > p["lap_o1s1"]["gflops_per_plan"]  # counted, not looked up
+    assert res["weights_check"]["lap_rebuilt_vs_shipped_max_abs_m"] <= 1e-4
+    m = res["machine"]
+    assert m["nproc"] >= 1 and m["cpu_model"] and m["torch"] == torch.__version__ and m["torch_threads"] == 1
+    assert m["date_utc"] and m["command"].startswith("lap-bench latency")
+
+
+@needs_artifacts
+@pytest.mark.parametrize("name, steps, order, k", [("o1s1", 1, 1, 3), ("k8", 1, 1, 8)])
+def test_derived_artifacts_have_the_requested_sampler(derived, scene, name, steps, order, k):
+    shipped, paths = derived
+    meta = read_metadata(paths[name])
+    assert (meta["sampler"]["steps"], meta["sampler"]["order"], meta["num_proposals"]) == (steps, order, k)
+    assert meta["noise"]["shape"][1] == k and meta["outputs"]["trajectories"]["shape"][1] == k
+    assert meta["config"] == shipped.metadata["config"]
+    assert meta["feature_spec_version"] == shipped.metadata["feature_spec_version"]
+    art = load_planner(paths[name])  # the runtime's loader: torch.jit.load and the metadata check
+    out = art.plan(scene)
+    assert out["trajectories"].shape == (k, 11, 80, 4) and np.all(np.isfinite(out["trajectories"]))
+    assert int(sum(p.numel() for p in art.module.parameters())) == int(sum(p.numel() for p in shipped.module.parameters()))
+
+
+@needs_artifacts
+def test_derived_artifact_carries_the_shipped_weights(derived, scene):
+    from lap_bench.latency import parity, rebuild_lap
+
+    shipped, paths = derived
+    s = shipped.metadata["sampler"]
+    assert parity(shipped, rebuild_lap(shipped, s["steps"], s["order"], shipped.num_proposals), scene) <= 1e-4
+    assert parity(load_planner(paths["o1s1"]), rebuild_lap(shipped, 1, 1, 3), scene) <= 1e-4
+
+
+def test_matmul_peak_is_positive():
+    from lap_bench.latency import matmul_peak_gflops
+
+    assert matmul_peak_gflops(256, repeats=2, threads=1) > 0
+
+
+def test_bus_two_clients_deliver_every_frame():
+    from lap_bench.bus import Hub, latency_raw, throughput
+
+    with Hub() as hub:
+        row = throughput(hub.port, 3000, 2)
+        lat = latency_raw(hub.port, 20, 2)
+    assert row["received"] == [3000] and row["all_delivered"]
+    assert row["frames_per_s_per_receiver"] > 0
+    assert lat["n"] == 20 and lat["p50_ms"] > 0
+
+
+def test_loop_reads_jitter_and_cycle_times_from_a_bus_log(tmp_path):
+    from lap_bench.loop import bus_figures
+    from lap_vehicle.bus import Encoder
+
+    enc = Encoder()
+    lines, t = [], 100.0
+    for i, dt in enumerate([0.0, 0.020, 0.021, 0.019, 0.040]):  # period errors 0, 1, 1, 20 ms
+        t += dt
+        lines.append(f"({t:.6f}) vcan0 100#{enc.encode('PLANNER_COMMAND', _command()).hex().upper()}")
+        status = {"STATE": 1, "FALLBACK_ACTIVE": 0, "INPUTS_VALID": int(i > 0), "PLAN_REUSED": 0, "FAULT_CODE": 0,
+                  "LAST_CYCLE_TIME": 40.0 + i, "DEADLINE_MISSES": 0, "PLAN_AGE": 0.1}
+        lines.append(f"({t + 0.001:.6f}) vcan0 110#{enc.encode('PLANNER_STATUS', status).hex().upper()}")
+    log = tmp_path / "bus.log"
+    log.write_text("\n".join(lines) + "\n")
+    fig = bus_figures(log)
+    assert fig["setpoint_frames"] == 5 and fig["late_ticks"] == 1
+    assert np.allclose(np.asarray(fig["period_errors_s"]) * 1e3, [0.0, 1.0, 1.0, 20.0], atol=1e-3)
+    assert np.allclose(fig["status_cycle_times_s"], [0.041, 0.042, 0.043, 0.044])  # idle frame left out
+
+
+def _command() -> dict:
+    return {"ENGAGE_REQUEST": 1, "MODE": 1, "TARGET_ACCEL": 0.0, "TARGET_CURVATURE": 0.0, "TARGET_SPEED": 5.0}
