@@ -33,6 +33,8 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch threads per process (default 1)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--amp", choices=("", "bf16"), default=None,
+                   help="bf16: autocast matmuls in bfloat16 (fp32 weights and losses); default fp32")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -59,6 +61,8 @@ def _cfg(args):
         cfg.train.batch_size = args.batch_size
     if args.threads:
         cfg.train.num_threads = args.threads
+    if args.amp is not None:
+        cfg.train.amp = args.amp
     return cfg
 
 

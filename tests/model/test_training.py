@@ -79,3 +79,15 @@ def test_reads_gen_data_shards_with_scenario_ids(tmp_path):
     assert tr.count() + va.count() == 40 and ShardLoader(tmp_path, 4, "all").count() == 40
     batch = next(iter(tr))
     assert batch["lanes"].dtype == torch.float32 and batch["lanes_mask"].dtype == torch.bool
+
+
+def test_bf16_autocast_training_keeps_fp32_weights_and_finite_losses(shards, tmp_path):
+    out = tmp_path / "bf16"
+    args = ["--config", "tiny", "--data", str(shards), "--out", str(out), "--no-progress", "--amp", "bf16"]
+    assert main(["train-teacher", *args, "--steps", "8"]) == 0
+    ck = torch.load(out / "teacher.ckpt", weights_only=False)
+    losses = [h["train_loss"] for h in ck["history"]]
+    assert ck["step"] == 8 and all(np.isfinite(losses))
+    assert ck["config"]["train"]["amp"] == "bf16"
+    # fp32 master weights: the optimiser state and the weights stay float32 under autocast
+    assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
