@@ -39,7 +39,7 @@ def batches(cfg_batch: int, data: str | None, count: int, seed: int = 0) -> tupl
     return out, "synthetic scenes (model/synthetic.py)"
 
 
-def stage_step_times(stage: str, cfg, data_batches: list[dict], warmup: int, steps: int) -> list[float]:
+def stage_step_times(stage: str, cfg, data_batches: list[dict], warmup: int, steps: int, amp: str = "") -> list[float]:
     """Seconds per training step of one stage, after `warmup` untimed steps."""
     import copy
 
@@ -65,7 +65,8 @@ def stage_step_times(stage: str, cfg, data_batches: list[dict], warmup: int, ste
     model.train()
     for step in range(warmup + steps):
         t0 = time.perf_counter()
-        loss, _ = fn(model, make(next(source)))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp == "bf16"):  # as lap-model --amp
+            loss, _ = fn(model, make(next(source)))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
@@ -88,22 +89,25 @@ def run(args) -> dict:
     data_batches, source = batches(bs, args.data, min(args.warmup + args.steps, 8), args.seed)
     res = {"config": args.config, "batch_size": bs, "threads": args.threads, "warmup_steps": args.warmup,
            "steps": args.steps, "data": source, "stages": {}}
+    res["amp"] = args.amp
     for stage in args.stages:
-        times = stage_step_times(stage, cfg, data_batches, args.warmup, args.steps)
-        ms = percentiles_ms(times)
-        res["stages"][stage] = {"samples_per_s": bs / (ms["p50"] / 1e3), "samples_per_s_mean": bs / (ms["mean"] / 1e3),
-                                "step_ms": ms}
-        res[f"{stage}_samples_per_s"] = res["stages"][stage]["samples_per_s"]
+        for amp in ("", "bf16") if args.amp == "both" else (args.amp,):
+            times = stage_step_times(stage, cfg, data_batches, args.warmup, args.steps, amp)
+            ms = percentiles_ms(times)
+            key = stage + ("_bf16" if amp else "")
+            res["stages"][key] = {"samples_per_s": bs / (ms["p50"] / 1e3), "samples_per_s_mean": bs / (ms["mean"] / 1e3),
+                                  "step_ms": ms, "amp": amp or "fp32"}
+            res[f"{key}_samples_per_s"] = res["stages"][key]["samples_per_s"]
     return res
 
 
 def table(res: dict) -> str:
-    lines = [f"lap-bench train: config {res['config']}, batch {res['batch_size']}, {res['threads']} thread(s), "
+    lines = [f"lap-bench train: config {res['config']}, amp {res.get('amp') or 'fp32'}, batch {res['batch_size']}, {res['threads']} thread(s), "
              f"{res['steps']} steps after {res['warmup_steps']} warm-up, data: {res['data']}",
-             f"{'stage':8s} {'samples/s':>10s} {'(mean)':>8s} {'step p50 ms':>12s} {'p90 ms':>8s} {'max ms':>8s}"]
+             f"{'stage':12s} {'samples/s':>10s} {'(mean)':>8s} {'step p50 ms':>12s} {'p90 ms':>8s} {'max ms':>8s}"]
     for stage, r in res["stages"].items():
         ms = r["step_ms"]
-        lines.append(f"{stage:8s} {r['samples_per_s']:10.1f} {r['samples_per_s_mean']:8.1f} {ms['p50']:12.1f} "
+        lines.append(f"{stage:12s} {r['samples_per_s']:10.1f} {r['samples_per_s_mean']:8.1f} {ms['p50']:12.1f} "
                      f"{ms['p90']:8.1f} {ms['max']:8.1f}")
     return "\n".join(lines)
 
@@ -117,3 +121,5 @@ def add_args(p) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as lap-model train)")
     p.add_argument("--data", default=None, metavar="DIR", help="real shards; default: synthetic scenes built on the fly")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--amp", choices=("", "bf16", "both"), default="",
+                   help="bf16: autocast as lap-model --amp bf16; both: fp32 and bf16 side by side (default fp32)")
