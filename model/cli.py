@@ -5,7 +5,7 @@
     lap-model train         --config small --data data/ --out checkpoints/small
     lap-model train-all     --config small --data data/ --out checkpoints/small   (all three + export)
     lap-model export        --ckpt checkpoints/small --artifacts model/artifacts
-    lap-model results       --set test56 --val-data data/val4k   (model/RESULTS.md)
+    lap-model results       --set test60 --val-data data/val4k   (model/RESULTS.md)
 
 Stages resume from <out>/<stage>.ckpt when it exists. Under `torchrun --nproc_per_node N` the
 training commands run DistributedDataParallel (gloo on CPU, nccl with --device cuda).

@@ -1,6 +1,6 @@
 """`model/RESULTS.md` from a real run: the paper's tables on our benchmark.
 
-    lap-model results --set test56 --val-data data/val4k --ablation checkpoints/s2/ablation --jobs 2
+    lap-model results --set test60 --val-data data/val4k --ablation checkpoints/s2/ablation --jobs 2
 
 What it runs, all through the shipped TorchScript files (`torch.jit.load` via the runtime loader):
 1. Table I: closed-loop CLS-NR (log replay) and CLS-R (reactive IDM agents) on held-out scenarios
@@ -250,7 +250,7 @@ def main(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog="lap-model results", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--set", default="test56", help="held-out scenario set (test<N>)")
+    ap.add_argument("--set", default="test60", help="held-out scenario set (test<N>)")
     ap.add_argument("--val-data", default=None, help="validation shards for APD/FPD (lap-sim gen-data --split val)")
     ap.add_argument("--ablation", default=None, help="folder with lap-o1s1.pt, lap-o1s3.pt, lap-o2s2.pt ...")
     ap.add_argument("--planners", default=",".join(TABLE_PLANNERS))

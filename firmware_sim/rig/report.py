@@ -279,8 +279,14 @@ def write_report(report_dir: Path, run_dirs: list[Path], header: dict) -> Path:
         run_dir = Path(run_dir)
         rel = run_dir.relative_to(report_dir).as_posix() if run_dir.is_relative_to(report_dir) else run_dir.as_posix()
         world_row = _world_row(r["world"])
-        if isinstance(world_row[0], (int, float)):
+        interrupted = bool((r["world"] or {}).get("interrupted"))
+        if isinstance(world_row[0], (int, float)) and not interrupted:
+            # A run stopped early is shown with its partial score but not averaged: the score of
+            # the first seconds of a scenario is not the scenario's.
             scores.append(float(world_row[0]))
+        if interrupted and isinstance(world_row[0], (int, float)):
+            w = r["world"]
+            world_row[0] = f"partial {world_row[0]:.3f} ({w.get('steps', '?')}/{w.get('steps_planned', '?')} steps)"
         bus = r.get("bus", {})
         timeline = bus.get("ecu_timeline", [])
         final = f"{timeline[-1]['state']} ({timeline[-1]['reason']})" if timeline else "n/a"

@@ -18,7 +18,7 @@ from .geometry import headings, wrap
 from .mapindex import MapIndex
 from .roads import MapBuilder, add_junction, add_road, bezier, parking_strip, reference_line, signal_plan
 from .scenario import AgentTrack, Crosswalk, EgoInit, MapData, Scenario, StaticObject, Track, TrafficLight
-from .traffic import IDMParams, Traffic
+from .traffic import IDMParams, ScriptedChange, Traffic
 
 GENERATOR_VERSION = 8  # bump when generated scenarios change (cache keys include it)
 HISTORY_S = 2.0  # [s] before start_step (the planner's history)
@@ -39,6 +39,7 @@ SCENARIO_TYPES = (
     "lane_drop",
     "curvy_road",
     "unprotected_t_junction",
+    "cut_in",  # appended last: named sets are round-robin over this tuple
 )
 
 
@@ -77,6 +78,7 @@ class Scene:
     keep_clear: list = field(default_factory=list)  # (lane id, s0, s1) no random vehicles
     bike_mix: float = 0.0
     parking: list = field(default_factory=list)  # (centreline, headings) parking strips
+    scripts: dict = field(default_factory=dict)  # index into vehicles -> ScriptedChange (cut-ins)
 
 
 # ----------------------------------------------------------------------------- road helpers
@@ -415,6 +417,48 @@ def build_ped_crossing(rng) -> Scene:
     return sc
 
 
+def build_cut_in(rng) -> Scene:
+    """A faster car in the adjacent lane, beside or just ahead of the ego, changes into the ego's
+    lane a few metres in front of it (lateral move 2-3 s): the ego has to brake moderately.
+
+    The cutter is 2-3.5 m/s faster than the ego's cruise speed. Its move may start 0.3-1.3 s after
+    the planner takes over and does once the bumper gap behind it in the ego's lane has opened to
+    min_gap (5-9 m, ~0.4 s at the ego's speed; in the logs that is 1-3 s after the take-over); a
+    car beside it holds it back. Reactive replay re-enacts it from metadata["lane_changes"]."""
+    limit = float(rng.choice([13.9, 16.7, 19.4, 22.2, 25.0]))
+    n = int(rng.integers(2, 4))
+    mb, road, ref, w, _ = _road_scene(rng, n, int(rng.integers(0, 2)), limit, 800,
+                                      curvy=(400, 1500) if rng.random() < 0.3 else (0, 0))
+    k = int(rng.integers(0, n))
+    lane = road.fwd[k]
+    # the cutter comes from a neighbour lane, mostly the left one (overtaking)
+    left, right = mb.lanes[lane].left_neighbor, mb.lanes[lane].right_neighbor
+    adj = left if left is not None and (right is None or rng.random() < 0.7) else right
+    # the logging expert's style is drawn here, so the ego starts at its cruise speed and the
+    # cutter's speed advantage (hence the gap when it moves over) is what this scene sets
+    style = Style.sample(rng)
+    ego_v = limit * style.desired
+    ego_s = 40.0
+    p, L, W, _ = vehicle_params(rng)
+    L, W = min(L, 5.0), min(W, 2.0)  # a car, not a truck
+    dv = float(rng.uniform(2.0, 3.5))  # [m/s] faster than the ego
+    v_c = ego_v + dv
+    p.v_factor = v_c / limit
+    p.politeness = 0.0
+    t_start = HISTORY_S + float(rng.uniform(0.3, 1.3))  # [s] log time, after the planner takes over
+    min_gap = float(np.clip(0.4 * ego_v, 5.0, 9.0)) * float(rng.uniform(0.9, 1.1))
+    # beside or just ahead at the start, so the gap reaches min_gap at about t_start
+    gap0 = min_gap - dv * (t_start + float(rng.uniform(0.0, 0.5)))
+    s_c = ego_s + (4.8 + L) / 2 + gap0
+    sc = Scene(mb=mb, route=[lane], ego_s=ego_s, ego_v=ego_v, limit=limit, density=float(rng.uniform(0.2, 0.8)))
+    sc.style = style  # type: ignore[attr-defined]
+    sc.vehicles.append(([adj], s_c, v_c, p, L, W, "vehicle"))
+    sc.scripts[0] = ScriptedChange(t=t_start, lanes=[lane], duration=float(rng.uniform(2.0, 3.0)), min_gap=min_gap)
+    sc.keep_clear.append((lane, 0.0, ego_s + 150.0))
+    sc.keep_clear.append((adj, 0.0, ego_s + 150.0))
+    return sc
+
+
 BUILDERS = {
     "follow_lead": build_follow_lead,
     "stop_behind_traffic": build_stop_behind,
@@ -430,6 +474,7 @@ BUILDERS = {
     "lane_drop": build_lane_drop,
     "curvy_road": build_curvy,
     "unprotected_t_junction": build_unprotected_t,
+    "cut_in": build_cut_in,
 }
 
 
@@ -459,8 +504,13 @@ def _fix_lights(sc: Scene, rng, num_steps: int, start: int, dt: float):
 def _populate(tr: Traffic, mi: MapIndex, sc: Scene, rng, ego_xy) -> None:
     from .geometry import arc_length
 
-    for lanes, s, v, p, L, W, kind in sc.vehicles:
-        tr.add_vehicle(mi.extend(list(lanes), 1e9, rng=rng), s, v, p, L, W, kind)
+    for i, (lanes, s, v, p, L, W, kind) in enumerate(sc.vehicles):
+        veh = tr.add_vehicle(mi.extend(list(lanes), 1e9, rng=rng), s, v, p, L, W, kind)
+        script = sc.scripts.get(i)
+        if script is not None:
+            script.agent, script.from_lanes = veh.id, list(veh.path.lane_ids)
+            script.lanes = mi.extend(list(script.lanes), 1e9)
+            veh.script = script
     for ln in mi.map.lanes:
         if ln.is_intersection:
             continue
@@ -549,7 +599,7 @@ def generate(stype: str, seed: int, duration: float = 15.0, style: Style | None 
                   "limit": sc.limit},
     )
     object.__setattr__(scn, "_map_index", mi)
-    style = style or Style.sample(rng)
+    style = style or getattr(sc, "style", None) or Style.sample(rng)
     expert = ExpertPlanner(style, replan_every=replan_every)
     sim = ClosedLoopSim(scn, expert, reactive=True, traffic=tr)
     while sim.k < sim.end:
@@ -578,6 +628,14 @@ def generate(stype: str, seed: int, duration: float = 15.0, style: Style | None 
     scn.agents = agents
     scn.start_step = start
     scn.ego = EgoInit(x=float(ego[start, 0]), y=float(ego[start, 1]), heading=float(ego[start, 2]), speed=float(ego[start, 3]))
+    changes = []
+    for script in sc.scripts.values():
+        if script.started is not None:
+            changes.append({"agent": int(script.agent), "step": int(round(script.started / dt)), "from_lanes": [int(i) for i in script.from_lanes],
+                            "to_lanes": [int(i) for i in script.lanes], "duration_s": float(script.duration),
+                            "min_gap_m": float(script.min_gap), "gap_m": float(script.gap)})
+    if changes:
+        scn.metadata["lane_changes"] = changes
     scn.metadata["expert_style"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in style.__dict__.items()}
     scn.metadata["expert_replan_every"] = int(replan_every)
     return scn

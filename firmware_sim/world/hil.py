@@ -10,12 +10,19 @@ Timing:
   --lockstep    scenario time is driven by the ECU: every EGO_POSE frame advances it by the
                 DBC's EGO_POSE cycle (20 ms). Poses are consumed in order from a queue, so a
                 run is reproducible whatever the wall-clock speed.
+
+Stopping: SIGTERM (a rig supervisor) or SIGINT (Ctrl-C) ends the run after the current cycle; the
+partial run is scored and its JSON written all the same, with "status": "interrupted",
+"interrupted": true, the "signal" and the "steps" completed (of "steps_planned"). Exit status: 0
+for a completed run or a requested stop, 2 when the run ended without EGO_POSE.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
 import queue
+import signal
 import sys
 import threading
 import time
@@ -148,7 +155,63 @@ class HILWorld:
                 "frames_sent": self.frames_sent, **sc}
 
 
+class StopRequest:
+    """SIGTERM / SIGINT handler that only records the request: the world loop checks it between
+    cycles, so a stop never lands inside a world step and the result is always consistent."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.signal: str | None = None
+        self._previous: dict = {}
+
+    def __call__(self, signum, _frame) -> None:
+        self.signal = signal.Signals(signum).name
+
+    def __bool__(self) -> bool:
+        return self.signal is not None
+
+    def install(self) -> "StopRequest":
+        if threading.current_thread() is threading.main_thread():  # signals reach the main thread only
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self)
+        return self
+
+    def restore(self) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous.clear()
+
+
+def _next_pose(rx: BusListener, timeout: float, stop: StopRequest) -> Pose | None:
+    """The next queued EGO_POSE; None when a stop was requested; queue.Empty after timeout."""
+    t_end = time.monotonic() + timeout
+    while not stop:
+        try:
+            return rx.poses.get(timeout=max(0.0, min(0.1, t_end - time.monotonic())))
+        except queue.Empty:
+            if time.monotonic() >= t_end:
+                raise
+    return None
+
+
+def write_result(res: dict, path) -> None:
+    """Atomically: a reader (the rig's report) never sees half a file."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(res, f, indent=1, default=float)
+    os.replace(tmp, path)
+
+
 def run_hil(a) -> int:
+    stop = StopRequest().install()
+    try:
+        return _run_hil(a, stop)
+    finally:
+        stop.restore()
+
+
+def _run_hil(a, stop: StopRequest) -> int:
     from lap_vehicle.bus import Decoder, Encoder, open_bus
 
     from .cli import resolve_scenario
@@ -170,11 +233,13 @@ def run_hil(a) -> int:
         if a.lockstep:
             # every EGO_POSE = 20 ms of scenario time; sensor every 50 ms; traffic every 100 ms
             tick = 0
-            while steps < steps_left:
+            while steps < steps_left and not stop:
                 try:
-                    pose = rx.poses.get(timeout=a.timeout)
+                    pose = _next_pose(rx, a.timeout, stop)
                 except queue.Empty:
                     status = f"no EGO_POSE for {a.timeout} s"
+                    break
+                if pose is None:
                     break
                 t_ms = tick * 20
                 if t_ms % 100 == 0:
@@ -189,7 +254,7 @@ def run_hil(a) -> int:
             deadline = t0
             k = 0
             last_pose_t = time.monotonic()
-            while steps < steps_left:
+            while steps < steps_left and not stop:
                 pose = rx.latest
                 now = time.monotonic()
                 if pose is None or now - pose.t > a.timeout:
@@ -211,19 +276,26 @@ def run_hil(a) -> int:
                     time.sleep(sleep)
                 else:
                     deadline = time.monotonic()  # overrun: skip to the next deadline
-    except KeyboardInterrupt:
-        status = "interrupted"
+    except KeyboardInterrupt:  # SIGINT while another handler was installed (run_hil in a thread)
+        stop.signal = stop.signal or "SIGINT"
     finally:
         rx.stop()
+    if stop and steps < steps_left:
+        status = "interrupted"
     res = world.result()
     res["status"] = status
+    res["interrupted"] = status == "interrupted"
+    res["signal"] = stop.signal
+    res["steps_planned"] = steps_left
+    res.setdefault("steps", len(world.ego_rows))
     res["bad_ego_pose_frames"] = rx.bad
-    with open(a.json, "w") as f:
-        json.dump(res, f, indent=1, default=float)
+    write_result(res, a.json)
     if a.log and hasattr(world, "log"):
         L = world.log
         np.savez_compressed(a.log, ego_x=L.ego_x, ego_y=L.ego_y, ego_hd=L.ego_hd, ego_v=L.ego_v, ids=L.ids, kinds=np.array(L.kinds),
                             ax=L.ax, ay=L.ay, ah=L.ah, avx=L.avx, avy=L.avy, al=L.al, aw=L.aw, avalid=L.avalid)
     bus.shutdown()
     print(f"lap-sim run: {status}; {res.get('steps', 0)} steps, score {res.get('score', float('nan')):.3f}; wrote {a.json}", flush=True)
-    return 0 if status == "completed" else 2
+    if status == "interrupted":
+        print(f"lap-sim run: stopped by {stop.signal} after {res['steps']} of {steps_left} steps", flush=True)
+    return 0 if status in ("completed", "interrupted") else 2

@@ -48,6 +48,25 @@ def idm_accel(v, v0, gap, dv, p: IDMParams | None = None, a=None, b=None, T=None
 
 
 @dataclass
+class ScriptedChange:
+    """A lane change the scenario prescribes (a cut-in), not one MOBIL chooses.
+
+    From traffic time `t` on, the vehicle moves onto `lanes` (a lane path) with a lateral move
+    of `duration` seconds as soon as the bumper gap to the follower there (the ego included) is
+    at least `min_gap` and the gap ahead is safe; it waits while someone is beside it. A vehicle
+    with a script never makes MOBIL lane changes."""
+
+    t: float  # [s] earliest start (Traffic.t)
+    lanes: list  # target lane ids (extended to a path when the change starts)
+    duration: float = 2.5  # [s] lateral move
+    min_gap: float = 5.0  # [m] bumper to bumper to the follower in the target lane
+    agent: int = -1  # vehicle id, once placed
+    from_lanes: list = field(default_factory=list)
+    started: float | None = None  # [s] Traffic.t when the move began
+    gap: float | None = None  # [m] follower gap then
+
+
+@dataclass
 class Vehicle:
     id: int
     kind: str
@@ -71,6 +90,7 @@ class Vehicle:
     y: float = 0.0
     hd: float = 0.0
     ddot: float = 0.0
+    script: ScriptedChange | None = None
 
     def pose(self) -> None:
         xy, hd, _ = self.path.at(self.s)
@@ -412,7 +432,9 @@ class Traffic:
             acc[i] = max(-B_MAX, min(a1, a2))
         # MOBIL lane changes (each vehicle about once a second)
         for i, veh in enumerate(self.vehicles):
-            if self.t >= veh.next_mobil:
+            if veh.script is not None:
+                self._scripted_change(veh)
+            elif self.t >= veh.next_mobil:
                 veh.next_mobil = self.t + 1.0
                 self._mobil(i, veh, acc[i], ego)
         # integrate
@@ -486,6 +508,30 @@ class Traffic:
             veh.path, veh.s, veh.d = path, s_new, d_new
             veh.lc_d0, veh.lc_t = d_new, 0.0
             veh.lc_T = float(np.clip(3.0 + 0.05 * veh.v, 3.0, 5.0))
+
+    def _scripted_change(self, veh: Vehicle) -> None:
+        sc = veh.script
+        if sc.started is not None or self.t < sc.t - 1e-9:
+            return
+        path = self.mi.path(self.mi.extend(list(sc.lanes), 1e9, prefer=set(sc.lanes)))
+        X, Y, H, V, L, W, OWN, ST = self._objs
+        s_new, d_new = path.project(np.array([[veh.x, veh.y]]))
+        s_new, d_new = float(s_new[0]), float(d_new[0])
+        if abs(d_new) > 6.0:
+            return
+        s_o, d_o = path.project(np.stack([X, Y], 1), s_hint=s_new, window=200.0)
+        inlane = (np.abs(d_o) < (veh.width + W) / 2 + 0.5) & (OWN != self._index_of(veh))
+        g = s_o - s_new
+        half = (veh.length + L) / 2
+        lead = inlane & (g >= 0)
+        fol = inlane & (g < 0)
+        lead_gap = float((g[lead] - half[lead]).min()) if lead.any() else 1e3
+        fol_gap = float((-g[fol] - half[fol]).min()) if fol.any() else 1e3
+        if fol_gap < sc.min_gap or lead_gap < 1.0 + 0.3 * veh.v:
+            return  # someone beside or too close: wait
+        veh.path, veh.s, veh.d = path, s_new, d_new
+        veh.lc_d0, veh.lc_t, veh.lc_T = d_new, 0.0, float(sc.duration)
+        sc.started, sc.gap = self.t, fol_gap
 
     def _evaluate_change(self, veh: Vehicle, path: Path, ego: EgoObj | None):
         X, Y, H, V, L, W, OWN, ST = self._objs
@@ -653,6 +699,10 @@ def traffic_from_log(scn: Scenario, mi: MapIndex, start: int, lights: dict[int, 
         tr.pending.append((k0, a))
     tr.pending.sort(key=lambda x: x[0])
     tr.next_id = max([a.id for a in scn.agents] + [0]) + 1
+    # scripted lane changes (cut-ins) of the log: the agent starts on its own lane and changes
+    # at the logged time, as soon as the gap allows (a planner beside it holds it back)
+    tr.scripts = {int(e["agent"]): e for e in (scn.metadata or {}).get("lane_changes", [])}
+    tr.log_start = start
     _spawn_pending(tr, mi, start)
     return tr
 
@@ -663,7 +713,12 @@ def _spawn_pending(tr: Traffic, mi: MapIndex, k: int) -> None:
         if k0 > k:
             rest.append((k0, a))
             continue
-        lanes = a.lane_path or infer_lane_path(mi, a, k0)
+        script = getattr(tr, "scripts", {}).get(a.id)
+        if script is not None and k0 <= int(script["step"]):
+            lanes = mi.extend([int(i) for i in script["from_lanes"]], 1e9)
+        else:
+            script = None
+            lanes = a.lane_path or infer_lane_path(mi, a, k0)
         if not lanes:
             continue
         path = mi.path(lanes)
@@ -672,9 +727,15 @@ def _spawn_pending(tr: Traffic, mi: MapIndex, k: int) -> None:
         # nuPlan IDM agent parameters: a_max 1, decel 2, headway 1.5 s, min gap 1 m
         p = IDMParams(v_factor=1.0, a=1.0, b=2.0, T=1.5, s0=1.0, politeness=0.3,
                       v_cap=5.5 if a.type == "bicycle" else None)
+        if script is not None:
+            # a scripted agent keeps its logged speed (a cut-in car is faster than the lane)
+            p.v_factor = max(1.0, v / max(float(path.vmax[min(int(s[0] / PATH_DS), len(path.vmax) - 1)]), 0.1))
         veh = tr.add_vehicle(lanes, float(s[0]), v, p, a.length, a.width, a.type, vid=a.id)
         veh.d = float(np.clip(d[0], -2.0, 2.0))
         veh.lc_d0, veh.lc_t, veh.lc_T = veh.d, 0.0, 3.0
+        if script is not None:
+            veh.script = ScriptedChange(t=(int(script["step"]) - tr.log_start) * tr.dt, lanes=[int(i) for i in script["to_lanes"]],
+                                        duration=float(script["duration_s"]), min_gap=float(script["min_gap_m"]), agent=a.id)
         veh.pose()
     tr.pending = rest
 

@@ -145,6 +145,23 @@ def test_driving_scenario(case, bench, tmp_path):
         assert log.last("VEHICLE_STATE", before=t_end)["SPEED"] < 0.5  # it stopped behind the lead
     if DRIVING[case] == "left_turn":
         assert w["making_progress"] == 1.0 and w["progress"] > 0.5, w  # along the route, through the turn
+    if DRIVING[case] == "cut_in":
+        _cut_in_ahead(scn, tmp_path / "ground_truth.npz")
+
+
+def _cut_in_ahead(scn, ground_truth: Path) -> None:
+    """The world's ground truth: the cutter (metadata.lane_changes) ended in the ego's lane, in
+    front of it; so the run did test a cut-in (the reactive cutter waits while the ego is beside)."""
+    from firmware_sim.world.mapindex import map_index
+
+    (lc,) = scn.metadata["lane_changes"]
+    gt = np.load(ground_truth)
+    j = list(gt["ids"]).index(lc["agent"])
+    k = int(np.nonzero(gt["avalid"][:, j])[0][-1])
+    path = map_index(scn).path(list(scn.route))
+    s, d = path.project(np.array([[gt["ax"][k, j], gt["ay"][k, j]], [gt["ego_x"][k], gt["ego_y"][k]]]))
+    assert abs(d[0]) < 0.5, f"the cutter did not move into the ego's lane (offset {d[0]:.2f} m at step {k})"
+    assert s[0] - s[1] > (scn.ego_length + float(gt["al"][j])) / 2, "the cutter is not in front of the ego"
 
 
 @needs_stack

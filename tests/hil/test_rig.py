@@ -150,6 +150,9 @@ def test_lap_rig_ctrl_c_stops_everything_and_still_reports(tmp_path):
     out = proc.stdout.read()
     assert proc.returncode == 130, out
     assert "interrupted" in out and (tmp_path / "report.html").exists()
+    world = json.loads((run_dir / "world.json").read_text())  # lap-sim run wrote its partial result
+    assert world["interrupted"] and world["status"] == "interrupted"
+    assert "partial" in (tmp_path / "report.html").read_text() or world.get("score") is None
     _assert_none_left(seen)
 
 
