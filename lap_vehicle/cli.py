@@ -1,10 +1,12 @@
 """`lap-vehicle`: the on-vehicle runtime, and `lap-vehicle replay` against a recorded bus log.
 
     lap-vehicle --can SPEC [--model FILE] [--map FILE] [--route IDS] [--config FILE]
-                [--report-dir DIR] [--duration S] [--log-bus FILE]
+                [--report-dir DIR] [--duration S] [--log-bus FILE] [--lockstep]
     lap-vehicle replay LOG --map FILE [--model FILE] [--config FILE] [--out DIR]
 
 `main()` only wires things up; `PlanningLoop.step()` is one cycle (see planner_loop.py).
+`--lockstep` runs on simulated time given by a master on stdin (`tick T_US` -> `done T_US`,
+`quit`), without the Notifier and setpoint threads: see runtime/lockstep.py.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from .features import build_features
 from .features.snapshot import EgoState, SceneSnapshot
 from .mapfile import MapFileError, load_map
 from .runtime.inputs import InputCache
+from .runtime.lockstep import LockstepDriver, WallTimer
 from .runtime.planner_loop import LoopConfig, MapContext, PlanningLoop
 from .runtime.setpoints import SetpointStream
 from .runtime.smoothing import SmootherLimits, TrajectorySmoother
@@ -127,7 +130,8 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
             "model_errors": loop.model_errors, "final_state": loop.state, **more}
 
 
-def run(args) -> int:
+def _start(args):
+    """Config, map, planner (loaded and warmed up) and bus: the same for both clock modes."""
     config = load_config(args.config)
     map_context, ego_start = (load_map(args.map, args.route) if args.map else (MapContext(), {}))
     if not args.map:
@@ -136,8 +140,78 @@ def run(args) -> int:
     model_path = Path(args.model)
     artifact, plan = _load_planner(model_path, config, config["runtime"]["seed"])
     bus = open_bus(args.can)
-    clock = MonotonicClock()
     _warm_up(plan, map_context, ego_start, config["runtime"]["warmup_inferences"])
+    return config, map_context, model_path, artifact, plan, bus
+
+
+class _Stopped(Exception):
+    """SIGTERM / SIGINT in lock-step mode: ends the wait for the master's next line."""
+
+
+def run_lockstep(args) -> int:
+    """`--lockstep`: the same components on a FakeClock that the master moves (`tick T_US`)."""
+    if args.log_bus or args.fault_stall_inference:
+        raise StartupError("--lockstep cannot be combined with --log-bus or --fault-stall-inference "
+                           "(no Notifier thread to log from; a wall-clock stall is invisible on simulated time)")
+    config, map_context, model_path, artifact, plan, bus = _start(args)
+    clock = FakeClock(0.0)
+    timer = WallTimer(plan)
+    inputs, stream, watchdog, loop = _components(config, clock, bus, timer, map_context)
+    driver = LockstepDriver(bus, clock, [inputs], stream, loop, timer)
+    stopped: list[str] = []
+
+    def on_signal(signum, _frame):
+        if not stopped:
+            stopped.append(signal.Signals(signum).name)
+            raise _Stopped()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, on_signal)
+    gc.collect()
+    gc.freeze()
+    report_dir = Path(args.report_dir)
+    report_every = config["runtime"]["report_every_s"]
+    state = {"next_report": report_every, "next_console": 10.0}
+
+    def on_tick(now: float) -> bool:
+        if now >= state["next_console"]:
+            stale = inputs.stale()
+            note = f" stale: {','.join(stale)}" if stale else ""
+            print(f"lap-vehicle: t={now:.2f} s {watchdog.console_line()} state {loop.state}{note}",
+                  file=sys.stderr, flush=True)
+            state["next_console"] = now + 10.0
+        if now >= state["next_report"]:
+            watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, **driver.report()))
+            state["next_report"] = now + report_every
+        return args.duration is None or now < args.duration
+
+    print(f"lap-vehicle: planner {model_path.name} ({artifact.metadata.get('planner', '?')}, "
+          f"K={artifact.num_proposals}) on {args.can}, budget {config['loop']['budget_ms']:.0f} ms, "
+          f"lock-step (stdin: tick T_US | quit)", flush=True)
+    why = "signal"
+    try:
+        why = driver.serve(sys.stdin, sys.stdout, on_tick)
+    except _Stopped:
+        why = stopped[0] if stopped else "signal"
+    finally:
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, signal.SIG_IGN)  # the report is written whatever comes now
+        stream.stop(disengage=True)  # no thread: one last frame withdraws the engage request
+        bus.shutdown()
+        path = watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, ended_by=why,
+                                                                **driver.report()))
+        wall = driver.report()["wall_inference"]
+        print(f"lap-vehicle: lock-step, {driver.ticks} ticks ({(driver.now_us or 0) / 1e6:.2f} s simulated), "
+              f"{len(watchdog.records)} cycles, wall inference p50 {wall['p50_ms']:.1f} ms max {wall['max_ms']:.1f} ms; "
+              f"ended by {why}; report in {path.parent}/report.html", file=sys.stderr, flush=True)
+    return 0
+
+
+def run(args) -> int:
+    if args.lockstep:
+        return run_lockstep(args)
+    config, map_context, model_path, artifact, plan, bus = _start(args)
+    clock = MonotonicClock()
     stall = None
     if args.fault_stall_inference:
         stall = InferenceStall(plan, clock, config["loop"]["budget_ms"] / 1e3,
@@ -256,6 +330,10 @@ def _parser_run() -> argparse.ArgumentParser:
                    help="stop after S seconds (default: run until SIGINT/SIGTERM)")
     p.add_argument("--log-bus", default=None, metavar="FILE",
                    help="also log every frame on the bus to this candump .log file")
+    p.add_argument("--lockstep", action="store_true",
+                   help="simulated time from a master: read 'tick T_US' lines on stdin, drain the bus, run "
+                        "the 20 ms / 100 ms work due at T, answer 'done T_US'; 'quit' or EOF ends "
+                        "(--duration then counts simulated seconds)")
     p.add_argument("--fault-stall-inference", type=int, default=0, metavar="CYCLES",
                    help="fault injection (HIL tests): make CYCLES consecutive inferences overrun the budget")
     p.add_argument("--fault-stall-at", type=float, default=2.0, metavar="S",

@@ -10,12 +10,19 @@
 - stops everything in an order that loses nothing: the nodes first, then the recorder once the
   bus is quiet, then the hub, whose exit line reports every frame it took in and dropped.
 
+`sync()` is the lock-step master's barrier (`lap-rig --fast`): on the loopback hub it sends
+`< sync N >` over its own control connection and returns once the hub answers `< synced N >`,
+i.e. once every frame any node had sent is in every receiver's socket. On SocketCAN the kernel
+delivers a frame to every socket during the sender's send(), so there is nothing to wait for and
+`sync()` returns at once (not exercised here: this machine's kernel has no CAN).
+
 `sender_counts()` reads what each sender says it sent (the ECU's and the hub's exit lines, test
 nodes' JSON), so a test can check the candump against the senders frame for frame.
 """
 from __future__ import annotations
 
 import re
+import socket
 import sys
 import threading
 import time
@@ -32,6 +39,8 @@ from .supervisor import Child, ProcessGroup
 HUB_START_TIMEOUT_S = 20.0
 ECU_START_TIMEOUT_S = 120.0  # includes a first build of the firmware (gcc) on a cold checkout
 QUIET_S = 0.3  # [s] without a new frame before the recorder is considered drained
+SYNC_TIMEOUT_S = 30.0  # [s] for the hub's answer to one barrier
+_SOCKETCAND = re.compile(r"^socketcand://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})/")
 
 _HUB_LISTENING = re.compile(r"lap-vcan: listening on 127\.0\.0\.1:(\d+)")
 _HUB_STOPPED = re.compile(r"lap-vcan: stopped; (\d+) frames in, (\d+) out, (\d+) dropped")
@@ -93,6 +102,10 @@ class Bench:
         self.watch = _Watch()
         self.counts = SenderCounts()
         self._stopped = False
+        self._sync_sock: socket.socket | None = None
+        self._sync_buf = b""
+        self._sync_n = 0
+        self.syncs = 0
 
     # ------------------------------------------------------------------ bring-up
     def start(self) -> "Bench":
@@ -106,17 +119,58 @@ class Bench:
         return self
 
     def start_ecu(self, *args: str, x: float = 0.0, y: float = 0.0, heading: float = 0.0,
-                  speed: float = 0.0, name: str = "lap-ecu", wait: bool = True) -> Child:
+                  speed: float = 0.0, name: str = "lap-ecu", wait: bool = True, control: bool = False) -> Child:
         argv = [sys.executable, "-m", "firmware_sim.ecu.cli", "--can", self.spec,
                 "--x", f"{x:.3f}", "--y", f"{y:.3f}", "--heading", f"{heading:.5f}", "--speed", f"{speed:.3f}", *args]
-        child = self.group.start(name, argv)
-        if wait:
+        child = self.group.start(name, argv, control=control)
+        if control:  # lock-step: it sends nothing before its first step; wait for its banner
+            self._wait_log(child, re.compile(r"lap-ecu: lock-step on "), ECU_START_TIMEOUT_S)
+        elif wait:
             self.wait_for(lambda: self.watch.get("VEHICLE_STATE") is not None, ECU_START_TIMEOUT_S,
                           f"{name} on the bus", child)
         return child
 
-    def start_node(self, name: str, argv: list[str], critical: bool = True) -> Child:
-        return self.group.start(name, argv, critical=critical)
+    def start_node(self, name: str, argv: list[str], critical: bool = True, control: bool = False) -> Child:
+        return self.group.start(name, argv, critical=critical, control=control)
+
+    # ------------------------------------------------------------------ lock-step barrier
+    @property
+    def needs_sync(self) -> bool:
+        """Whether the bus is a socketcand server (our hub), where delivery is asynchronous."""
+        return self.spec is not None and self.spec.startswith("socketcand://")
+
+    def sync(self) -> None:
+        """Return once every frame sent so far is in every receiver's socket (see module doc)."""
+        if not self.needs_sync:
+            return  # SocketCAN: the kernel delivered during send()
+        try:
+            if self._sync_sock is None:
+                m = _SOCKETCAND.match(self.spec)
+                host = m.group(1).strip("[]")
+                self._sync_sock = socket.create_connection((host, int(m.group(2))), timeout=SYNC_TIMEOUT_S)
+                self._sync_sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self._read_reply(b"< hi >")
+            self._sync_n += 1
+            token = b"%d" % self._sync_n
+            self._sync_sock.sendall(b"< sync " + token + b" >")
+            self._read_reply(b"< synced " + token + b" >")
+        except OSError as exc:
+            raise BenchError(f"lost the hub's barrier connection: {exc}") from None
+        self.syncs += 1
+
+    def _read_reply(self, want: bytes) -> None:
+        while want not in self._sync_buf:
+            if b"< error" in self._sync_buf:
+                raise BenchError(f"the hub refused a barrier: {self._sync_buf[-200:].decode(errors='replace')} "
+                                 "(is this a socketcand server without `sync`? use lap-vcan)")
+            try:
+                chunk = self._sync_sock.recv(4096)
+            except socket.timeout:
+                raise BenchError(f"the hub did not answer a barrier within {SYNC_TIMEOUT_S:.0f} s") from None
+            if not chunk:
+                raise BenchError("the hub closed the barrier connection")
+            self._sync_buf += chunk
+        self._sync_buf = self._sync_buf.split(want, 1)[1]
 
     def wait_for(self, predicate, timeout_s: float, what: str, child: Child | None = None):
         """Poll `predicate` until true; a crashed child or the timeout raises BenchError."""
@@ -149,6 +203,9 @@ class Bench:
             rest = [c for c in reversed(self.group.children) if c is not self.hub and c not in named]
             for child in named + rest:
                 self.group.stop(child.name, timeout_s)
+            if self._sync_sock is not None:
+                self._sync_sock.close()
+                self._sync_sock = None
             if self._recorder is not None:
                 self._drain()
                 self._recorder.stop()

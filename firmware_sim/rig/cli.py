@@ -18,10 +18,17 @@ Every exit path, the scenario's end, a child's crash, Ctrl-C or SIGTERM, stops a
 Exit code: 0 when every scenario completed, 1 when one did not (crash, timeout), 2 when the rig
 cannot start (a missing prerequisite, a bad argument), 130 on Ctrl-C.
 
-`--fast` (lock-step, faster than real time) needs every process to run on simulated time.
-`lap-ecu --lockstep` and `lap-sim run --lockstep` can; `lap-vehicle` has no lock-step mode on a
-live bus yet, so `--fast` says so and exits 2 rather than run the planner on a clock it does not
-keep. Real time is the default.
+`--fast` runs the same processes in lock-step on one simulated clock, as fast as they compute:
+`lap-vehicle --lockstep`, `lap-ecu --lockstep` and `lap-sim run --lockstep --ack`, driven by the
+rig through their stdin/stdout (clock control only; all data still goes over the bus). Per 20 ms
+tick: hub barrier (`< sync N >`), `tick T` to the planner and wait for `done T`, hub barrier,
+`step 2` to the ECU and read its state line, wait for the world's `pose K` acknowledgement
+(firmware_sim/rig/lockstep.py). A run is reproducible: two runs give the same frames and the
+same score. Recording, the watchdog report (its times are simulated, so it adds the wall-clock
+inference times), world.json, report.html and the clean-up work as in real time; the timeout is
+the same wall-clock limit. On SocketCAN the barriers are skipped (the kernel delivers during
+send()); that path is untested here. Real time is the default, and the only mode whose latency
+figures are real.
 """
 from __future__ import annotations
 
@@ -36,6 +43,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from .bench import Bench, BenchError
+from .lockstep import LockstepMaster
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_MODEL = REPO / "model" / "artifacts" / "lap.pt"
@@ -88,7 +96,8 @@ def resolve_scenarios(name: str) -> list[tuple[str, object]]:
 
 
 def start_stack(bench: Bench, scn, scenario_file: Path, run_dir: Path, model: Path, stop: threading.Event | None = None,
-                vehicle_spec: str | None = None, world_spec: str | None = None, vehicle_args: tuple[str, ...] = ()):
+                vehicle_spec: str | None = None, world_spec: str | None = None, vehicle_args: tuple[str, ...] = (),
+                lockstep: bool = False):
     """Bring up planner, ECU and world on a started bench; returns (lap-vehicle, lap-sim) children.
 
     Order: lap-vehicle and the world first (model load and warm-up, scenario and map index take
@@ -97,17 +106,21 @@ def start_stack(bench: Bench, scn, scenario_file: Path, run_dir: Path, model: Pa
     speed) and the world's scenario clock runs.
     `vehicle_spec` / `world_spec` put those processes on another bus segment (a relay between
     them is the caller's); by default everything shares the bench's bus.
+    `lockstep`: all three on simulated time with clock-control pipes (`lap-rig --fast`); returns
+    (lap-vehicle, lap-sim, lap-ecu) then, lap-ecu being None when interrupted while loading.
     """
     py = sys.executable
     vehicle = bench.start_node("lap-vehicle", [
         py, "-m", "lap_vehicle.cli", "--can", vehicle_spec or bench.spec, "--map", str(scenario_file), "--model",
-        str(model), "--report-dir", str(run_dir / "watchdog"), *vehicle_args])
+        str(model), "--report-dir", str(run_dir / "watchdog"), *(("--lockstep",) if lockstep else ()), *vehicle_args],
+        control=lockstep)
     # The world loads its scenario and map index meanwhile; its scenario clock starts only with the
     # first EGO_POSE, so it waits (up to --timeout) for the ECU, which comes once the planner is up.
     world = bench.start_node("lap-sim", [
         py, "-m", "firmware_sim.world.cli", "run", "--can", world_spec or bench.spec, "--scenario", str(scenario_file),
         "--json", str(run_dir / "world.json"), "--log", str(run_dir / "ground_truth.npz"),
-        "--timeout", f"{PLANNER_READY_TIMEOUT_S + WORLD_GRACE_S:.0f}"])
+        "--timeout", f"{PLANNER_READY_TIMEOUT_S + WORLD_GRACE_S:.0f}", *(("--lockstep", "--ack") if lockstep else ())],
+        control=lockstep)
 
     def ready() -> bool:
         return ("lap-vehicle: planner" in vehicle.log_path.read_text(errors="replace")
@@ -116,8 +129,11 @@ def start_stack(bench: Bench, scn, scenario_file: Path, run_dir: Path, model: Pa
     bench.wait_for(lambda: ready() or (stop is not None and stop.is_set()), PLANNER_READY_TIMEOUT_S,
                    "lap-vehicle to load its model and lap-sim run to load its scenario", vehicle)
     if stop is not None and stop.is_set():
-        return vehicle, world  # interrupted while loading: no ECU, nothing moves
+        return (vehicle, world, None) if lockstep else (vehicle, world)  # interrupted while loading: nothing moves
     e = scn.ego
+    if lockstep:
+        ecu = bench.start_ecu("--lockstep", x=e.x, y=e.y, heading=e.heading, speed=e.speed, control=True)
+        return vehicle, world, ecu
     bench.start_ecu(x=e.x, y=e.y, heading=e.heading, speed=e.speed)
     return vehicle, world
 
@@ -144,13 +160,30 @@ class Rig:
                         "detail": "", "crashes": [], "started_utc": _utc()}
         bench = Bench(run_dir, a.can)
         t_start = time.monotonic()
+        master = None
         try:
             bench.start()
             record["bus"] = bench.spec
-            _, world = start_stack(bench, scn, scenario_file, run_dir, a.model, self.stop_requested,
-                                   vehicle_args=vehicle_args)
             limit = scn.duration * a.timeout_factor + WORLD_GRACE_S
-            while True:
+            if getattr(a, "fast", False):
+                record["mode"] = "lock-step"
+                vehicle, world, ecu = start_stack(bench, scn, scenario_file, run_dir, a.model, self.stop_requested,
+                                                  vehicle_args=vehicle_args, lockstep=True)
+                if ecu is None:
+                    record["outcome"], record["detail"] = "interrupted", f"stopped by {self.interrupted_by}"
+                else:
+                    master = LockstepMaster(bench, vehicle, ecu, world, self.stop_requested,
+                                            limit_s=limit - (time.monotonic() - t_start))
+                    result = master.run()
+                    record["outcome"], record["detail"] = result.outcome, result.detail
+                    if result.outcome == "interrupted":
+                        record["detail"] = f"stopped by {self.interrupted_by}"
+                    record["lockstep"] = {"ticks": result.ticks, "simulated_s": result.simulated_s,
+                                          "hub_syncs": bench.syncs, "ecu_state": result.ecu_state}
+            else:
+                _, world = start_stack(bench, scn, scenario_file, run_dir, a.model, self.stop_requested,
+                                       vehicle_args=vehicle_args)
+            while record["outcome"] == "running":
                 if self.stop_requested.is_set():
                     record["outcome"], record["detail"] = "interrupted", f"stopped by {self.interrupted_by}"
                     break
@@ -173,6 +206,8 @@ class Rig:
             record["outcome"], record["detail"] = "crash", str(exc).splitlines()[0]
         finally:
             crashed = bench.group.crashed()
+            if master is not None:
+                master.finish()  # `quit`: planner and ECU exit on their own, with report and counters
             counts = bench.stop(first=("lap-vehicle", "lap-sim", "lap-ecu"))
             record["crashes"] = [{"name": c.name, "returncode": c.returncode, "log_tail": c.log_tail} for c in crashed
                                  if c.name != "lap-sim" or c.returncode != 0]
@@ -207,11 +242,6 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    if args.fast:
-        print("lap-rig: --fast needs lap-vehicle to run in lock-step on the bus, which it cannot yet "
-              "(lap-ecu --lockstep and lap-sim run --lockstep can); run without --fast for real time",
-              file=sys.stderr)
-        return 2
     missing = prerequisites(args.model)
     if missing:
         print("lap-rig: cannot start the rig:\n" + "\n".join(f"  - {m}" for m in missing), file=sys.stderr)
@@ -242,7 +272,8 @@ def main(argv: list[str] | None = None) -> int:
     from .report import write_report
 
     header = {"command": "lap-rig " + " ".join(argv if argv is not None else sys.argv[1:]), "finished": _utc(),
-              "bus": args.can or "loopback hub (lap-vcan)", "model": str(args.model), "mode": "real time",
+              "bus": args.can or "loopback hub (lap-vcan)", "model": str(args.model),
+              "mode": "lock-step (--fast: simulated time, reproducible)" if args.fast else "real time",
               "scenarios": len(records)}
     path = write_report(report_dir, run_dirs, header)
     print(f"lap-rig: report in {path}", flush=True)

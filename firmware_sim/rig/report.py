@@ -124,6 +124,9 @@ def plot_latency(watchdog: dict, path: Path) -> Path:
     """p50 / p99 / max per planning stage [ms] from the watchdog's report.json, and the budget."""
     plt = _plt()
     stages = watchdog.get("stages", {})
+    if watchdog.get("mode") == "lock-step":
+        # simulated stage times are all zero: show what the work cost in wall time instead
+        stages = {"inference (wall)": watchdog.get("wall_inference", {}), "cycle (wall)": watchdog.get("wall_cycle", {})}
     names = list(stages)
     fig, ax = plt.subplots(figsize=(8, 3.2), dpi=90)
     x = np.arange(len(names))
@@ -333,7 +336,10 @@ def write_report(report_dir: Path, run_dirs: list[Path], header: dict) -> Path:
         if r["watchdog"]:
             plot_latency(r["watchdog"], run_dir / "latency.png")
             w = r["watchdog"]
-            parts.append(f"<h3>Planner latency</h3><p>{w.get('cycles')} cycles, {w.get('deadline_misses')} deadline "
+            lockstep = ("Lock-step run: deadline misses are counted on the simulated clock (none can occur); "
+                        f"the plot shows wall-clock inference and cycle times, {w.get('wall_over_budget')} cycles "
+                        "over the budget in wall time. ") if w.get("mode") == "lock-step" else ""
+            parts.append(f"<h3>Planner latency</h3><p>{lockstep}{w.get('cycles')} cycles, {w.get('deadline_misses')} deadline "
                          f"misses, longest streak {w.get('longest_miss_streak')}, budget {w.get('budget_ms')} ms. "
                          f"<a href='{rel}/watchdog/report.html'>Full watchdog report</a>.</p>"
                          f"<img alt='latency' src='{rel}/latency.png'>")

@@ -4,7 +4,7 @@
   lap-sim gen-set --set val --out DIR            write a named set as scenario files
   lap-sim render --scenario NAME|FILE --out scene.png [--planner expert] [--gif run.gif]
   lap-sim gen-data --out data/train --samples 200000 [--workers 2]
-  lap-sim run --can SPEC --scenario NAME|FILE [--lockstep] [--json result.json]
+  lap-sim run --can SPEC --scenario NAME|FILE [--lockstep [--ack]] [--json result.json]
 
 A scenario NAME is TYPE-SEED (e.g. left_turn-7) or TYPE-SEED-DURATION; a FILE is .json/.json.gz.
 """
@@ -161,6 +161,9 @@ def main(argv=None) -> int:
     h.add_argument("--can", required=True, help="bus spec, e.g. vcan0 or socketcand://127.0.0.1:29536/vcan0")
     h.add_argument("--scenario", required=True)
     h.add_argument("--lockstep", action="store_true", help="step the world once per EGO_POSE instead of on wall time")
+    h.add_argument("--ack", action="store_true",
+                   help="with --lockstep: print 'pose K t_us=T frames=N last=0|1' (flushed) once the world has sent "
+                        "every frame for pose K, for a lock-step master")
     h.add_argument("--json", default="hil_result.json")
     h.add_argument("--log", help="ground-truth log (.npz)")
     h.add_argument("--seed", type=int, default=0, help="sensor noise seed")

@@ -8,8 +8,16 @@ Timing:
   free-running  20 Hz on monotonic deadlines; the world uses the newest ego pose; traffic steps
                 every second sensor cycle (the scenario's 10 Hz).
   --lockstep    scenario time is driven by the ECU: every EGO_POSE frame advances it by the
-                DBC's EGO_POSE cycle (20 ms). Poses are consumed in order from a queue, so a
-                run is reproducible whatever the wall-clock speed.
+                DBC's EGO_POSE cycle (20 ms). Poses are consumed in order from a queue, each with
+                the VEHICLE_STATE speed received before it, so a run is reproducible whatever
+                the wall-clock speed.
+  --ack         (with --lockstep) after the world has reacted to a pose and sent every frame for
+                it, print `pose K t_us=T frames=N last=L` on stdout, flushed: K counts poses from
+                0, T = K * 20000 is the pose's scenario time in microseconds, N the frames sent
+                for it (0 when the pose carried no sensor cycle), L 1 when the scenario ends with
+                this pose (the world then scores, writes its result and exits), else 0. A
+                lock-step master (`lap-rig --fast`) waits for this line before it lets the ECU
+                step again, and stops stepping after last=1.
 
 Stopping: SIGTERM (a rig supervisor) or SIGINT (Ctrl-C) ends the run after the current cycle; the
 partial run is scored and its JSON written all the same, with "status": "interrupted",
@@ -45,6 +53,7 @@ class Pose:
     y: float
     hd: float
     t: float  # monotonic receive time
+    speed: float | None = None  # VEHICLE_STATE speed received before this pose (lock-step uses it)
 
 
 class BusListener:
@@ -82,7 +91,8 @@ class BusListener:
                 if not d.usable:
                     self.bad += 1
                     continue
-                p = Pose(float(d.values["X"]), float(d.values["Y"]), float(d.values["HEADING"]), time.monotonic())
+                p = Pose(float(d.values["X"]), float(d.values["Y"]), float(d.values["HEADING"]), time.monotonic(),
+                         self.speed)
                 self.latest = p
                 self.poses.put(p)
             elif d.name == "VEHICLE_STATE" and d.usable:
@@ -233,6 +243,7 @@ def _run_hil(a, stop: StopRequest) -> int:
         if a.lockstep:
             # every EGO_POSE = 20 ms of scenario time; sensor every 50 ms; traffic every 100 ms
             tick = 0
+            ack = bool(getattr(a, "ack", False))
             while steps < steps_left and not stop:
                 try:
                     pose = _next_pose(rx, a.timeout, stop)
@@ -242,12 +253,16 @@ def _run_hil(a, stop: StopRequest) -> int:
                 if pose is None:
                     break
                 t_ms = tick * 20
+                sent = world.frames_sent
                 if t_ms % 100 == 0:
-                    world.world_step(pose, rx.speed, 0.1)
+                    world.world_step(pose, pose.speed, 0.1)
                     steps += 1
                 if tick == 0 or t_ms // 50 != (t_ms - 20) // 50:
                     # the first pose tick at or after each 50 ms boundary carries a sensor cycle
                     world.publish(pose)
+                if ack:
+                    last = int(steps >= steps_left)  # the scenario ends with this pose: the world exits next
+                    print(f"pose {tick} t_us={tick * 20000} frames={world.frames_sent - sent} last={last}", flush=True)
                 tick += 1
         else:
             t0 = time.monotonic()

@@ -12,6 +12,16 @@ Protocol (socketcand, raw mode):
     client: < send 100 3 1 a ff >  (ID hex: 3 digits standard, 8 extended; DLC; bytes)
     server: < frame 100 1700000000.123456 010AFF >
 
+Barrier (this hub's extension, for lock-step simulation masters; any client, channel or not):
+    client: < sync TOKEN >         server, to that client only: < synced TOKEN >
+    The reply comes once the hub has read and relayed everything every client had written
+    before the request reached it (one select() with zero timeout over all client sockets,
+    each readable one read until empty) and every receiver's send backlog is written out. On
+    loopback TCP a send lands in the hub's receive buffer during the sender's send() call, so
+    after `synced` every frame any node had sent sits in every receiver's socket, in order.
+    TOKEN: 1-32 characters [A-Za-z0-9_.-]. If a receiver's backlog cannot be written out within
+    SYNC_FLUSH_MAX_S (a client that stopped reading), the reply is `< error sync TOKEN backlog >`.
+
 Design points:
 - Loopback only by default; any other bind needs --allow-remote and prints a warning.
 - A slow or dead client never stalls the others: writes are non-blocking and each client's
@@ -25,6 +35,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
+import select
 import signal
 import socket
 import sys
@@ -36,6 +48,10 @@ DEFAULT_PORT = 29536
 JOIN_HOLD_S = 0.1  # [s] hold-back after rawmode, see module doc
 MAX_COMMAND_BYTES = 256  # longest legal command is about 70 bytes
 MAX_PENDING_BYTES = 4 * 1024 * 1024  # per-client send backlog before drops (~80k frames)
+SYNC_FLUSH_MAX_S = 5.0  # [s] a barrier waits at most this long for receivers' backlogs
+SYNC_POLL_S = 0.0005  # [s] re-check interval while a backlog is being written out
+SYNC_READ_BYTES = 256 * 1024  # one read while draining a socket for a barrier
+SYNC_MAX_READS = 64  # per socket and barrier: bounds a barrier against a flooding client
 _CHANNEL_OK = frozenset(b"abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
 
 
@@ -46,6 +62,8 @@ class HubStats:
     dropped: int = 0
     malformed: int = 0
     clients_total: int = 0
+    syncs: int = 0
+    sync_errors: int = 0
 
 
 @dataclass
@@ -67,6 +85,7 @@ class _ClientProtocol(asyncio.Protocol):
         self.frames_sent = 0  # frames this client sent to the bus
         self.dropped = 0  # frames meant for this client that its backlog could not take
         self.closed = False
+        self._fd: int | None = None
 
     # --- asyncio callbacks -------------------------------------------------------------------
     def connection_made(self, transport):
@@ -74,6 +93,8 @@ class _ClientProtocol(asyncio.Protocol):
         sock = transport.get_extra_info("socket")
         if sock is not None and sock.family in (socket.AF_INET, socket.AF_INET6):
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if sock is not None:
+            self._fd = sock.fileno()
         self.peer = str(transport.get_extra_info("peername"))
         self.hub.stats.clients_total += 1
         transport.write(b"< hi >")
@@ -105,11 +126,45 @@ class _ClientProtocol(asyncio.Protocol):
                     pos = lt
                 break
             self._command(buf[lt + 1:gt], out)
+            if out and out[-1] is _SYNC:
+                # a barrier: what this client sent before it goes out first, then the barrier
+                out.pop()
+                token = out.pop()
+                self._relay(out)
+                out = []
+                self.hub.sync(self, token)
             pos = gt + 1
         self.buffer = buf[pos:] if pos < n else b""
+        self._relay(out)
+
+    def _relay(self, out: list) -> None:
         if out and self.channel is not None:
             self.frames_sent += len(out)
             self.hub.relay(self, out)
+
+    def read_now(self) -> bool:
+        """Read what the socket holds now, without waiting (a barrier's drain); False at EOF or error."""
+        if self.closed or self._fd is None:
+            return False
+        for _ in range(SYNC_MAX_READS):
+            try:
+                data = os.read(self._fd, SYNC_READ_BYTES)
+            except (BlockingIOError, InterruptedError):
+                return True
+            except OSError:
+                return False  # asyncio sees the error on its own read and closes the transport
+            if not data:
+                return False  # EOF: asyncio sees it too, on its next read
+            self.data_received(data)
+            if len(data) < SYNC_READ_BYTES:
+                return True
+        return True
+
+    def backlog(self) -> bool:
+        """Frames for this client not yet handed to its socket (held after joining, or buffered)."""
+        if self.closed or self.transport is None or self.transport.is_closing():
+            return False
+        return self.held is not None or self.transport.get_write_buffer_size() > 0
 
     # --- protocol ------------------------------------------------------------------------------
     def _error(self, what: bytes) -> None:
@@ -147,6 +202,12 @@ class _ClientProtocol(asyncio.Protocol):
             self.transport.write(b"< ok >")
         elif verb == b"echo":
             self.transport.write(b"< echo >")
+        elif verb == b"sync":
+            if len(tokens) != 2 or not (0 < len(tokens[1]) <= 32) or not set(tokens[1]) <= _CHANNEL_OK:
+                self._error(b"usage: sync TOKEN")
+            else:
+                out.append(tokens[1])
+                out.append(_SYNC)
         else:
             self._error(b"unknown command")
 
@@ -200,6 +261,9 @@ class _ClientProtocol(asyncio.Protocol):
         self.hub.stats.frames_out += frames
 
 
+_SYNC = object()  # marker in a command batch: a barrier request follows the frames before it
+
+
 class Hub:
     def __init__(self, loop: asyncio.AbstractEventLoop | None = None):
         self.loop = loop
@@ -207,6 +271,67 @@ class Hub:
         self.stats = HubStats()
         self.servers: list[asyncio.base_events.Server] = []
         self.addresses: list[tuple[str, int]] = []
+        self._draining = False
+        self._again = False
+        self._syncs: list[tuple[_ClientProtocol, bytes, float]] = []  # waiting for backlogs
+        self._sync_check: asyncio.TimerHandle | None = None
+
+    # --- barrier ----------------------------------------------------------------------------------
+    def sync(self, requester: _ClientProtocol, token: bytes) -> None:
+        """`< sync TOKEN >`: drain every readable client socket now, then answer once flushed."""
+        self._syncs.append((requester, token, time.monotonic() + SYNC_FLUSH_MAX_S))
+        if self._draining:
+            self._again = True  # requested by a client being drained: one more pass covers it
+            return
+        self._draining = True
+        try:
+            self._again = True
+            for _ in range(8):  # bounded: barriers that keep coming in are answered all the same
+                if not self._again:
+                    break
+                self._again = False
+                self._drain(requester)
+        finally:
+            self._draining = False
+        self._answer_syncs()
+
+    def _members(self) -> list[_ClientProtocol]:
+        return [c for members in self.channels.values() for c in members]
+
+    def _drain(self, requester: _ClientProtocol) -> None:
+        # The requester is inside its own data_received (not re-entrant); whatever it wrote
+        # after the barrier is later than the barrier anyway.
+        clients = {c._fd: c for c in self._members() if c is not requester and c._fd is not None and not c.closed}
+        if not clients:
+            return
+        try:
+            readable, _, _ = select.select(list(clients), [], [], 0)
+        except (OSError, ValueError):
+            return
+        for fd in readable:
+            clients[fd].read_now()
+
+    def _answer_syncs(self) -> None:
+        self._sync_check = None
+        if not self._syncs:
+            return
+        now = time.monotonic()
+        pending = any(c.backlog() for c in self._members())
+        waiting = []
+        for requester, token, give_up in self._syncs:
+            if requester.closed or requester.transport is None:
+                continue
+            if not pending:
+                self.stats.syncs += 1
+                requester.transport.write(b"< synced " + token + b" >")
+            elif now >= give_up:
+                self.stats.sync_errors += 1
+                requester.transport.write(b"< error sync " + token + b" backlog >")
+            else:
+                waiting.append((requester, token, give_up))
+        self._syncs = waiting
+        if waiting and self._sync_check is None and self.loop is not None:
+            self._sync_check = self.loop.call_later(SYNC_POLL_S, self._answer_syncs)
 
     def join(self, client: _ClientProtocol, channel: bytes) -> None:
         client.channel = channel
@@ -328,7 +453,7 @@ async def _serve(args) -> int:
     await hub.close()
     s = hub.stats
     print(f"lap-vcan: stopped; {s.frames_in} frames in, {s.frames_out} out, {s.dropped} dropped, "
-          f"{s.malformed} malformed commands, {s.clients_total} clients served", flush=True)
+          f"{s.malformed} malformed commands, {s.clients_total} clients served, {s.syncs} syncs", flush=True)
     return 0
 
 

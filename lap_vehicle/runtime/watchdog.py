@@ -149,11 +149,21 @@ class LatencyWatchdog:
                                              ("p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms"))
             + "</tr>" for name, stats in summary["stages"].items())
         outcomes = ", ".join(f"{k}: {v}" for k, v in summary["outcomes"].items())
+        mode = ""
+        if summary.get("mode") == "lock-step":
+            wi, wc = summary.get("wall_inference", {}), summary.get("wall_cycle", {})
+            mode = (f"<p><b>Lock-step run</b> ({summary.get('simulated_s', 0):.2f} s simulated): the times below are "
+                    f"on the simulated clock, on which work takes no time, so they are no latency figures. "
+                    f"Wall clock: inference p50 {wi.get('p50_ms', float('nan')):.1f} ms, max "
+                    f"{wi.get('max_ms', float('nan')):.1f} ms; planning cycle p50 {wc.get('p50_ms', float('nan')):.1f} ms, "
+                    f"max {wc.get('max_ms', float('nan')):.1f} ms; {summary.get('wall_over_budget', 0)} cycles over "
+                    f"the budget in wall time.</p>")
         return f"""<!doctype html><html><head><meta charset="utf-8"><title>lap-vehicle latency report</title>
 <style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}</style></head>
 <body><h1>Latency watchdog</h1>
 <p>{summary['cycles']} cycles, budget {summary['budget_ms']:.0f} ms, {summary['deadline_misses']} deadline misses,
 longest miss streak {summary['longest_miss_streak']}. Outcomes: {outcomes}.</p>
+{mode}
 <table><tr><th>stage</th><th>p50 ms</th><th>p90 ms</th><th>p99 ms</th><th>p99.9 ms</th><th>max ms</th></tr>{rows}</table>
 <h2>Cycle time</h2><img alt="histogram" src="data:image/png;base64,{histogram}">
 <h2>Timeline</h2><img alt="timeline" src="data:image/png;base64,{timeline}">

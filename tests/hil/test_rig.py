@@ -70,10 +70,12 @@ def test_lap_rig_names_what_is_missing_and_starts_nothing(tmp_path):
     assert not (tmp_path / "out").exists()  # refused before anything was started or written
 
 
-def test_lap_rig_fast_mode_is_refused_with_the_reason():
-    proc = subprocess.run([sys.executable, "-m", "firmware_sim.rig.cli", "--fast"], capture_output=True, text=True,
-                          timeout=60)
-    assert proc.returncode == 2 and "lock-step" in proc.stderr
+def test_lap_rig_fast_mode_checks_its_prerequisites_too(tmp_path):
+    # --fast runs (tests/hil/test_rig_lockstep.py); without its parts it refuses like real time
+    proc = subprocess.run([sys.executable, "-m", "firmware_sim.rig.cli", "--fast", "--model", str(tmp_path / "nope.pt"),
+                           "--report-dir", str(tmp_path / "out")], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "nope.pt does not exist" in proc.stderr
+    assert not (tmp_path / "out").exists()
 
 
 def _children_of(pid: int) -> list[int]:
