@@ -5,7 +5,9 @@ bus log (motion, comfort, ECU state) and the world's ground truth (collisions, r
 the planner's own report, except where the issue asks about the planner's own budget (the
 watchdog's deadline misses). Each test skips, with the reason, while a part is missing.
 
-All of these run in real time: lap-vehicle has no lock-step mode on a live bus.
+All of these run in real time, as the faults need. The rig's lock-step mode (`lap-rig --fast`) is
+tested in test_rig_lockstep.py; moving the driving cases onto it (deterministic, faster than real
+time) is open until a trained planner makes them run at all.
 """
 from __future__ import annotations
 
