@@ -74,7 +74,8 @@ def test_derived_artifacts_have_the_requested_sampler(derived, scene, name, step
     assert meta["feature_spec_version"] == shipped.metadata["feature_spec_version"]
     art = load_planner(paths[name])  # the runtime's loader: torch.jit.load and the metadata check
     out = art.plan(scene)
-    assert out["trajectories"].shape == (k, 11, 80, 4) and np.all(np.isfinite(out["trajectories"]))
+    decoded = shipped.metadata["outputs"]["trajectories"]["shape"][2]  # agent slots decoded, as shipped
+    assert out["trajectories"].shape == (k, decoded, 80, 4) and np.all(np.isfinite(out["trajectories"]))
     assert int(sum(p.numel() for p in art.module.parameters())) == int(sum(p.numel() for p in shipped.module.parameters()))
 
 
