@@ -17,7 +17,7 @@ clock orders every node's frames. Units are the DBC's: m, m/s, m/s^2, rad, rad/s
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import can
@@ -97,6 +97,23 @@ class BusLog:
             frames.append(Frame(msg.timestamp, msg.arbitration_id, bytes(msg.data), d.name, d.status,
                                 dict(d.values) if d.values is not None else None))
         return cls(frames)
+
+    def on_ecu_clock(self) -> "BusLog":
+        """The same frames on the ECU's clock: time = (VEHICLE_STATE frames so far) x 10 ms.
+
+        In a lock-step run (`lap-rig --fast`) log times are the hub's wall-clock relay times,
+        which say nothing about simulated time; the ECU sends one VEHICLE_STATE per 10 ms period,
+        so counting them recovers simulated time to one period. Frames before the first
+        VEHICLE_STATE get time 0. The order is kept; for a real-time log this is a close copy.
+        """
+        period = SPECS["VEHICLE_STATE"].cycle_time_s
+        state_id = SPECS["VEHICLE_STATE"].frame_id
+        out, k = [], 0
+        for f in self.frames:
+            if f.can_id == state_id:
+                k += 1
+            out.append(replace(f, t=max(k - 1, 0) * period))
+        return BusLog(out)
 
     # ------------------------------------------------------------------ counts
     def __len__(self) -> int:

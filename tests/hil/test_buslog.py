@@ -20,7 +20,7 @@ pytestmark = pytest.mark.hil
 T0 = 1_700_000_000.0  # [s] log time of the first frame
 
 
-def write_log(path, accel_of_t, duration_s=6.0, fault_at=None, extras=()):
+def write_log(path, accel_of_t, duration_s=6.0, fault_at=None, extras=(), stamp_of=lambda t: T0 + t):
     """An ECU's bus: VEHICLE_STATE/DYNAMICS 100 Hz, EGO_POSE 50 Hz, ECU_STATUS/DIAG 10 Hz.
 
     The vehicle drives straight along +x with acceleration accel_of_t(t) [m/s^2]; the ECU is
@@ -37,7 +37,7 @@ def write_log(path, accel_of_t, duration_s=6.0, fault_at=None, extras=()):
         x += v * dt
         fault = fault_at is not None and t >= fault_at
         state = 1 if t < 0.5 else (3 if fault else 2)
-        stamp = T0 + t
+        stamp = stamp_of(t)
 
         def put(name, values):
             logger(enc.message(name, values, timestamp=stamp, clamp=True))
@@ -109,3 +109,22 @@ def test_comfort_flags_a_hard_brake(tmp_path):
     assert not result.checks["lon_accel"] and not result.checks["lon_jerk"]
     assert result.worst["lon_accel_min"] < COMFORT_BOUNDS["lon_accel_min"]
     assert result.checks["yaw_rate"] and result.checks["lat_accel"]
+
+
+def test_ecu_clock_recovers_simulated_time_from_a_lock_step_log(tmp_path):
+    # A lock-step run logs the hub's wall-clock relay times: bursts and pauses, nothing like the
+    # ECU's 10 ms periods. Counting VEHICLE_STATE frames gives simulated time back.
+    rng = np.random.default_rng(0)
+    wall = np.cumsum(rng.exponential(0.004, 1000))  # [s] irregular, about 2.5x faster than real time
+    gentle = lambda t: math.sin(math.pi * min(max(t - 0.5, 0.0), 2.0) / 2.0) ** 2 if t < 3.5 else max(0.0, 1.0 - (t - 3.5))
+    write_log(tmp_path / "lockstep.log", gentle, stamp_of=lambda t: T0 + wall[round(t / 0.01)])
+    write_log(tmp_path / "realtime.log", gentle)
+    lockstep = BusLog.load(tmp_path / "lockstep.log")
+    sim = lockstep.on_ecu_clock()
+    t, _ = sim.series("VEHICLE_STATE", "SPEED")
+    np.testing.assert_allclose(np.diff(t), 0.01)
+    assert sim.first_state("ENGAGED").t == pytest.approx(0.5)
+    real = BusLog.load(tmp_path / "realtime.log").comfort()
+    assert sim.comfort().worst == pytest.approx(real.worst, abs=1e-4)
+    # on wall-clock times the 6 s drive spans well under 6 s: its derivatives would be wrong
+    assert lockstep.duration_s < 5.0 and sim.duration_s == pytest.approx(5.99)

@@ -5,9 +5,9 @@ bus log (motion, comfort, ECU state) and the world's ground truth (collisions, r
 the planner's own report, except where the issue asks about the planner's own budget (the
 watchdog's deadline misses). Each test skips, with the reason, while a part is missing.
 
-All of these run in real time, as the faults need. The rig's lock-step mode (`lap-rig --fast`) is
-tested in test_rig_lockstep.py; moving the driving cases onto it (deterministic, faster than real
-time) is open until a trained planner makes them run at all.
+The driving cases run in lock-step (`lap-rig --fast`'s master: deterministic, as fast as the
+processes compute, unaffected by machine load); the faults run in real time, as they need the
+wall clock (timeouts, stalls, floods).
 """
 from __future__ import annotations
 
@@ -130,12 +130,23 @@ def _bounded_stop(log, t_fault: float) -> None:
 @needs_driving_model
 @pytest.mark.parametrize("case", list(DRIVING))
 def test_driving_scenario(case, bench, tmp_path):
-    """No collision (ground truth), comfort within NOTES.md's bounds (bus), engaged to the end."""
+    """No collision (ground truth), comfort within NOTES.md's bounds (bus), engaged to the end.
+
+    In lock-step (`lap-rig --fast`'s master): judging the driving needs no wall clock, and a
+    lock-step run is the same on a loaded CI machine as on an idle one. The bus log's times are
+    then the hub's relay times, so the log is read on the ECU's clock (VEHICLE_STATE count)."""
+    from firmware_sim.rig.lockstep import LockstepMaster
+
     scn, path = _scenario(DRIVING[case], tmp_path)
-    _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
-    _wait_world(bench, world, scn)
+    vehicle, world, ecu = rig.start_stack(bench, scn, path, tmp_path, MODEL, lockstep=True)
+    master = LockstepMaster(bench, vehicle, ecu, world, limit_s=scn.duration * 30 + 120)
+    try:
+        result = master.run()
+    finally:
+        master.finish()
+    assert result.outcome == "completed", result
     r = bench.finish(first=("lap-vehicle",), world_json=tmp_path / "world.json")
-    w, log = r.world, r.log
+    w, log = r.world, r.log.on_ecu_clock()
     _no_collision(w)
     t_end = _scenario_end(log)
     _engaged_throughout(log, t_end)
