@@ -22,7 +22,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from .bus import BusError, open_bus
+from .bus import BusError, acceptance_filters, open_bus
 from .bus.recorder import BusRecorder
 from .config import ConfigError, load_config
 from .features import build_features
@@ -139,7 +139,13 @@ def _start(args):
               file=sys.stderr)
     model_path = Path(args.model)
     artifact, plan = _load_planner(model_path, config, config["runtime"]["seed"])
-    bus = open_bus(args.can)
+    # Only the frames the planner receives (the DBC's ECU and SENSOR messages): kernel filters on
+    # SocketCAN, so a flood of other IDs never reaches this process (on other interfaces python-can
+    # filters after receiving). Unfiltered where every frame must be seen: --log-bus records the
+    # whole bus, and the lock-step drain stops at the first recv(timeout=0) that returns nothing,
+    # which a filtered-out frame would also cause.
+    filters = None if (args.log_bus or args.lockstep) else acceptance_filters("PLANNER")
+    bus = open_bus(args.can, can_filters=filters)
     _warm_up(plan, map_context, ego_start, config["runtime"]["warmup_inferences"])
     return config, map_context, model_path, artifact, plan, bus
 

@@ -75,3 +75,14 @@ def message_specs(path: str | os.PathLike | None = None) -> dict[str, MessageSpe
             signal_names=names,
         )
     return specs
+
+
+def acceptance_filters(node: str, path: str | os.PathLike | None = None) -> list[dict]:
+    """python-can `can_filters` that pass exactly the frames `node` receives: every DBC message
+    another node sends. On SocketCAN they become kernel filters, so a flood of other IDs never
+    reaches the process (a CAN controller's acceptance filter, in software)."""
+    database = load_database(path)
+    if node not in [n.name for n in database.nodes]:
+        raise KeyError(f"{node!r} is not a node of the DBC; nodes: {', '.join(n.name for n in database.nodes)}")
+    return [{"can_id": m.frame_id, "can_mask": 0x7FF, "extended": False}
+            for m in database.messages if node not in m.senders]

@@ -3,6 +3,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from lap_vehicle.bus.dbc import dbc_path, load_database, message_specs
 
 EXPECTED = {
@@ -79,3 +81,28 @@ def test_cantools_dump_lists_the_message_set():
     # Each message shows CRC and COUNTER twice: in its layout and in its signal tree.
     assert out.count("+-- CRC") == 2 * len(EXPECTED)
     assert out.count("+-- COUNTER") == 2 * len(EXPECTED)
+
+
+def test_planner_acceptance_filters_pass_exactly_what_others_send():
+    import can
+
+    from lap_vehicle.bus import Encoder, acceptance_filters
+
+    filters = acceptance_filters("PLANNER")
+    ids = {f["can_id"] for f in filters}
+    specs = message_specs()
+    assert ids == {specs[n].frame_id for n in ("VEHICLE_STATE", "VEHICLE_DYNAMICS", "EGO_POSE", "ECU_STATUS",
+                                               "ECU_DIAG", "OBJECT_LIST_HEADER", "OBJECT_GENERAL", "OBJECT_EXTENDED")}
+    assert all(f["can_mask"] == 0x7FF and not f["extended"] for f in filters)
+    # as python-can applies them (in the kernel on SocketCAN, after receiving elsewhere)
+    with can.Bus(interface="virtual", channel="filters", can_filters=filters) as rx, \
+            can.Bus(interface="virtual", channel="filters") as tx:
+        enc = Encoder()
+        tx.send(can.Message(arbitration_id=0x7AB, data=bytes(8), is_extended_id=False))
+        tx.send(enc.message("PLANNER_COMMAND", {"ENGAGE_REQUEST": 0, "MODE": 0, "TARGET_ACCEL": 0.0,
+                                                "TARGET_CURVATURE": 0.0, "TARGET_SPEED": 0.0}))
+        tx.send(enc.message("EGO_POSE", {"X": 1.0, "Y": 2.0, "HEADING": 0.0}))
+        got = [rx.recv(timeout=0.5) for _ in range(2)]
+        assert got[0] is not None and got[0].arbitration_id == specs["EGO_POSE"].frame_id and got[1] is None
+    with pytest.raises(KeyError, match="not a node"):
+        acceptance_filters("GATEWAY")
