@@ -181,6 +181,8 @@ class Bench:
                 return value
             crashed = self.group.crashed()
             if crashed:
+                if predicate():  # the exit was what we waited for (it happened after the first check)
+                    return predicate()
                 c = crashed[0]
                 raise BenchError(f"{c.name} exited with code {c.returncode} while waiting for {what}:\n{c.log_tail}")
             time.sleep(0.01)
