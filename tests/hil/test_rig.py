@@ -158,21 +158,26 @@ def test_lap_rig_ctrl_c_stops_everything_and_still_reports(tmp_path):
     _assert_none_left(seen)
 
 
+def _ecu_pids(proc) -> list[int]:
+    """The lap-ecu processes under a running lap-rig."""
+    out = []
+    for pid in _children_of(proc.pid):
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as handle:
+                if b"lap-ecu" in handle.read():
+                    out.append(pid)
+        except OSError:
+            pass  # exited between the listing and the read
+    return out
+
+
 def test_lap_rig_reports_a_child_crash(tmp_path):
     proc = _start_rig(tmp_path)
     run_dir = tmp_path / RIG_SCENARIO.rsplit("-", 1)[0]
     seen: set[int] = set()
 
     def ecu_pids() -> list[int]:
-        out = []
-        for pid in _children_of(proc.pid):
-            try:
-                with open(f"/proc/{pid}/cmdline", "rb") as handle:
-                    if b"lap-ecu" in handle.read():
-                        out.append(pid)
-            except OSError:
-                pass  # exited between the listing and the read
-        return out
+        return _ecu_pids(proc)
 
     # The rig starts the world before the ECU: wait for both, not just the world's banner.
     _watch(proc, seen, until=lambda: _log_says(run_dir, "lap-sim", "lap-sim run:") and bool(ecu_pids()))

@@ -16,7 +16,7 @@ from firmware_sim.rig import cli as rig_cli
 from firmware_sim.rig.buslog import BusLog
 from lap_vehicle.bus import E2EStatus
 
-from test_rig import MODEL, _assert_none_left, _children_of, _log_says, _watch
+from test_rig import MODEL, _assert_none_left, _ecu_pids, _log_says, _watch
 
 pytestmark = pytest.mark.hil
 
@@ -85,14 +85,7 @@ def test_fast_rig_reports_a_child_crash_and_leaves_nothing(tmp_path):
     run_dir = tmp_path / RUN
     seen: set[int] = set()
     _watch(proc, seen, until=lambda: _log_says(run_dir, "lap-sim", "pose 20 "))
-    ecu = []
-    for pid in _children_of(proc.pid):
-        try:
-            with open(f"/proc/{pid}/cmdline", "rb") as handle:
-                if b"lap-ecu" in handle.read():
-                    ecu.append(pid)
-        except OSError:
-            pass
+    ecu = _ecu_pids(proc)
     assert ecu, "no lap-ecu process found"
     os.kill(ecu[0], signal.SIGKILL)
     _watch(proc, seen, timeout_s=120)
