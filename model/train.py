@@ -322,8 +322,9 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
         model.train()
         for g in opt.param_groups:
             g["lr"] = lr_at(step, tc)
+        batch = make_batch(next(it))  # targets in fp32: the frozen VAE and teacher are not autocast
         with torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=tc.amp == "bf16"):
-            loss, logs = wrapped(make_batch(next(it)))
+            loss, logs = wrapped(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         gn = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)

@@ -204,6 +204,26 @@ class BusLog:
                 return f
         return None
 
+    def fault_intervals(self, t_from: float = float("-inf")) -> list[tuple[float, float | None]]:
+        """(start, end) log times of each run of VEHICLE_STATE FAULT=1 (SAFE_STOP or FAULT) from
+        t_from on; end is the first FAULT=0 frame after it, None when the run lasts to the end.
+
+        At 100 Hz this catches a safe stop that RESUMED before a 10 Hz ECU_STATUS showed it.
+        """
+        out: list[tuple[float, float | None]] = []
+        start = None
+        for f in self.of("VEHICLE_STATE"):
+            if f.t < t_from:
+                continue
+            if f.values["FAULT"] == 1 and start is None:
+                start = f.t
+            elif f.values["FAULT"] == 0 and start is not None:
+                out.append((start, f.t))
+                start = None
+        if start is not None:
+            out.append((start, None))
+        return out
+
     def ecu_periods_between(self, t_from: float, t_to: float) -> int:
         """VEHICLE_STATE frames sent in (t_from, t_to]: elapsed ECU control periods (10 ms each).
 

@@ -38,7 +38,8 @@ FAULT_NONE, FAULT_STALE_VEHICLE_STATE, FAULT_STALE_EGO_POSE, FAULT_STALE_OBJECTS
 FAULT_E2E, FAULT_INVALID_INPUT, FAULT_DEADLINE_MISSES, FAULT_MODEL_ERROR, FAULT_ECU_NOT_READY = 4, 5, 6, 7, 8
 _STALE_FAULT = {"VEHICLE_STATE": FAULT_STALE_VEHICLE_STATE, "EGO_POSE": FAULT_STALE_EGO_POSE,
                 "OBJECT_LIST_HEADER": FAULT_STALE_OBJECTS, "ECU_STATUS": FAULT_ECU_NOT_READY}
-ECU_STANDBY, ECU_ENGAGED = 1, 2
+ECU_STANDBY, ECU_ENGAGED, ECU_SAFE_STOP = 1, 2, 3
+ECU_REASON_COMMAND_TIMEOUT = 2  # ECU_STATUS.REASON value table
 PLAN_DT = 0.1  # [s] the model's waypoint spacing
 
 # features → [K, T, >=2] ego-frame future ego positions (x, y, ...), first row 0.1 s ahead.
@@ -56,6 +57,11 @@ class LoopConfig:
     # Engagement needs an object list this fresh; once engaged, a silent sensor is tolerated up
     # to the input cache's (longer) object-list timeout while the tracks coast.
     engage_max_object_age_s: float = 0.15
+    # An ECU safe stop caused only by a gap in our command stream hands control back within
+    # 0.3 s once the stream has re-qualified (docs/ecu.md, "Transient command loss"), but only
+    # while we keep requesting. Keep the request this long (window + one 10 Hz ECU_STATUS
+    # period), then withdraw it so the ECU can settle in STANDBY at standstill.
+    ecu_resume_hold_s: float = 0.4
 
 
 @dataclass
@@ -90,6 +96,7 @@ class PlanningLoop:
         self.engaged = False  # whether we are requesting engagement
         self.fault = FAULT_NONE
         self.model_errors = 0
+        self.ecu_timeout_since: float | None = None  # first cycle that saw the ECU's COMMAND_TIMEOUT stop
 
     # --- helpers -------------------------------------------------------------------------------
     def _vehicle_now(self) -> VehicleNow | None:
@@ -119,10 +126,21 @@ class PlanningLoop:
             detections = detections_from_ego_frame(cycle.objects, pose["X"], pose["Y"], pose["HEADING"])
             self.tracker.step(cycle.rx_time - cycle.latency, detections)
 
+    def _ecu_may_resume(self, ecu_state: int, ecu_reason: int) -> bool:
+        if not (self.engaged and ecu_state == ECU_SAFE_STOP and ecu_reason == ECU_REASON_COMMAND_TIMEOUT):
+            self.ecu_timeout_since = None
+            return False
+        now = self.clock.now()
+        if self.ecu_timeout_since is None:
+            self.ecu_timeout_since = now
+        return now - self.ecu_timeout_since <= self.config.ecu_resume_hold_s
+
     def _publish(self, inputs_valid: bool, reused: bool) -> None:
         ecu = self.inputs.latest("ECU_STATUS")
         ecu_state = int(ecu.values["STATE"]) if ecu else 0
-        ecu_ready = ecu_state in (ECU_STANDBY, ECU_ENGAGED)
+        ecu_reason = int(ecu.values["REASON"]) if ecu else 0
+        may_resume = self._ecu_may_resume(ecu_state, ecu_reason)  # always: it also ends a hold
+        ecu_ready = ecu_state in (ECU_STANDBY, ECU_ENGAGED) or may_resume
         if not ecu_ready or self.trajectory is None or not self.config.auto_engage:
             # An ECU in SAFE_STOP returns to STANDBY only once the request is withdrawn.
             self.engaged = False

@@ -36,7 +36,7 @@ class Config(ctypes.Structure):
 COUNTER_NAMES = ("rx_ok", "bad_crc", "repeated", "wrong_sequence", "bad_length", "unknown_id", "foreign_id",
                  "implausible", "conflict_events", "timeouts", "accel_clamps", "jerk_clamps", "curvature_clamps",
                  "curvature_rate_clamps", "lat_accel_clamps", "tx_frames", "tx_dropped", "tx_errors", "tx_overflow",
-                 "overruns", "cycles", "reserved")
+                 "overruns", "cycles", "resumes")
 
 
 class Counters(ctypes.Structure):
@@ -181,6 +181,7 @@ class PlannerSim:
     heartbeat: dict = field(default_factory=lambda: {"STATE": 2})
     send_command: bool = True
     send_heartbeat: bool = True
+    lose_commands: bool = False  # commands are produced (counter advances) but lost on the way
     cmd_counter: int = 0
     hb_counter: int = 0
     tick: int = 0
@@ -201,7 +202,10 @@ class PlannerSim:
             if self.send_heartbeat and self.tick % 10 == 0:
                 self.send_hb_now()
             if self.send_command and self.tick % 2 == 0:
-                self.send_cmd_now()
+                if self.lose_commands:
+                    self.cmd_counter = (self.cmd_counter + 1) % 16
+                else:
+                    self.send_cmd_now()
             self.ecu.run_ms(PERIOD_MS)
             self.tick += 1
 

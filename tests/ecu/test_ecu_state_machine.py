@@ -246,16 +246,85 @@ def test_safe_stop_waits_for_the_request_to_be_withdrawn():
     assert ecu.state == STATE["ENGAGED"]  # a fresh request re-engages from STANDBY
 
 
-def test_safe_stop_never_reengages_while_rolling():
+def test_safe_stop_never_reengages_while_rolling_after_a_long_gap():
     ecu = Ecu(speed=10.0)
     planner = PlannerSim(ecu)
     planner.engage()
-    planner.send_command = False
-    planner.run_ms(100)
-    assert ecu.state == STATE["SAFE_STOP"]
-    planner.send_command = True  # the stream comes back, fully valid
+    planner.lose_commands = True
+    planner.run_ms(400)  # longer than the 0.3 s resume window
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["COMMAND_TIMEOUT"]
+    planner.lose_commands = False  # the stream comes back, fully valid
     planner.run_ms(1000)
     assert ecu.state == STATE["SAFE_STOP"] and ecu.snapshot().speed > 0.0
+    assert ecu.counters().resumes == 0
+
+
+def _lose_commands(planner: PlannerSim, ms: int) -> None:
+    planner.lose_commands = True
+    planner.run_ms(ms)
+    planner.lose_commands = False
+
+
+def test_transient_command_loss_resumes_once_the_stream_requalifies():
+    """4 commands lost in a row: the ECU must start the safe stop (a dead planner looks the same
+    for 3 periods), and hands control back once 5 consecutive clean frames have arrived."""
+    ecu = Ecu(speed=10.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    _lose_commands(planner, 80)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["COMMAND_TIMEOUT"]
+    back_us = ecu.snapshot().now_us
+    resumed_us = None
+    for _ in range(30):
+        planner.run_ms(10)
+        if ecu.state == STATE["ENGAGED"]:
+            resumed_us = ecu.snapshot().now_us
+            break
+    assert resumed_us is not None, (ecu.state, ecu.reason)
+    assert ecu.reason == REASON["RESUMED"] and ecu.counters().resumes == 1
+    # The first frame after the gap is a counter jump of 5 (an E2E error, not applied); then five
+    # clean frames at 20 ms are needed before the engage conditions hold again.
+    assert 5 * 20_000 <= resumed_us - back_us <= 8 * 20_000
+    assert ecu.snapshot().speed > 9.0  # the braking meanwhile was small
+    planner.run_ms(500)
+    assert ecu.state == STATE["ENGAGED"]
+    assert status(ecu)["REASON"] == REASON["RESUMED"]
+
+
+def test_only_a_command_timeout_resumes():
+    ecu = Ecu(speed=10.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    planner.send_heartbeat = False
+    planner.run_ms(400)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["HEARTBEAT_LOSS"]
+    planner.send_heartbeat = True
+    planner.run_ms(1000)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.counters().resumes == 0
+
+
+def test_no_resume_once_the_request_is_withdrawn():
+    ecu = Ecu(speed=10.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    _lose_commands(planner, 80)
+    planner.command.update(ENGAGE_REQUEST=0)
+    planner.run_ms(1000)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.counters().resumes == 0
+
+
+def test_resumes_are_bounded_per_engagement():
+    ecu = Ecu(speed=15.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    for n in (1, 2, 3):
+        _lose_commands(planner, 80)
+        planner.run_ms(400)
+        assert ecu.state == STATE["ENGAGED"] and ecu.counters().resumes == n
+    _lose_commands(planner, 80)  # a fourth gap in one engagement is a link fault: latched
+    planner.run_ms(1000)
+    assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["COMMAND_TIMEOUT"]
+    assert ecu.counters().resumes == 3
 
 
 def test_dead_planner_ends_in_standby_at_standstill():

@@ -32,6 +32,7 @@ ATTACK_DELAY_S = "1.0"  # [s] attackers strike this long after ENGAGED: at ~1 m/
 ECU_JERK_LIMIT = 10.0  # [m/s^3] the ECU's command jerk limit (docs/ecu.md)
 ECU_CURV_RATE_LOW_SPEED = 0.2  # [1/(m s)] the ECU's curvature-rate limit at 0 m/s (it falls with speed)
 SAFE_STOP_DECEL = -3.0  # [m/s^2] the ECU's safe-stop deceleration
+ECU_RESUME_WINDOW_S = 0.3  # [s] a COMMAND_TIMEOUT safe stop may resume this long (docs/ecu.md)
 SAFE_STOP_JERK_BOUND = 5.0  # [m/s^3] the bound the ECU's safe stop is specified to keep (issue 3)
 ROGUE_SPEED, SPOOF_SPEED = 55.55, 44.44  # TARGET_SPEED markers of the attack nodes (nodes.py)
 
@@ -298,7 +299,8 @@ def test_command_stream_with_10_percent_random_loss(tmp_path, bus_spec):
     (test equipment); the recorder is on B, so the log is what the ECU received. Per the ECU's
     design a counter jump of 2..3 is OK_SOME_LOST and applied, and the command stream times out
     60 ms (3 periods) after the last applied frame, so the ECU keeps control through isolated
-    losses and safe-stops (COMMAND_TIMEOUT) only after a gap of 3 periods or more.
+    losses; a burst of 3 or more starts a safe stop (COMMAND_TIMEOUT), which the ECU ends itself
+    (RESUMED) once the stream has re-qualified, within its 0.3 s resume window.
     """
     if bus_spec is not None:
         pytest.skip("the lossy relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
@@ -324,14 +326,62 @@ def test_command_stream_with_10_percent_random_loss(tmp_path, bus_spec):
     assert lost_jumps > 0
     engaged = log.first_state("ENGAGED")
     t_end = commands[-1].t
-    stop = log.first_state("SAFE_STOP", after=engaged.t)
     gaps = np.diff([f.t for f in commands if f.t >= engaged.t])
-    if stop is not None and stop.t < t_end - 0.2:
-        assert stop.reason == "COMMAND_TIMEOUT", log.ecu_timeline()
-        before = [f.t for f in commands if f.t < stop.t]
-        assert np.diff(before).max() >= 3 * COMMAND_PERIOD_S * 0.9, "timed out without a 3-period gap"
-        outcome = f"SAFE_STOP COMMAND_TIMEOUT at {stop.t - engaged.t:.2f} s after a {np.diff(before).max() * 1e3:.0f} ms gap"
-    else:
-        outcome = "stayed ENGAGED"
+    stops = [(a, b) for a, b in log.fault_intervals(engaged.t) if a < t_end - 0.2]
+    for start, end in stops:
+        last_before = max(f.t for f in commands if f.t < start)
+        assert start - last_before >= 3 * COMMAND_PERIOD_S * 0.9, "stopped without a 3-period gap"
+        assert end is not None and end - start <= ECU_RESUME_WINDOW_S + 0.02, (start, end, log.ecu_timeline())
+    reasons = {c.reason for c in log.ecu_timeline() if c.state == "SAFE_STOP" and engaged.t <= c.t < t_end - 0.2}
+    assert reasons <= {"COMMAND_TIMEOUT"}, log.ecu_timeline()
+    assert r.counts.ecu["resumes"] == len(stops), (r.counts.ecu, stops)
+    outcome = f"stayed ENGAGED, {len(stops)} transient stop(s) RESUMED"
     print(f"10 % loss: {relay['dropped']}/{relay['seen']} dropped, {lost_jumps} OK_SOME_LOST, "
           f"longest gap {gaps.max() * 1e3:.0f} ms; {outcome}")
+
+
+@pytest.mark.parametrize("burst_s, resumes", [(0.08, 1), (0.5, 0)])
+def test_burst_of_lost_commands_resumes_only_when_short(tmp_path, bus_spec, burst_s, resumes):
+    """Every PLANNER_COMMAND lost for burst_s, 3 s into the run (relay --drop-window).
+
+    80 ms (4 frames): the ECU must start braking at 60 ms, since a dead planner looks the same,
+    and hands control back (RESUMED) once 5 clean frames have re-qualified the stream, well
+    inside its 0.3 s window. 500 ms: past the window, the safe stop is latched and drives on to
+    standstill although the same planner is back and still requesting.
+    """
+    if bus_spec is not None:
+        pytest.skip("the lossy relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
+    bench = HilBench(tmp_path)
+    bench.start()
+    try:
+        spec_a = bench.second_hub()
+        bench.start_ecu()
+        bench.node("relay", "--can-b", bench.spec, "--drop-id", hex(ID_OF["PLANNER_COMMAND"]),
+                   "--drop-window", "3.0", str(3.0 + burst_s), spec=spec_a)
+        time.sleep(0.3)
+        bench.node("planner", "--accel", "0.3", spec=spec_a)
+        bench.wait_for(lambda: bench.ecu_state() == ENGAGED, 30, "the ECU to engage through the relay")
+        time.sleep(4.5)
+        r = bench.finish(first=("planner", "relay"), senders=("relay",))
+    finally:
+        bench.stop()
+    log = r.log
+    engaged = log.first_state("ENGAGED")
+    t_end = command_frames(log)[-1].t
+    stops = [(a, b) for a, b in log.fault_intervals(engaged.t) if a < t_end - 0.2]
+    assert len(stops) == 1, (stops, log.ecu_timeline())
+    start, end = stops[0]
+    assert r.counts.ecu["resumes"] == resumes, r.counts.ecu
+    first_stop = log.first_state("SAFE_STOP", after=engaged.t)
+    assert first_stop.reason == "COMMAND_TIMEOUT", log.ecu_timeline()
+    if resumes:
+        assert end is not None and end - start <= ECU_RESUME_WINDOW_S + 0.02, (start, end)
+        back = log.first_state("ENGAGED", after=start)
+        assert back is not None and back.reason == "RESUMED", log.ecu_timeline()
+        k = log.kinematics(t_from=start - 0.1)
+        assert k["speed"].min() > k["speed"][0] - 0.5, "the transient stop cost more than 0.5 m/s"
+    else:
+        assert end is None or end >= t_end - 0.2, (start, end, log.ecu_timeline())  # latched to the end
+        assert log.first_state("ENGAGED", after=start) is None, log.ecu_timeline()
+    print(f"burst {burst_s * 1e3:.0f} ms: SAFE_STOP COMMAND_TIMEOUT, "
+          + (f"RESUMED after {(end - start) * 1e3:.0f} ms" if resumes else "latched"))

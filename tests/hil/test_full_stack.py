@@ -67,6 +67,7 @@ COMMAND_PERIOD_S = SPECS["PLANNER_COMMAND"].cycle_time_s  # 20 ms
 ECU_PERIOD_S = SPECS["VEHICLE_STATE"].cycle_time_s  # 10 ms
 ENGAGED, SAFE_STOP = 2, 3
 SAFE_STOP_DECEL = -3.0  # [m/s^2] the ECU's safe-stop deceleration (docs/ecu.md)
+ECU_RESUME_WINDOW_S = 0.3  # [s] a COMMAND_TIMEOUT safe stop may resume this long (docs/ecu.md)
 ECU_JERK_LIMIT = 10.0  # [m/s^3] the ECU's command jerk limit
 SAFE_STOP_JERK_BOUND = 5.0  # [m/s^3] the safe stop's specified bound (issue 3)
 LON_SETTLE_S = 0.24  # [s] longitudinal transport delay + lag time constant
@@ -110,6 +111,21 @@ def _engaged_throughout(log, t_end: float) -> None:
     assert engaged is not None, log.ecu_timeline()
     stop = log.first_state("SAFE_STOP", after=engaged.t)
     assert stop is None or stop.t >= t_end, log.ecu_timeline()
+
+
+def _engaged_through_transient_losses(log, t_end: float, ecu_resumes: int) -> None:
+    """Like _engaged_throughout, except that a burst of >= 3 lost commands may start a safe stop
+    (COMMAND_TIMEOUT) that the ECU ends itself (RESUMED) within its 0.3 s resume window."""
+    engaged = log.first_state("ENGAGED")
+    assert engaged is not None, log.ecu_timeline()
+    stops = [(a, b) for a, b in log.fault_intervals(engaged.t) if a < t_end]
+    for start, end in stops:
+        assert end is not None and end - start <= ECU_RESUME_WINDOW_S + 0.02, (start, end, log.ecu_timeline())
+    reasons = {c.reason for c in log.ecu_timeline() if c.state == "SAFE_STOP" and engaged.t <= c.t < t_end}
+    assert reasons <= {"COMMAND_TIMEOUT"}, log.ecu_timeline()
+    assert ecu_resumes == len(stops), (ecu_resumes, stops)
+    print(f"engaged to the end; {len(stops)} transient COMMAND_TIMEOUT stop(s) resumed, "
+          f"longest {max((b - a for a, b in stops), default=0.0) * 1e3:.0f} ms")
 
 
 def _scenario_end(log) -> float:
@@ -200,12 +216,6 @@ def test_planner_sigkill_mid_run(bench, tmp_path):
 
 
 @needs_stack
-@pytest.mark.xfail(strict=False, reason=(
-    "open design decision: with independent 10 % loss, a run of >= 3 lost commands (p = 0.001 per "
-    "frame, about one 8 s run in four) must trip the ECU's 3-period command timeout, which the "
-    "SIGKILL requirement (SAFE_STOP within 3 periods) fixes; whether a run holds one depends on "
-    "start-up timing, not the seed alone. Either the issue's 'completes' allows a safe stop and "
-    "re-engagement, or the timeout/loss model changes"))
 def test_ten_percent_command_loss_scenario_completes(tmp_path, bus_spec):
     """lap-vehicle on segment A, ECU + world + recorder on B, a relay losing 10 % of PLANNER_COMMAND
     on the way (seeded): the scenario still completes, engaged, without a collision."""
@@ -225,7 +235,7 @@ def test_ten_percent_command_loss_scenario_completes(tmp_path, bus_spec):
     relay = r.nodes["relay"]["events"]
     assert 0.05 < relay["dropped"] / relay["seen"] < 0.15
     _no_collision(r.world)
-    _engaged_throughout(r.log, _scenario_end(r.log))
+    _engaged_through_transient_losses(r.log, _scenario_end(r.log), r.counts.ecu["resumes"])
 
 
 @needs_stack

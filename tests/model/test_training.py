@@ -91,3 +91,8 @@ def test_bf16_autocast_training_keeps_fp32_weights_and_finite_losses(shards, tmp
     assert ck["config"]["train"]["amp"] == "bf16"
     # fp32 master weights: the optimiser state and the weights stay float32 under autocast
     assert all(v.dtype == torch.float32 for v in ck["model"].values() if v.is_floating_point())
+    # The latent stage under bf16: its frozen VAE/teacher targets are computed outside autocast.
+    assert main(["train-vae", *args[:-2], "--steps", "4"]) == 0
+    assert main(["train", *args, "--steps", "4"]) == 0
+    lap = torch.load(out / "lap.ckpt", weights_only=False)
+    assert lap["step"] == 4 and all(np.isfinite([h["train_loss"] for h in lap["history"]]))

@@ -57,6 +57,7 @@ class Rig:
         self.x = 0.0
         self.feed_vehicle = True
         self.feed_objects = True
+        self.ecu_status = {"STATE": 2, "REASON": 1}  # ENGAGED, ENGAGE_REQUESTED
 
     def feed(self):
         enc, put = self.encoder, self.inputs.on_message_received
@@ -64,7 +65,7 @@ class Rig:
             put(enc.message("VEHICLE_STATE", {"ENGAGED": 1, "STANDSTILL": 0, "FAULT": 0,
                                               "SPEED": SPEED, "ACCEL": 0.0, "CURVATURE": 0.0}))
         put(enc.message("EGO_POSE", {"X": self.x, "Y": 0.0, "HEADING": 0.0}))
-        put(enc.message("ECU_STATUS", {"STATE": 2, "REASON": 1, "ACCEL_CLAMPS": 0, "JERK_CLAMPS": 0,
+        put(enc.message("ECU_STATUS", {**self.ecu_status, "ACCEL_CLAMPS": 0, "JERK_CLAMPS": 0,
                                        "CURVATURE_CLAMPS": 0, "CURVATURE_RATE_CLAMPS": 0,
                                        "LAT_ACCEL_CLAMPS": 0}))
         if not self.feed_objects:
@@ -204,3 +205,32 @@ def test_a_silent_sensor_is_coasted_through_once_engaged_but_blocks_engaging():
     for _ in range(3):
         record, command = fresh.cycle()
         assert record.outcome == "planned" and command.values["ENGAGE_REQUEST"] == 0
+
+
+@pytest.mark.parametrize("reason, requested_cycles", [(2, 4), (4, 0), (7, 0)])
+def test_request_is_held_only_through_an_ecu_command_timeout_stop(reason, requested_cycles):
+    """COMMAND_TIMEOUT (2): the ECU may resume within 0.3 s, so the request is kept for 0.4 s,
+    then withdrawn so the ECU can settle in STANDBY; HEARTBEAT_LOSS (4) and PLANNER_SAFE_STOP (7)
+    never resume, the request goes at once. Cycles are 0.1 s apart and each takes a little time,
+    so the hold covers the cycles at +0, +0.1, +0.2 and +0.3 s."""
+    rig = Rig()
+    for _ in range(3):
+        _, command = rig.cycle()
+    assert command.values["ENGAGE_REQUEST"] == 1
+    rig.ecu_status = {"STATE": 3, "REASON": reason}
+    requests = [rig.cycle()[1].values["ENGAGE_REQUEST"] for _ in range(10)]
+    assert requests == [1] * requested_cycles + [0] * (10 - requested_cycles)
+
+
+def test_request_kept_after_the_ecu_resumes():
+    rig = Rig()
+    for _ in range(3):
+        rig.cycle()
+    rig.ecu_status = {"STATE": 3, "REASON": 2}
+    rig.cycle()
+    rig.ecu_status = {"STATE": 2, "REASON": 10}  # ENGAGED, RESUMED
+    requests = [rig.cycle()[1].values["ENGAGE_REQUEST"] for _ in range(10)]
+    assert requests == [1] * 10
+    rig.ecu_status = {"STATE": 3, "REASON": 2}  # a later gap gets its own hold
+    requests = [rig.cycle()[1].values["ENGAGE_REQUEST"] for _ in range(10)]
+    assert requests == [1] * 4 + [0] * 6

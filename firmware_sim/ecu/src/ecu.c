@@ -34,6 +34,7 @@ _Static_assert((LAP_E2E_CYCLE_MS_ECU_DIAG % ECU_PERIOD_MS) == 0u, "TX cycle not 
 #define REASON_PLANNER_STOP ((uint8_t)LAP_VEHICLE_ECU_STATUS_REASON_PLANNER_SAFE_STOP_CHOICE)
 #define REASON_STOPPED ((uint8_t)LAP_VEHICLE_ECU_STATUS_REASON_STOPPED_CHOICE)
 #define REASON_CONFLICT ((uint8_t)LAP_VEHICLE_ECU_STATUS_REASON_SEQUENCE_CONFLICT_CHOICE)
+#define REASON_RESUMED ((uint8_t)LAP_VEHICLE_ECU_STATUS_REASON_RESUMED_CHOICE)
 
 #define MODE_OFF ((uint8_t)LAP_VEHICLE_PLANNER_COMMAND_MODE_OFF_CHOICE)
 #define MODE_DRIVE ((uint8_t)LAP_VEHICLE_PLANNER_COMMAND_MODE_DRIVE_CHOICE)
@@ -167,6 +168,8 @@ void ecu_init(ecu_t *e, const ecu_config_t *cfg, const hal_t *hal)
     e->planner_state = (uint8_t)LAP_VEHICLE_PLANNER_STATUS_STATE_INIT_CHOICE;
     e->implausible_pending = false;
     e->e2e_fault_pending = false;
+    e->engagement_resumes = 0u;
+    e->t_safe_stop_us = 0u;
     e->period_us = (uint64_t)ECU_PERIOD_MS * US_PER_MS;
     e->t_boot_us = hal->now_us(hal->ctx);
     e->t_now_us = e->t_boot_us;
@@ -381,6 +384,20 @@ static bool standstill(const ecu_t *e)
     return e->plant.speed <= 0.0;
 }
 
+/* A safe stop caused only by a gap in the command stream may hand control back, as the AUTOSAR
+ * E2E state machine returns from INVALID to VALID after enough OK frames: a burst of lost frames
+ * looks exactly like a dead planner for the first 3 periods, so the ECU must start braking, but
+ * once the same planner's stream has re-qualified (every engage condition again, including 5
+ * consecutive clean frames) the vehicle need not be stopped. Bounded in time (the braking done
+ * meanwhile is small) and in count (repeated gaps are a link fault); any other reason latches. */
+static bool resume_allowed(const ecu_t *e)
+{
+    const uint64_t window_us = (uint64_t)(ECU_LIMITS.resume_window_s * 1e6);
+    return (e->reason == REASON_TIMEOUT) && !standstill(e) &&
+           (e->engagement_resumes < ECU_LIMITS.resume_max) &&
+           ((e->t_now_us - e->t_safe_stop_us) <= window_us) && engage_allowed(e);
+}
+
 static void decide(ecu_t *e)
 {
     switch (e->state) {
@@ -392,18 +409,25 @@ static void decide(ecu_t *e)
         if (engage_allowed(e)) {
             e->state = STATE_ENGAGED;
             e->reason = REASON_ENGAGE;
+            e->engagement_resumes = 0u;
         }
         break;
     case STATE_ENGAGED: {
         const uint8_t reason = engaged_fault(e);
         if (reason != REASON_NONE) {
             e->state = STATE_SAFE_STOP;
-            e->reason = reason; /* latched until the vehicle is back in STANDBY */
+            e->reason = reason; /* latched until STANDBY, or until RESUMED (resume_allowed) */
+            e->t_safe_stop_us = e->t_now_us;
         }
         break;
     }
     case STATE_SAFE_STOP:
-        if (standstill(e) && !request_active(e)) {
+        if (resume_allowed(e)) {
+            e->state = STATE_ENGAGED;
+            e->reason = REASON_RESUMED;
+            e->engagement_resumes++;
+            sat_inc(&e->n.resumes);
+        } else if (standstill(e) && !request_active(e)) {
             e->state = STATE_STANDBY;
             e->reason = REASON_STOPPED;
         }

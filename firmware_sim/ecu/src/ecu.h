@@ -57,7 +57,7 @@ typedef struct {
     uint32_t tx_overflow;     /* delay line full */
     uint32_t overruns;        /* control periods skipped because the loop fell behind */
     uint32_t cycles;          /* control steps run */
-    uint32_t reserved;
+    uint32_t resumes;         /* COMMAND_TIMEOUT safe stops that handed control back (RESUMED) */
 } ecu_counters_t;
 
 /* Read-only view for tests and the lock-step driver. */
@@ -110,6 +110,8 @@ typedef struct {
     uint8_t planner_state;       /* PLANNER_STATUS STATE of the last applied heartbeat */
     bool implausible_pending;    /* an implausible command arrived since the last step */
     bool e2e_fault_pending;      /* an E2E error count reached its maximum since the last step */
+    uint8_t engagement_resumes;  /* RESUMED transitions since the last STANDBY -> ENGAGED */
+    uint64_t t_safe_stop_us;     /* entry into the current SAFE_STOP [us] */
     uint64_t period_us;          /* control period [us] */
     uint64_t t_boot_us;
     uint64_t t_now_us;

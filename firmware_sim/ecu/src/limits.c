@@ -14,6 +14,10 @@
  *   the brake is released on the speed predicted 0.44 s ahead (2 x actuator lag + delay) so the
  *   deceleration has faded when the wheels stop, and never below 0.04 m/s^2 while rolling, so the
  *   stop always completes (the step to zero at standstill is then < 5 m/s^3 over one 10 ms period).
+ * - resume 0.3 s, 3 times: a command stream that was lost for 3 periods (60 ms, which a dead
+ *   planner and a burst of lost frames look alike for) and then re-qualifies with 5 clean frames
+ *   takes back control from the safe stop; 0.3 s of the 4 m/s^3 ramp costs at most 1.2 m/s^2 of
+ *   braking. A fourth interruption in one engagement, or a longer one, is a link fault: latched.
  */
 const ecu_limits_t ECU_LIMITS = {
     .accel_min = -5.0,
@@ -38,6 +42,8 @@ const ecu_limits_t ECU_LIMITS = {
     .e2e_error_max = 5u,
     .conflict_max = 2u,
     .conflict_decay_frames = 50u,
+    .resume_window_s = 0.3,
+    .resume_max = 3u,
     .init_speed_max = 60.0,
     .init_position_max = 5242.0,
     .tx_delay_max_s = 0.5,

@@ -33,6 +33,9 @@ typedef struct {
     uint8_t e2e_error_max;         /* saturating E2E error count; reaching it is an E2E fault */
     uint8_t conflict_max;          /* sequence-conflict events that mean a second sender */
     uint32_t conflict_decay_frames;/* clean frames that forgive one conflict event */
+    /* Resume after a transient command timeout (see docs/ecu.md, "Transient command loss"). */
+    double resume_window_s;        /* [s] a COMMAND_TIMEOUT safe stop may resume only this long */
+    uint8_t resume_max;            /* resumes allowed per engagement; then the stop is latched */
     /* Initial-condition plausibility (a bad start-up configuration is a FAULT). */
     double init_speed_max;      /* [m/s] */
     double init_position_max;   /* [m] |x|, |y| that the EGO_POSE fields can carry */
