@@ -4,6 +4,7 @@
     lap-bench loop    [--scenario smoke] [--cycles 3000] [--budget-ms 60]   the runtime on the HIL rig
     lap-bench bus     [--frames 200000] [--clients 2 4]             the loopback hub
     lap-bench train   [--config small] [--steps 20] [--data DIR]    training samples/s per stage
+    lap-bench report  FILE.json ... [--readme README.md]            the README's performance section
 
 How to read each figure and the targets: docs/performance.md. Run on a quiet machine: the JSON
 carries the load average at the start, and a loaded machine is reported as such.
@@ -35,6 +36,11 @@ def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="lap-bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
+    from . import report
+
+    p = sub.add_parser("report", help="render lap-bench JSON files as the README's performance section",
+                       description=report.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    report.add_args(p)
     for name, (_, help_) in SUBCOMMANDS.items():
         mod = _module(name)
         p = sub.add_parser(name, help=help_, description=(mod.__doc__ or help_),
@@ -46,6 +52,14 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    if args.cmd == "report":
+        from . import report
+
+        try:
+            return report.main(args)
+        except report.ReportError as exc:
+            print(f"lap-bench report: {exc}", file=sys.stderr)
+            return 2
     mod = _module(args.cmd)
     warning = busy_warning()
     if warning:

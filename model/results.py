@@ -173,10 +173,13 @@ def run(set_name: str, val_data: str | None, ablation_dir: Path | None, jobs: in
         lat = latency(abl, scenes, runs=latency_runs) if abl else {}
         mm = multimodality(abl, val_data) if (abl and val_data) else {}
         for tag, path in abl.items():
-            rep = closed_loop(f"lap-{tag}", set_name, False, jobs, env_dir=path.parent)
-            res["ablation"][tag] = {"CLS-NR": _summary(rep), "latency_ms": lat.get(tag), "artifact": str(path),
+            if "lap" in res["table"] and arts.get("lap") is not None and Path(path).resolve() == Path(arts["lap"]).resolve():
+                summary = res["table"]["lap"]["CLS-NR"]  # the shipped lap.pt is this variant: same run
+            else:
+                summary = _summary(closed_loop(f"lap-{tag}", set_name, False, jobs, env_dir=path.parent))
+            res["ablation"][tag] = {"CLS-NR": summary, "latency_ms": lat.get(tag), "artifact": str(path),
                                     **({"apd_m": mm[tag]["apd_m"], "fpd_m": mm[tag]["fpd_m"]} if tag in mm else {})}
-            log(f"ablation {tag}: CLS-NR {rep['cls']:.4f}")
+            log(f"ablation {tag}: CLS-NR {summary['cls']:.4f}")
     res["targets"] = targets(res)
     return res
 

@@ -61,6 +61,29 @@ def test_latency_json_schema(tmp_path):
     m = res["machine"]
     assert m["nproc"] >= 1 and m["cpu_model"] and m["torch"] == torch.__version__ and m["torch_threads"] == 1
     assert m["date_utc"] and m["command"].startswith("lap-bench latency")
+    # The README section is rendered from this very file: its figures and provenance, nothing else.
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- lap-bench report: begin -->\nstale\n<!-- lap-bench report: end -->\noutro\n")
+    assert main(["report", str(out), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert text.startswith("intro\n") and text.endswith("outro\n") and "stale" not in text
+    assert f"| lap_o1s1 | dpm-solver-1 | 1 | 3 | {p['lap_o1s1']['gflops_per_plan']:.3f} | {res['lap_o1s1_ms']['p50']:.1f} |" in text
+    assert m["command"] in text and m["date_utc"] in text
+
+
+def test_report_names_what_is_wrong(tmp_path, capsys):
+    from lap_bench.cli import main
+
+    bad = tmp_path / "x.json"
+    bad.write_text(json.dumps({"benchmark": "latency", "machine": {}}))
+    readme = tmp_path / "README.md"
+    readme.write_text("no markers\n")
+    assert main(["report", str(bad)]) == 2
+    assert "without the field 'method'" in capsys.readouterr().err
+    bad.write_text(json.dumps({"benchmark": "bus", "throughput": [], "machine": {}}))
+    assert main(["report", str(bad), "--readme", str(readme)]) == 2
+    assert "no '<!-- lap-bench report: begin -->'" in capsys.readouterr().err
+    assert readme.read_text() == "no markers\n"  # nothing written
 
 
 @needs_artifacts

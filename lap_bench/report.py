@@ -1,0 +1,131 @@
+"""`lap-bench report`: the README's performance section, rendered from `lap-bench` JSON files.
+
+    lap-bench report reports/lap-bench/latency.json reports/lap-bench/loop.json \\
+        reports/lap-bench/bus.json reports/lap-bench/train.json --readme README.md
+
+Each file is one real run; its command, machine, date and load average go next to its table, and
+a figure is written only if a run measured it. With --readme the text between the markers
+`<!-- lap-bench report: begin -->` and `<!-- lap-bench report: end -->` is replaced (the markers
+must be there); without it the section is printed.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+BEGIN, END = "<!-- lap-bench report: begin -->", "<!-- lap-bench report: end -->"
+
+
+class ReportError(ValueError):
+    pass
+
+
+def _provenance(res: dict, path: Path) -> str:
+    m = res.get("machine", {})
+    load = m.get("load_average_1_5_15") or [float("nan")]
+    end = m.get("load_average_at_end") or [float("nan")]
+    return (f"`{m.get('command', '?')}` on {m.get('date_utc', '?')}, {m.get('cpu_model', '?')}, "
+            f"{m.get('cores_usable', '?')} cores, torch {m.get('torch', '-')}, {m.get('torch_threads', '-')} torch "
+            f"thread(s); load average {load[0]:.2f} at the start, {end[0]:.2f} at the end (raw: `{path}`)")
+
+
+def _targets(res: dict) -> list[str]:
+    return [f"- {name}: **{'met' if ok else 'not met'}**" for name, ok in res.get("targets", {}).items()]
+
+
+def _latency(res: dict, path: Path) -> list[str]:
+    m = res["method"]
+    L = [f"#### Plan latency (`lap-bench latency`)", "", _provenance(res, path) + ".", "",
+         f"{m['iterations']} interleaved iterations after {m['warmup_iterations']} warm-up, {m['scenes']} scenes "
+         f"({m['scene_source']}); CPU fp32 matmul peak {res['cpu_peak_gflops']:.1f} GFLOP/s.", "",
+         "| planner | solver | steps | K | GFLOP/plan | p50 ms | p90 ms | p99 ms | max ms | × FLOP floor |",
+         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, p in res["planners"].items():
+        ms = p["ms"]
+        L.append(f"| {name} | {p['solver']} | {p['steps']} | {p['K']} | {p['gflops_per_plan']:.3f} | {ms['p50']:.1f} | "
+                 f"{ms['p90']:.1f} | {ms['p99']:.1f} | {ms['max']:.1f} | {p['p50_over_floor']:.1f} |")
+    r = res["ratios"]
+    L += ["", f"Speed-up LAP o1s1 vs the 10-step baseline {r['speedup_o1s1_vs_dp']['of_medians']:.2f}× "
+              f"(paired {r['speedup_o1s1_vs_dp']['paired_median']:.2f}×), o1s2 "
+              f"{r['speedup_o1s2_vs_dp']['of_medians']:.2f}×; K = 8 costs {r['cost_k8_vs_o1s1_k1']['of_medians']:.2f}× "
+              f"one proposal and {r['cost_k8_vs_o1s1_k3']['of_medians']:.2f}× K = 3.", ""]
+    return L + _targets(res) + [""]
+
+
+def _loop(res: dict, path: Path) -> list[str]:
+    c, j = res["cycle_ms"], res["setpoint_jitter_ms"]
+    return [f"#### The runtime on the rig (`lap-bench loop`)", "", _provenance(res, path) + ".", "",
+            "| planning cycles | deadline misses | cycle p50 ms | p99 ms | max ms | setpoint jitter p50 ms | p99 ms | max ms | late ticks |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            f"| {res['planning_cycles']} | {res['deadline_misses']} | {c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.1f} | "
+            f"{j['p50']:.3f} | {j['p99']:.3f} | {j['max']:.3f} | {res['setpoint_late_ticks']} |", "",
+            f"{res['runs']} run(s) of `{res['scenario']}`, budget {res['budget_ms']:.0f} ms.", ""] + _targets(res) + [""]
+
+
+def _bus(res: dict, path: Path) -> list[str]:
+    L = [f"#### Loopback hub (`lap-bench bus`)", "", _provenance(res, path) + ".", "",
+         "| clients (1 sender) | frames/s per receiver | frames/s delivered | all delivered |", "|---:|---:|---:|---|"]
+    for row in res["throughput"]:
+        L.append(f"| {row['clients']} | {row['frames_per_s_per_receiver']:,.0f} | {row['frames_per_s_delivered_total']:,.0f} | "
+                 f"{'yes' if row['all_delivered'] else '**no**'} |")
+    L += ["", "| one-way latency | clients | p50 ms | p90 ms | p99 ms | max ms |", "|---|---:|---:|---:|---:|---:|"]
+    for key, label in (("latency_raw_client", "raw sockets (the hub's own cost)"), ("latency_python_can_client", "python-can")):
+        for lat in res.get(key, []):
+            L.append(f"| {label} | {lat['clients']} | {lat['p50_ms']:.3f} | {lat['p90_ms']:.3f} | {lat['p99_ms']:.3f} | {lat['max_ms']:.3f} |")
+    return L + [""]
+
+
+def _train(res: dict, path: Path) -> list[str]:
+    L = [f"#### Training throughput (`lap-bench train`)", "", _provenance(res, path) + ".", "",
+         f"Config `{res['config']}`, batch {res['batch_size']}, {res['steps']} timed steps after {res['warmup_steps']} "
+         f"warm-up, data: {res['data']}.", "",
+         "| stage | amp | samples/s | step p50 ms | p90 ms |", "|---|---|---:|---:|---:|"]
+    for key, s in res["stages"].items():
+        stage = key.removesuffix("_bf16")
+        L.append(f"| {stage} | {s.get('amp', 'fp32')} | {s['samples_per_s']:.1f} | {s['step_ms']['p50']:.0f} | {s['step_ms']['p90']:.0f} |")
+    return L + [""]
+
+
+RENDER = {"latency": _latency, "loop": _loop, "bus": _bus, "train": _train}
+
+
+def render(paths: list[Path]) -> str:
+    L = [BEGIN, "<!-- generated by `lap-bench report`; edit the runs, not this text -->", ""]
+    for path in paths:
+        try:
+            res = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ReportError(f"{path}: not a readable lap-bench JSON file ({exc})") from exc
+        kind = res.get("benchmark")
+        if kind not in RENDER:
+            raise ReportError(f"{path}: field 'benchmark' is {kind!r}; expected one of {sorted(RENDER)} "
+                              f"(write it with `lap-bench <benchmark> --json FILE`)")
+        try:
+            L += RENDER[kind](res, Path(path))
+        except KeyError as exc:
+            raise ReportError(f"{path}: a {kind} result without the field {exc}; rerun `lap-bench {kind} --json`") from exc
+    return "\n".join(L + [END])
+
+
+def replace_section(text: str, section: str, where: str = "README") -> str:
+    a, b = text.find(BEGIN), text.find(END)
+    if a < 0 or b < a:
+        raise ReportError(f"{where}: no '{BEGIN}' ... '{END}' block to replace; add the two markers where the "
+                          f"section belongs")
+    return text[:a] + section + text[b + len(END):]
+
+
+def add_args(p) -> None:
+    p.add_argument("files", nargs="+", type=Path, metavar="JSON", help="lap-bench result files, in section order")
+    p.add_argument("--readme", type=Path, default=None, metavar="FILE",
+                   help="replace the marked block in this file (default: print the section)")
+
+
+def main(args) -> int:
+    section = render(args.files)
+    if args.readme is None:
+        print(section)
+        return 0
+    args.readme.write_text(replace_section(args.readme.read_text(), section, str(args.readme)))
+    print(f"lap-bench report: wrote the performance section of {args.readme} from {len(args.files)} run(s)")
+    return 0
