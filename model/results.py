@@ -147,14 +147,24 @@ def run(set_name: str, val_data: str | None, ablation_dir: Path | None, jobs: in
 
     res: dict = {"set": set_name, "machine": machine(), "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
                  "commit": git_commit(), "table": {}, "ablation": {}}
+    def folder(p: str) -> Path | None:
+        """Where planner p's artifact is when it is not shipped: a sampler variant such as
+        lap-o1s1 is exported into the ablation folder."""
+        if p.startswith("lap-") and ablation_dir is not None:
+            try:
+                resolve(p, artifact_dir())
+            except Exception:  # noqa: BLE001 - not shipped: the ablation export has it
+                return ablation_dir
+        return None
+
     for p in planners:
         row = {}
         for reactive in (False, True):
-            rep = closed_loop(p, set_name, reactive, jobs)
+            rep = closed_loop(p, set_name, reactive, jobs, env_dir=folder(p))
             row["CLS-R" if reactive else "CLS-NR"] = _summary(rep)
             log(f"{p:10s} {'CLS-R ' if reactive else 'CLS-NR'} {rep['cls']:.4f}  ({rep['wall_s']:.0f} s)")
         res["table"][p] = row
-    arts = {p: resolve(p) for p in planners if p.startswith(("lap", "dp"))}
+    arts = {p: resolve(p, folder(p)) for p in planners if p.startswith(("lap", "dp"))}
     scenes = scenes_from_set(set_name, 8)
     res["latency_ms"] = latency(arts, scenes, runs=latency_runs)
     if val_data:
@@ -173,8 +183,9 @@ def run(set_name: str, val_data: str | None, ablation_dir: Path | None, jobs: in
         lat = latency(abl, scenes, runs=latency_runs) if abl else {}
         mm = multimodality(abl, val_data) if (abl and val_data) else {}
         for tag, path in abl.items():
-            if "lap" in res["table"] and arts.get("lap") is not None and Path(path).resolve() == Path(arts["lap"]).resolve():
-                summary = res["table"]["lap"]["CLS-NR"]  # the shipped lap.pt is this variant: same run
+            same = [p for p, a in arts.items() if p in res["table"] and Path(a).resolve() == Path(path).resolve()]
+            if same:
+                summary = res["table"][same[0]]["CLS-NR"]  # Table I ran this very file: same run
             else:
                 summary = _summary(closed_loop(f"lap-{tag}", set_name, False, jobs, env_dir=path.parent))
             res["ablation"][tag] = {"CLS-NR": summary, "latency_ms": lat.get(tag), "artifact": str(path),
