@@ -292,6 +292,24 @@ def test_flood_at_the_bus_rate_while_engaged_the_ecu_keeps_control(bench):
     print(f"flood while engaged: {frames} frames at {flood['flood_rate_hz']:.0f} frames/s, ECU stayed ENGAGED")
 
 
+def _planner_through_relay(tmp_path, relay_args: tuple[str, ...], engaged_s: float):
+    """Planner node on segment A, the ECU and the recorder on B, the lossy relay (with
+    relay_args) between them; runs engaged_s seconds after the ECU engaged."""
+    bench = HilBench(tmp_path)
+    bench.start()
+    try:
+        spec_a = bench.second_hub()
+        bench.start_ecu()
+        bench.node("relay", "--can-b", bench.spec, *relay_args, spec=spec_a)
+        time.sleep(0.3)
+        bench.node("planner", "--accel", "0.3", spec=spec_a)
+        bench.wait_for(lambda: bench.ecu_state() == ENGAGED, 30, "the ECU to engage through the relay")
+        time.sleep(engaged_s)
+        return bench.finish(first=("planner", "relay"), senders=("relay",))
+    finally:
+        bench.stop()
+
+
 def test_command_stream_with_10_percent_random_loss(tmp_path, bus_spec):
     """10 % of PLANNER_COMMAND frames lost at random (seeded) between the planner and the ECU.
 
@@ -304,20 +322,7 @@ def test_command_stream_with_10_percent_random_loss(tmp_path, bus_spec):
     """
     if bus_spec is not None:
         pytest.skip("the lossy relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
-    spec_a = bench_a = None
-    bench = HilBench(tmp_path)
-    bench.start()
-    try:
-        spec_a = bench.second_hub()
-        bench.start_ecu()
-        bench.node("relay", "--can-b", bench.spec, "--drop", "0.1", "--seed", "7", spec=spec_a)
-        time.sleep(0.3)
-        bench.node("planner", "--accel", "0.3", spec=spec_a)
-        bench.wait_for(lambda: bench.ecu_state() == ENGAGED, 30, "the ECU to engage through the relay")
-        time.sleep(6.0)
-        r = bench.finish(first=("planner", "relay"), senders=("relay",))
-    finally:
-        bench.stop()
+    r = _planner_through_relay(tmp_path, ("--drop", "0.1", "--seed", "7"), 6.0)
     log, relay = r.log, r.nodes["relay"]["events"]
     assert 0.05 < relay["dropped"] / relay["seen"] < 0.15, relay["dropped"] / relay["seen"]
     commands = command_frames(log)
@@ -351,20 +356,8 @@ def test_burst_of_lost_commands_resumes_only_when_short(tmp_path, bus_spec, burs
     """
     if bus_spec is not None:
         pytest.skip("the lossy relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
-    bench = HilBench(tmp_path)
-    bench.start()
-    try:
-        spec_a = bench.second_hub()
-        bench.start_ecu()
-        bench.node("relay", "--can-b", bench.spec, "--drop-id", hex(ID_OF["PLANNER_COMMAND"]),
-                   "--drop-window", "3.0", str(3.0 + burst_s), spec=spec_a)
-        time.sleep(0.3)
-        bench.node("planner", "--accel", "0.3", spec=spec_a)
-        bench.wait_for(lambda: bench.ecu_state() == ENGAGED, 30, "the ECU to engage through the relay")
-        time.sleep(4.5)
-        r = bench.finish(first=("planner", "relay"), senders=("relay",))
-    finally:
-        bench.stop()
+    r = _planner_through_relay(
+        tmp_path, ("--drop-id", hex(ID_OF["PLANNER_COMMAND"]), "--drop-window", "3.0", str(3.0 + burst_s)), 4.5)
     log = r.log
     engaged = log.first_state("ENGAGED")
     t_end = command_frames(log)[-1].t
