@@ -191,6 +191,7 @@ def run(set_name: str, val_data: str | None, ablation_dir: Path | None, jobs: in
             res["ablation"][tag] = {"CLS-NR": summary, "latency_ms": lat.get(tag), "artifact": str(path),
                                     **({"apd_m": mm[tag]["apd_m"], "fpd_m": mm[tag]["fpd_m"]} if tag in mm else {})}
             log(f"ablation {tag}: CLS-NR {summary['cls']:.4f}")
+    res["artifact_paths"] = {p: str(a) for p, a in arts.items()}
     res["targets"] = targets(res)
     return res
 
@@ -274,20 +275,28 @@ def main(argv=None) -> int:
     ap.add_argument("--notes", default=None, help="Markdown file appended as the Notes section (why a target is missed)")
     ap.add_argument("--out", default=str(REPO / "model" / "RESULTS.md"))
     ap.add_argument("--json", default=None)
+    ap.add_argument("--from-json", default=None, metavar="FILE",
+                    help="re-render the Markdown of an earlier run's --json (e.g. with --notes); runs nothing")
     a = ap.parse_args(argv)
+    if a.from_json:
+        res = json.loads(Path(a.from_json).read_text())
+        if a.notes:
+            res["notes"] = Path(a.notes).read_text()
+        Path(a.out).write_text(markdown(res, res["command"]))
+        print(f"wrote {a.out} from {a.from_json}")
+        return 0
     command = " ".join(["lap-model results", *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
     res = run(a.set, a.val_data, Path(a.ablation) if a.ablation else None, a.jobs, tuple(a.planners.split(",")),
               a.latency_runs)
+    res["command"] = command
     from lap_vehicle.planner_artifact import read_metadata
 
-    from .closed_loop import resolve
-
     res["artifacts"] = {}
-    for p in a.planners.split(","):
-        if p.startswith(("lap", "dp")):
-            meta = read_metadata(resolve(p))
-            res["artifacts"][p] = f"{resolve(p).relative_to(REPO) if resolve(p).is_relative_to(REPO) else resolve(p)}, " \
-                                  f"sampler {meta['sampler']['solver']} {meta['sampler']['steps']} steps, K={meta['num_proposals']}"
+    for p, path in res["artifact_paths"].items():
+        path = Path(path).resolve()
+        meta = read_metadata(path)
+        res["artifacts"][p] = f"{path.relative_to(REPO) if path.is_relative_to(REPO) else path}, " \
+                              f"sampler {meta['sampler']['solver']} {meta['sampler']['steps']} steps, K={meta['num_proposals']}"
     if a.vae_ckpt:
         ck = torch.load(a.vae_ckpt, map_location="cpu", weights_only=False)
         res["vae_val_ade_m"] = float(ck["metrics"]["ade_m"])
