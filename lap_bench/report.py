@@ -20,13 +20,16 @@ class ReportError(ValueError):
     pass
 
 
-def _provenance(res: dict, path: Path) -> str:
+def _provenance(res: dict, path: Path, threads: bool = True) -> str:
+    """threads: whether the benchmark process's own torch threads matter (latency, train); the
+    loop's planner runs in lap-vehicle with its own setting, the hub has no torch at all."""
     m = res.get("machine", {})
     load = m.get("load_average_1_5_15") or [float("nan")]
     end = m.get("load_average_at_end") or [float("nan")]
+    torch = f", torch {m.get('torch', '-')}, {m.get('torch_threads', '-')} torch thread(s)" if threads else ""
     return (f"`{m.get('command', '?')}` on {m.get('date_utc', '?')}, {m.get('cpu_model', '?')}, "
-            f"{m.get('cores_usable', '?')} cores, torch {m.get('torch', '-')}, {m.get('torch_threads', '-')} torch "
-            f"thread(s); load average {load[0]:.2f} at the start, {end[0]:.2f} at the end (raw: `{path}`)")
+            f"{m.get('cores_usable', '?')} cores{torch}; load average {load[0]:.2f} at the start, {end[0]:.2f} at the "
+            f"end (raw: `{path}`)")
 
 
 def _targets(res: dict) -> list[str]:
@@ -35,7 +38,7 @@ def _targets(res: dict) -> list[str]:
 
 def _latency(res: dict, path: Path) -> list[str]:
     m = res["method"]
-    L = [f"#### Plan latency (`lap-bench latency`)", "", _provenance(res, path) + ".", "",
+    L = [f"#### Plan latency, {m['threads']} torch thread(s) (`lap-bench latency`)", "", _provenance(res, path) + ".", "",
          f"{m['iterations']} interleaved iterations after {m['warmup_iterations']} warm-up, {m['scenes']} scenes "
          f"({m['scene_source']}); CPU fp32 matmul peak {res['cpu_peak_gflops']:.1f} GFLOP/s.", "",
          "| planner | solver | steps | K | GFLOP/plan | p50 ms | p90 ms | p99 ms | max ms | × FLOP floor |",
@@ -54,16 +57,17 @@ def _latency(res: dict, path: Path) -> list[str]:
 
 def _loop(res: dict, path: Path) -> list[str]:
     c, j = res["cycle_ms"], res["setpoint_jitter_ms"]
-    return [f"#### The runtime on the rig (`lap-bench loop`)", "", _provenance(res, path) + ".", "",
+    return [f"#### The runtime on the rig (`lap-bench loop`)", "", _provenance(res, path, threads=False) + ".", "",
             "| planning cycles | deadline misses | cycle p50 ms | p99 ms | max ms | setpoint jitter p50 ms | p99 ms | max ms | late ticks |",
             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
             f"| {res['planning_cycles']} | {res['deadline_misses']} | {c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.1f} | "
             f"{j['p50']:.3f} | {j['p99']:.3f} | {j['max']:.3f} | {res['setpoint_late_ticks']} |", "",
-            f"{res['runs']} run(s) of `{res['scenario']}`, budget {res['budget_ms']:.0f} ms.", ""] + _targets(res) + [""]
+            f"{res['runs']} run(s) of `{res['scenario']}`, budget {res['budget_ms']:.0f} ms; lap-vehicle with its "
+            f"default configuration (1 torch thread), the hub, the ECU and the world simulator all on these cores.", ""] + _targets(res) + [""]
 
 
 def _bus(res: dict, path: Path) -> list[str]:
-    L = [f"#### Loopback hub (`lap-bench bus`)", "", _provenance(res, path) + ".", "",
+    L = [f"#### Loopback hub (`lap-bench bus`)", "", _provenance(res, path, threads=False) + ".", "",
          "| clients (1 sender) | frames/s per receiver | frames/s delivered | all delivered |", "|---:|---:|---:|---|"]
     for row in res["throughput"]:
         L.append(f"| {row['clients']} | {row['frames_per_s_per_receiver']:,.0f} | {row['frames_per_s_delivered_total']:,.0f} | "

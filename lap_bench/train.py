@@ -65,8 +65,9 @@ def stage_step_times(stage: str, cfg, data_batches: list[dict], warmup: int, ste
     model.train()
     for step in range(warmup + steps):
         t0 = time.perf_counter()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp == "bf16"):  # as lap-model --amp
-            loss, _ = fn(model, make(next(source)))
+        batch = make(next(source))  # as lap-model --amp: the frozen targets in fp32, outside autocast
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp == "bf16"):
+            loss, _ = fn(model, batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)

@@ -234,6 +234,7 @@ def run(args) -> int:
     gc.collect()
     gc.freeze()  # everything allocated so far is permanent: the collector skips it each cycle
     report_dir = Path(args.report_dir)
+    sys.setswitchinterval(config["runtime"]["gil_switch_interval_ms"] / 1e3)
     stream.start()
     scheduler = DeadlineScheduler(PLANNING_PERIOD_S, clock)
     started = clock.now()

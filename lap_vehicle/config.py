@@ -36,4 +36,7 @@ def load_config(path: str | Path | None = None) -> dict:
                     and not (isinstance(default, float) and isinstance(value, int)):
                 raise ConfigError(f"{path}: [{section}] {key}: expected {type(default).__name__}, got {value!r}")
             config[section][key] = type(default)(value)
+    if not config["runtime"]["gil_switch_interval_ms"] > 0:
+        raise ConfigError(f"{path}: [runtime] gil_switch_interval_ms: must be > 0 ms, got "
+                          f"{config['runtime']['gil_switch_interval_ms']!r}")
     return config

@@ -151,3 +151,15 @@ def test_loop_reads_jitter_and_cycle_times_from_a_bus_log(tmp_path):
 
 def _command() -> dict:
     return {"ENGAGE_REQUEST": 1, "MODE": 1, "TARGET_ACCEL": 0.0, "TARGET_CURVATURE": 0.0, "TARGET_SPEED": 5.0}
+
+
+def test_train_every_stage_fp32_and_bf16(tmp_path):
+    from lap_bench.cli import main
+
+    out = tmp_path / "train.json"
+    assert main(["train", "--config", "tiny", "--steps", "2", "--warmup", "1", "--amp", "both", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert set(res["stages"]) == {"vae", "vae_bf16", "teacher", "teacher_bf16", "lap", "lap_bf16"}
+    for key, r in res["stages"].items():
+        assert r["amp"] == ("bf16" if key.endswith("_bf16") else "fp32")
+        assert r["samples_per_s"] > 0 and r["step_ms"]["p50"] > 0, key
