@@ -33,3 +33,17 @@ def test_e2e_header_matches_dbc_attributes():
         assert f"#define LAP_E2E_DATA_ID_{msg.name} ({attrs['E2EDataID'].value}u)" in text
         assert f"#define LAP_E2E_CYCLE_MS_{msg.name} ({attrs['GenMsgCycleTime'].value}u)" in text
         assert f"#define LAP_E2E_MAX_DELTA_{msg.name} ({delta}u)" in text
+
+
+def test_fuzz_invariants_bound_state_and_reason_by_the_dbc_tables():
+    """fuzz_rx.c aborts on a STATE or REASON above the DBC table's highest value; it names those
+    values by their generated macros, which must stay the tables' maxima as values are added."""
+    import cantools
+
+    db = cantools.database.load_file(str(gen.DBC))
+    status = db.get_message_by_name("ECU_STATUS")
+    src = (gen.OUT.parent / "src" / "fuzz_rx.c").read_text()
+    for signal in ("STATE", "REASON"):
+        choices = status.get_signal_by_name(signal).choices
+        top = str(choices[max(choices)])
+        assert f"LAP_VEHICLE_ECU_STATUS_{signal}_{top}_CHOICE" in src, (signal, top)

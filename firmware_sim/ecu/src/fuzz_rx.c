@@ -10,6 +10,7 @@
 #include <stdint.h>
 #include <stdlib.h>
 
+#include "../generated/lap_vehicle.h"
 #include "ecu.h"
 #include "hal_fake.h"
 #include "limits.h"
@@ -24,7 +25,9 @@ static void check_invariants(const ecu_t *e)
     ecu_snapshot_t s;
     ecu_get_snapshot(e, &s);
     const double k_max = ECU_LIMITS.curvature_max.value[0];
-    int ok = (s.state <= 4u) && (s.reason <= 9u);
+    /* The highest values of the DBC's STATE and REASON tables (FAULT, RESUMED). */
+    int ok = (s.state <= (uint32_t)LAP_VEHICLE_ECU_STATUS_STATE_FAULT_CHOICE) &&
+             (s.reason <= (uint32_t)LAP_VEHICLE_ECU_STATUS_REASON_RESUMED_CHOICE);
     ok = ok && isfinite(s.accel_request) && (s.accel_request >= ECU_LIMITS.accel_min - 1e-9) &&
          (s.accel_request <= ECU_LIMITS.accel_max + 1e-9);
     ok = ok && isfinite(s.curvature_request) && (fabs(s.curvature_request) <= k_max + 1e-12);
