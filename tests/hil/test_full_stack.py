@@ -55,7 +55,7 @@ def _driving_quality_gap(path: Path) -> str:
         return f"{path.name} carries no validation metric sample_ego_ade_m"
     if ade > MAX_DRIVING_ADE_M:
         return (f"{path.name} is not trained to driving quality: open-loop ego ADE {ade:.1f} m on "
-                f"validation > {MAX_DRIVING_ADE_M} m (issue 5: retrain on lap-sim gen-data)")
+                f"validation > {MAX_DRIVING_ADE_M} m (issue 5; why, and what to change: model/RESULTS.md)")
     return ""
 
 
