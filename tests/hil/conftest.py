@@ -126,6 +126,21 @@ def assert_no_data_lost(r: Result, killed_ids: tuple[int, ...] = (), senders: tu
                                 if logged.get(i) != expected.get(i)}
 
 
+ECU_RESUME_WINDOW_S = 0.3  # [s] a COMMAND_TIMEOUT safe stop may resume this long (docs/ecu.md)
+
+
+def assert_stops_resumed(log: BusLog, t_from: float, t_to: float, ecu_resumes: int) -> list[tuple[float, float]]:
+    """Every safe stop that began in [t_from, t_to) was a COMMAND_TIMEOUT that the ECU ended
+    itself (RESUMED) within its resume window, and the ECU counted each one; returns the stops."""
+    stops = [(a, b) for a, b in log.fault_intervals(t_from) if a < t_to]
+    for start, end in stops:
+        assert end is not None and end - start <= ECU_RESUME_WINDOW_S + 0.02, (start, end, log.ecu_timeline())
+    reasons = {c.reason for c in log.ecu_timeline() if c.state == "SAFE_STOP" and t_from <= c.t < t_to}
+    assert reasons <= {"COMMAND_TIMEOUT"}, log.ecu_timeline()
+    assert ecu_resumes == len(stops), (ecu_resumes, stops)
+    return stops
+
+
 @pytest.fixture
 def bench(tmp_path, bus_spec):
     b = HilBench(tmp_path, bus_spec)

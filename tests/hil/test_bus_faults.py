@@ -20,7 +20,7 @@ import pytest
 from firmware_sim.rig.buslog import ID_OF, SPECS
 from lap_vehicle.bus import load_database
 
-from conftest import HilBench
+from conftest import ECU_RESUME_WINDOW_S, HilBench, assert_stops_resumed
 
 pytestmark = pytest.mark.hil
 
@@ -32,7 +32,6 @@ ATTACK_DELAY_S = "1.0"  # [s] attackers strike this long after ENGAGED: at ~1 m/
 ECU_JERK_LIMIT = 10.0  # [m/s^3] the ECU's command jerk limit (docs/ecu.md)
 ECU_CURV_RATE_LOW_SPEED = 0.2  # [1/(m s)] the ECU's curvature-rate limit at 0 m/s (it falls with speed)
 SAFE_STOP_DECEL = -3.0  # [m/s^2] the ECU's safe-stop deceleration
-ECU_RESUME_WINDOW_S = 0.3  # [s] a COMMAND_TIMEOUT safe stop may resume this long (docs/ecu.md)
 SAFE_STOP_JERK_BOUND = 5.0  # [m/s^3] the bound the ECU's safe stop is specified to keep (issue 3)
 ROGUE_SPEED, SPOOF_SPEED = 55.55, 44.44  # TARGET_SPEED markers of the attack nodes (nodes.py)
 
@@ -332,14 +331,10 @@ def test_command_stream_with_10_percent_random_loss(tmp_path, bus_spec):
     engaged = log.first_state("ENGAGED")
     t_end = commands[-1].t
     gaps = np.diff([f.t for f in commands if f.t >= engaged.t])
-    stops = [(a, b) for a, b in log.fault_intervals(engaged.t) if a < t_end - 0.2]
-    for start, end in stops:
+    stops = assert_stops_resumed(log, engaged.t, t_end - 0.2, r.counts.ecu["resumes"])
+    for start, _ in stops:
         last_before = max(f.t for f in commands if f.t < start)
         assert start - last_before >= 3 * COMMAND_PERIOD_S * 0.9, "stopped without a 3-period gap"
-        assert end is not None and end - start <= ECU_RESUME_WINDOW_S + 0.02, (start, end, log.ecu_timeline())
-    reasons = {c.reason for c in log.ecu_timeline() if c.state == "SAFE_STOP" and engaged.t <= c.t < t_end - 0.2}
-    assert reasons <= {"COMMAND_TIMEOUT"}, log.ecu_timeline()
-    assert r.counts.ecu["resumes"] == len(stops), (r.counts.ecu, stops)
     outcome = f"stayed ENGAGED, {len(stops)} transient stop(s) RESUMED"
     print(f"10 % loss: {relay['dropped']}/{relay['seen']} dropped, {lost_jumps} OK_SOME_LOST, "
           f"longest gap {gaps.max() * 1e3:.0f} ms; {outcome}")

@@ -28,7 +28,7 @@ from firmware_sim.world.generator import SCENARIO_TYPES
 from firmware_sim.world.scenario import save_scenario
 from firmware_sim.world.cli import resolve_scenario
 
-from conftest import HilBench
+from conftest import HilBench, assert_stops_resumed
 
 pytestmark = pytest.mark.hil
 
@@ -67,7 +67,6 @@ COMMAND_PERIOD_S = SPECS["PLANNER_COMMAND"].cycle_time_s  # 20 ms
 ECU_PERIOD_S = SPECS["VEHICLE_STATE"].cycle_time_s  # 10 ms
 ENGAGED, SAFE_STOP = 2, 3
 SAFE_STOP_DECEL = -3.0  # [m/s^2] the ECU's safe-stop deceleration (docs/ecu.md)
-ECU_RESUME_WINDOW_S = 0.3  # [s] a COMMAND_TIMEOUT safe stop may resume this long (docs/ecu.md)
 ECU_JERK_LIMIT = 10.0  # [m/s^3] the ECU's command jerk limit
 SAFE_STOP_JERK_BOUND = 5.0  # [m/s^3] the safe stop's specified bound (issue 3)
 LON_SETTLE_S = 0.24  # [s] longitudinal transport delay + lag time constant
@@ -118,12 +117,7 @@ def _engaged_through_transient_losses(log, t_end: float, ecu_resumes: int) -> No
     (COMMAND_TIMEOUT) that the ECU ends itself (RESUMED) within its 0.3 s resume window."""
     engaged = log.first_state("ENGAGED")
     assert engaged is not None, log.ecu_timeline()
-    stops = [(a, b) for a, b in log.fault_intervals(engaged.t) if a < t_end]
-    for start, end in stops:
-        assert end is not None and end - start <= ECU_RESUME_WINDOW_S + 0.02, (start, end, log.ecu_timeline())
-    reasons = {c.reason for c in log.ecu_timeline() if c.state == "SAFE_STOP" and engaged.t <= c.t < t_end}
-    assert reasons <= {"COMMAND_TIMEOUT"}, log.ecu_timeline()
-    assert ecu_resumes == len(stops), (ecu_resumes, stops)
+    stops = assert_stops_resumed(log, engaged.t, t_end, ecu_resumes)
     print(f"engaged to the end; {len(stops)} transient COMMAND_TIMEOUT stop(s) resumed, "
           f"longest {max((b - a for a, b in stops), default=0.0) * 1e3:.0f} ms")
 

@@ -234,3 +234,15 @@ def test_request_kept_after_the_ecu_resumes():
     rig.ecu_status = {"STATE": 3, "REASON": 2}  # a later gap gets its own hold
     requests = [rig.cycle()[1].values["ENGAGE_REQUEST"] for _ in range(10)]
     assert requests == [1] * 4 + [0] * 6
+
+
+def test_ecu_constants_are_the_dbc_values():
+    """The loop names ECU_STATUS values it reacts to; the DBC is their one definition."""
+    from lap_vehicle.bus import load_database
+    from lap_vehicle.runtime import planner_loop as pl
+
+    status = load_database().get_message_by_name("ECU_STATUS")
+    state, reason = (status.get_signal_by_name(n).choices for n in ("STATE", "REASON"))
+    assert (str(state[pl.ECU_STANDBY]), str(state[pl.ECU_ENGAGED]), str(state[pl.ECU_SAFE_STOP])) == \
+        ("STANDBY", "ENGAGED", "SAFE_STOP")
+    assert str(reason[pl.ECU_REASON_COMMAND_TIMEOUT]) == "COMMAND_TIMEOUT"
