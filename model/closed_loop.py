@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from firmware_sim.world.sim import Observation, Plan, build_snapshot
-from lap_vehicle.features import build_features
+from lap_vehicle.features import LaneCache, build_features
 from lap_vehicle.planner_artifact import ArtifactError, load_planner, read_metadata
 from lap_vehicle.runtime.selection import DrivableIndex, select_proposal
 
@@ -79,6 +79,7 @@ class ArtifactPlanner:
         self.artifact = load_planner(path)
         self.generator = torch.Generator().manual_seed(seed)
         self._drivable: tuple[int, DrivableIndex] | None = None
+        self._lanes = LaneCache()  # the scenario's lanes, cut once per run
 
     def _noise(self) -> torch.Tensor | None:
         shape = self.artifact.metadata.get("noise", {}).get("shape")
@@ -100,7 +101,7 @@ class ArtifactPlanner:
 
     def __call__(self, obs: Observation) -> Plan:
         snapshot = build_snapshot(obs)
-        out = self.artifact.plan(build_features(snapshot), self._noise())
+        out = self.artifact.plan(build_features(snapshot, self._lanes), self._noise())
         ego_plans = out["trajectories"][:, 0]  # [K, 80, 4] (x, y, cos, sin), ego frame
         choice = select_proposal(ego_plans, snapshot.agents, self.drivable(obs), (obs.ego_x, obs.ego_y), obs.ego_hd)
         poses = [np.concatenate([p[:, :2], np.arctan2(p[:, 3], p[:, 2])[:, None]], axis=1) for p in ego_plans]

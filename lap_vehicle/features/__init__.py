@@ -7,6 +7,7 @@ from .builder import (
     NEIGHBOR_IDS_KEY,
     NUM_PREDICTED,
     TARGET_SHAPES,
+    LaneCache,
     build_features,
     build_targets,
 )
@@ -20,6 +21,7 @@ __all__ = [
     "NEIGHBOR_IDS_KEY",
     "NUM_PREDICTED",
     "TARGET_SHAPES",
+    "LaneCache",
     "SceneSnapshot",
     "build_features",
     "build_targets",

@@ -87,45 +87,98 @@ def _resample(poly: np.ndarray, cum: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])], axis=-1)
 
 
-def _lane_pieces(lane, frame: _Frame) -> list[np.ndarray]:
-    """Cut one lane into pieces of <= LANE_PIECE_LENGTH, each resampled to LANE_POINTS points.
+class _LaneGeometry:
+    """One lane cut into pieces of <= LANE_PIECE_LENGTH, resampled to LANE_POINTS points, map frame.
 
-    Returns [LANE_POINTS, 8] arrays (ego frame): centre x, y, dx, dy, left offset x, y, right offset
-    x, y, for the pieces that come within MAP_RADIUS of the ego.
+    Independent of the ego, so a map's lanes are cut once (LaneCache) rather than every cycle.
+    `center`, `left`, `right`: [P, LANE_POINTS, 2] m (a degenerate boundary is None); `mid`,
+    `radius`: each piece's bounding circle [P, 2] m and [P] m, to skip far pieces before the exact
+    MAP_RADIUS test.
     """
-    center = np.asarray(lane.centerline, dtype=np.float64).reshape(-1, 2)
-    if center.shape[0] < 2:
-        return []
-    cum = _arc_length(center)
-    length = cum[-1]
-    if length < 1e-3:
-        return []
-    left = np.asarray(lane.left_boundary, dtype=np.float64).reshape(-1, 2)
-    right = np.asarray(lane.right_boundary, dtype=np.float64).reshape(-1, 2)
-    n_pieces = max(1, int(np.ceil(length / LANE_PIECE_LENGTH - 1e-9)))
-    edges = np.linspace(0.0, length, n_pieces + 1)
-    # all piece sample positions at once: [n_pieces, LANE_POINTS] arc lengths
-    u = np.linspace(0.0, 1.0, LANE_POINTS)
-    s = edges[:-1, None] + (edges[1:] - edges[:-1])[:, None] * u[None, :]
-    pts = frame.points(_resample(center, cum, s.ravel())).reshape(n_pieces, LANE_POINTS, 2)
-    near = (np.einsum("pki,pki->pk", pts, pts) <= MAP_RADIUS**2).any(axis=1)
-    if not near.any():
-        return []
-    pts = pts[near]
-    frac = (s[near] / length).ravel()  # boundaries sampled at the same fraction of their length
 
-    def _boundary(b: np.ndarray) -> np.ndarray:
-        if b.shape[0] < 2:
-            return np.zeros_like(pts)
-        bc = _arc_length(b)
-        if bc[-1] < 1e-3:
-            return np.zeros_like(pts)
-        return frame.points(_resample(b, bc, frac * bc[-1])).reshape(pts.shape) - pts
+    __slots__ = ("center", "left", "right", "mid", "radius")
 
-    d = np.diff(pts, axis=1)
-    d = np.concatenate([d, d[:, -1:]], axis=1)  # last point repeats the last segment direction
-    out = np.concatenate([pts, d, _boundary(left), _boundary(right)], axis=-1)
-    return list(out)
+    def __init__(self, lane):
+        self.center = None
+        center = np.asarray(lane.centerline, dtype=np.float64).reshape(-1, 2)
+        if center.shape[0] < 2:
+            return
+        cum = _arc_length(center)
+        length = cum[-1]
+        if length < 1e-3:
+            return
+        n_pieces = max(1, int(np.ceil(length / LANE_PIECE_LENGTH - 1e-9)))
+        edges = np.linspace(0.0, length, n_pieces + 1)
+        # all piece sample positions at once: [n_pieces, LANE_POINTS] arc lengths
+        u = np.linspace(0.0, 1.0, LANE_POINTS)
+        s = edges[:-1, None] + (edges[1:] - edges[:-1])[:, None] * u[None, :]
+        shape = (n_pieces, LANE_POINTS, 2)
+        self.center = _resample(center, cum, s.ravel()).reshape(shape)
+        frac = (s / length).ravel()  # boundaries sampled at the same fraction of their length
+
+        def _boundary(b) -> np.ndarray | None:
+            b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
+            if b.shape[0] < 2:
+                return None
+            bc = _arc_length(b)
+            if bc[-1] < 1e-3:
+                return None
+            return _resample(b, bc, frac * bc[-1]).reshape(shape)
+
+        self.left = _boundary(lane.left_boundary)
+        self.right = _boundary(lane.right_boundary)
+        self.mid = self.center.mean(axis=1)
+        self.radius = np.sqrt(np.einsum("pki,pki->pk", self.center - self.mid[:, None], self.center - self.mid[:, None]).max(axis=1))
+
+    def pieces_near(self, frame: _Frame) -> list[np.ndarray]:
+        """[LANE_POINTS, 8] arrays (ego frame): centre x, y, dx, dy, left offset x, y, right offset
+        x, y, for the pieces with a point within MAP_RADIUS of the ego."""
+        if self.center is None:
+            return []
+        gap = np.sqrt(np.einsum("pi,pi->p", self.mid - frame.origin, self.mid - frame.origin)) - self.radius
+        maybe = gap <= MAP_RADIUS + 1e-6  # conservative: the exact test follows
+        if not maybe.any():
+            return []
+        pts = frame.points(self.center[maybe])
+        near = (np.einsum("pki,pki->pk", pts, pts) <= MAP_RADIUS**2).any(axis=1)
+        if not near.any():
+            return []
+        pts = pts[near]
+        sel = np.flatnonzero(maybe)[near]
+
+        def _offsets(b: np.ndarray | None) -> np.ndarray:
+            return np.zeros_like(pts) if b is None else frame.points(b[sel]) - pts
+
+        d = np.diff(pts, axis=1)
+        d = np.concatenate([d, d[:, -1:]], axis=1)  # last point repeats the last segment direction
+        out = np.concatenate([pts, d, _offsets(self.left), _offsets(self.right)], axis=-1)
+        return list(out)
+
+
+class LaneCache:
+    """Lane geometry kept across calls of build_features for one map (the runtime, closed loop).
+
+    Keyed by lane id; an entry is reused only while the lane carries the very same centreline and
+    boundary arrays (the objects, not equal copies: the snapshot may be rebuilt every cycle around
+    one map, with a new traffic-light state), so a changed map is re-cut, never served stale.
+    Holds at most one entry per lane id.
+    """
+
+    def __init__(self):
+        self._by_id: dict = {}
+
+    def geometry(self, lane) -> _LaneGeometry:
+        arrays = (lane.centerline, lane.left_boundary, lane.right_boundary)
+        entry = self._by_id.get(lane.id)
+        if entry is None or any(a is not b for a, b in zip(entry[0], arrays)):
+            entry = (arrays, _LaneGeometry(lane))
+            self._by_id[lane.id] = entry
+        return entry[1]
+
+
+def _lane_pieces(lane, frame: _Frame, cache: LaneCache | None = None) -> list[np.ndarray]:
+    geometry = cache.geometry(lane) if cache is not None else _LaneGeometry(lane)
+    return geometry.pieces_near(frame)
 
 
 _LIGHT_ONEHOT = np.eye(4, dtype=np.float64)
@@ -141,8 +194,11 @@ def _fill_lanes(items: list[tuple[np.ndarray, int]], n: int):
     return feats, mask
 
 
-def build_features(snapshot: SceneSnapshot) -> dict[str, np.ndarray]:
+def build_features(snapshot: SceneSnapshot, lane_cache: LaneCache | None = None) -> dict[str, np.ndarray]:
     """Model input tensors (no batch dimension) for one scene; see FEATURE_SHAPES.
+
+    lane_cache: give the same LaneCache on every call for one map (a planning loop) and each lane
+    is cut and resampled once instead of every call; the tensors are the same either way.
 
     Also returns NEIGHBOR_IDS_KEY: the agent id in each of the 32 neighbour slots (nearest first,
     -1 for an empty slot). The first NUM_PREDICTED of them are the agents build_targets predicts.
@@ -209,9 +265,11 @@ def build_features(snapshot: SceneSnapshot) -> dict[str, np.ndarray]:
     # ---- lanes: pieces within range, nearest first
     lane_items = []  # (distance^2, piece, light, speed_limit)
     by_id = {}
+    pieces_of = {}  # lane id -> its pieces near the ego, for the route below
     for lane in snapshot.lanes:
         by_id[lane.id] = lane
-        for piece in _lane_pieces(lane, frame):
+        pieces_of[lane.id] = _lane_pieces(lane, frame, lane_cache)
+        for piece in pieces_of[lane.id]:
             d2 = float(np.min(np.einsum("ki,ki->k", piece[:, :2], piece[:, :2])))
             lane_items.append((d2, piece, lane.traffic_light, lane.speed_limit))
     lane_items.sort(key=lambda it: it[0])
@@ -233,7 +291,7 @@ def build_features(snapshot: SceneSnapshot) -> dict[str, np.ndarray]:
         lane = by_id.get(lid)
         if lane is None:
             continue
-        route_items.extend((p, lane.traffic_light) for p in _lane_pieces(lane, frame))
+        route_items.extend((p, lane.traffic_light) for p in pieces_of[lid])
     route, route_mask = _fill_lanes(route_items, NUM_ROUTE_LANES)
     out["route_lanes"] = route
     out["route_lanes_mask"] = route_mask

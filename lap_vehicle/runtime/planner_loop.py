@@ -15,13 +15,14 @@ The clock is injectable; with a FakeClock the whole loop is deterministic.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from ..features import build_features
+from ..features import LaneCache, build_features
 from ..features.snapshot import EgoState, LanePolyline, SceneSnapshot, StaticObject
 from .inputs import REQUIRED_INPUTS, InputCache
 from .selection import DrivableIndex, select_proposal
@@ -76,7 +77,7 @@ class PlanningLoop:
                  stream: SetpointStream, watchdog: LatencyWatchdog, config: LoopConfig | None = None,
                  tracker: MultiObjectTracker | None = None,
                  smoother: TrajectorySmoother | None = None,
-                 features: Callable[[SceneSnapshot], dict] = build_features):
+                 features: Callable[[SceneSnapshot], dict] | None = None):
         self.clock = clock
         self.inputs = inputs
         self.planner = planner
@@ -86,7 +87,8 @@ class PlanningLoop:
         self.config = config or LoopConfig()
         self.tracker = tracker or MultiObjectTracker()
         self.smoother = smoother or TrajectorySmoother()
-        self.features = features
+        # one map per loop: its lanes are cut and resampled once, not every cycle
+        self.features = features or functools.partial(build_features, lane_cache=LaneCache())
         self.drivable = DrivableIndex(map_context.lanes)
         self.index = 0
         self.state = STATE_STANDBY

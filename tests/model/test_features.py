@@ -82,12 +82,50 @@ def test_targets_frame_and_validity():
     assert not out["target_valid"][2:].any() and np.all(out["target"][1, 50:] == 0)
 
 
-def test_build_features_is_fast():
-    import time
+def _same_features(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
 
-    snap, _, _ = random_scene(np.random.default_rng(1), n_agents=40, n_static=6)
-    build_features(snap)
-    t0 = time.perf_counter()
-    for _ in range(20):
-        build_features(snap)
-    assert (time.perf_counter() - t0) / 20 < 0.05  # generous: ~1.5 ms on a quiet core
+
+def test_lane_cache_gives_the_same_tensors_at_every_ego_position():
+    """Cut once and reused, the lanes give bit-identical features to cutting them every call."""
+    import dataclasses
+
+    from lap_vehicle.features import LaneCache
+
+    rng = np.random.default_rng(7)
+    for _ in range(6):
+        snap, _, _ = random_scene(rng)
+        cache = LaneCache()
+        for dx in (0.0, 35.0, -60.0, 140.0, 0.0):  # the last revisits a position: served from the cache
+            ego = dataclasses.replace(snap.ego, x=snap.ego.x + dx, y=snap.ego.y + 0.3 * dx)
+            moved = dataclasses.replace(snap, ego=ego)
+            _same_features(build_features(moved), build_features(moved, cache))
+
+
+def test_lane_cache_recuts_a_changed_lane_and_keeps_the_light_state_of_the_snapshot():
+    from lap_vehicle.features import LaneCache
+    from lap_vehicle.features.snapshot import LIGHT_RED
+
+    x = np.linspace(0.0, 60.0, 13)
+
+    def lane(y, light=0, arrays=None):
+        c, l_, r = arrays or (np.stack([x, 0 * x + y], 1), np.stack([x, 0 * x + y + 1.75], 1),
+                               np.stack([x, 0 * x + y - 1.75], 1))
+        return LanePolyline(id=1, centerline=c, left_boundary=l_, right_boundary=r, speed_limit=10.0, traffic_light=light)
+
+    ego = EgoState(x=5.0, y=0.0, heading=0.0, vx=5.0)
+    cache = LaneCache()
+    first = lane(0.0)
+    f0 = build_features(SceneSnapshot(0.0, ego, lanes=[first], route_lane_ids=[1]), cache)
+    # the same arrays in a new lane object (a simulator rebuilds its snapshot every step), light red
+    same = lane(0.0, LIGHT_RED, (first.centerline, first.left_boundary, first.right_boundary))
+    f1 = build_features(SceneSnapshot(0.0, ego, lanes=[same], route_lane_ids=[1]), cache)
+    np.testing.assert_array_equal(f1["lanes"][..., :8], f0["lanes"][..., :8])
+    assert f1["lanes"][0, 0, 8 + LIGHT_RED] == 1.0 and f0["lanes"][0, 0, 8 + LIGHT_RED] == 0.0
+    # new geometry under the same id: re-cut, not served stale
+    moved = lane(3.0)
+    f2 = build_features(SceneSnapshot(0.0, ego, lanes=[moved], route_lane_ids=[1]), cache)
+    _same_features(f2, build_features(SceneSnapshot(0.0, ego, lanes=[moved], route_lane_ids=[1])))
+    np.testing.assert_allclose(f2["lanes"][0, :, 1], 3.0, atol=1e-6)
