@@ -30,6 +30,9 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-data", default=None, help="separate validation shards (default: a seed-hash split of --data)")
     p.add_argument("--out", default=None, help="checkpoint directory (default checkpoints/<config>)")
     p.add_argument("--steps", type=int, default=None, help="override the stage's step count")
+    p.add_argument("--lr", type=float, default=None, help="override the peak learning rate")
+    p.add_argument("--init-from", default=None,
+                   help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch threads per process (default 1)")
     p.add_argument("--device", default="cpu")
@@ -63,6 +66,8 @@ def _cfg(args):
         cfg.train.num_threads = args.threads
     if args.amp is not None:
         cfg.train.amp = args.amp
+    if args.lr:
+        cfg.train.lr = args.lr
     return cfg
 
 
@@ -74,7 +79,8 @@ def _train(stage: str, args) -> dict:
     from .train import train_stage
 
     t0 = time.time()
-    res = train_stage(stage, _cfg(args), args.data, _out(args), steps=args.steps, val_dir=args.val_data, device=args.device,
+    res = train_stage(stage, _cfg(args), args.data, _out(args), steps=args.steps, val_dir=args.val_data,
+                      init_from=args.init_from, device=args.device,
                       progress=not args.no_progress)
     res["wall_s"] = round(time.time() - t0, 1)
     if int(os.environ.get("RANK", "0")) == 0:

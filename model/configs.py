@@ -51,12 +51,12 @@ def _make(name: str, d: int, heads: int, layers: int, mixer: int, mixer_layers: 
     enc = SceneEncoderConfig(n_embd=d, n_head=heads, n_layer=layers, mixer_dim=mixer, mixer_layers=mixer_layers,
                              route_layers=max(1, mixer_layers - 1))
     teacher = WaypointPlannerConfig(
-        encoder=enc, dit=DiTConfig(n_embd=d, n_head=heads, n_layer=layers, token_dim=(1 + FUTURE_STEPS) * 4),
+        encoder=enc, dit=DiTConfig(n_embd=d, n_head=heads, n_layer=layers, token_dim=(1 + FUTURE_STEPS) * 4, isi_dim=7),
         feature_layer=min(3, layers),
     )
     lap = LAPConfig(
         encoder=dataclasses.replace(enc),
-        dit=DiTConfig(n_embd=d, n_head=heads, n_layer=layers, token_dim=vae.latent_dim),
+        dit=DiTConfig(n_embd=d, n_head=heads, n_layer=layers, token_dim=vae.latent_dim, isi_dim=7),
         latent_dim=vae.latent_dim, teacher_dim=d, align_layer=min(3, layers),
     )
     return Config(name, vae, teacher, lap, train)

@@ -2,8 +2,8 @@
 
 Each block: adaLN-Zero self-attention among the (1+M) agent tokens, cross-attention to the scene
 tokens, adaLN-Zero MLP. The conditioning vector is route encoding + timestep embedding. Initial-state
-injection (ISI): an MLP of each agent's current state is added to the first block's input and to
-the last block's output.
+injection (ISI): an MLP of each agent's current state (pose, and with `isi_dim` 7 its velocity) is
+added to the first block's input and to the last block's output.
 """
 from __future__ import annotations
 
@@ -25,6 +25,8 @@ class DiTConfig:
     token_dim: int = 10  # per agent: latent L for LAP, (1+80)*4 for the waypoint baseline
     n_agents: int = 11  # 1 + M
     isi: bool = True
+    # 4: pose (x, y, cos, sin), as first built; 7: pose + (vx, vy, known), see scene_encoder.initial_state
+    isi_dim: int = 4
     mlp_ratio: float = 4.0
 
 
@@ -65,7 +67,7 @@ class DiT(nn.Module):
         self.agent_emb = nn.Parameter(torch.zeros(1, cfg.n_agents, D))
         nn.init.normal_(self.agent_emb, std=0.02)
         self.t_mlp = MLP(D, D, D)
-        self.isi = MLP(4, D, D)
+        self.isi = MLP(cfg.isi_dim, D, D)
         self.blocks = nn.ModuleList([DiTBlock(D, cfg.n_head, cfg.mlp_ratio) for _ in range(cfg.n_layer)])
         self.final_norm = nn.LayerNorm(D, elementwise_affine=False, eps=1e-6)
         self.final_ada = nn.Linear(D, 2 * D)
@@ -82,7 +84,7 @@ class DiT(nn.Module):
         scene: torch.Tensor,  # [B, S, D]
         scene_mask: torch.Tensor,  # [B, S] bool
         agent_mask: torch.Tensor,  # [B, A] bool; ego always valid
-        init_state: torch.Tensor,  # [B, A, 4] normalised current state (x, y, cos, sin)
+        init_state: torch.Tensor,  # [B, A, isi_dim] normalised current state (scene_encoder.initial_state)
     ) -> Tuple[torch.Tensor, List[torch.Tensor]]:
         """Returns the output tokens and the hidden state after every block (for alignment)."""
         c = route + self.t_mlp(timestep_embedding(t, self.n_embd))

@@ -170,14 +170,15 @@ class WaypointSampler(nn.Module):
             x = torch.randn(shape, dtype=ego.dtype, device=ego.device) * self.noise_scale
         else:
             x = noise.reshape(shape)
-        x = torch.cat([init_n.unsqueeze(2), x[:, :, 1:]], dim=2)
+        pose_n = init_n[..., :4].unsqueeze(2)  # the current state, re-imposed after every step
+        x = torch.cat([pose_n, x[:, :, 1:]], dim=2)
         prev = torch.zeros_like(x)
         for i in range(self.steps):
             t = self.solver.t[i].expand(B * K)
             x0a, _ = self.planner.denoise(x, t, scene, scene_mask, route, agent_mask_k, init_n)
             if self.singlestep2:
                 u = self.solver.ux[i] * x + self.solver.u0[i] * x0a
-                u = torch.cat([init_n.unsqueeze(2), u[:, :, 1:]], dim=2)
+                u = torch.cat([pose_n, u[:, :, 1:]], dim=2)
                 s1 = self.solver.s1[i].expand(B * K)
                 x0b, _ = self.planner.denoise(u, s1, scene, scene_mask, route, agent_mask_k, init_n)
                 d = x0b - x0a
@@ -187,7 +188,7 @@ class WaypointSampler(nn.Module):
             else:
                 d = torch.zeros_like(x)
             x = self.solver.cx[i] * x + self.solver.c0[i] * x0a + self.solver.cd[i] * d
-            x = torch.cat([init_n.unsqueeze(2), x[:, :, 1:]], dim=2)  # current state re-imposed
+            x = torch.cat([pose_n, x[:, :, 1:]], dim=2)  # current state re-imposed
         traj = x[:, :, 1:] * self.planner.fut_std + self.planner.fut_mean
         traj = traj.view(B, K, self.A, self.T, 4)
         cs = traj[..., 2:4] / traj[..., 2:4].pow(2).sum(dim=-1, keepdim=True).sqrt().clamp(min=1e-6)

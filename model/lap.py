@@ -18,7 +18,7 @@ from lap_vehicle.features.builder import NUM_PREDICTED
 from .dit import DiT, DiTConfig
 from .dpm_solver import T_END, VPSchedule
 from .layers import MLP
-from .scene_encoder import RouteEncoder, SceneEncoder, SceneEncoderConfig, current_states
+from .scene_encoder import RouteEncoder, SceneEncoder, SceneEncoderConfig, initial_state
 from .waypoint_planner import FUTURE_MEAN, FUTURE_STD
 
 
@@ -30,6 +30,7 @@ class LAPConfig:
     latent_dim: int = 10  # L, must equal the VAE's
     latent_std: float = 1.0  # global std of the VAE posterior means; set from data before training
     p_uncond: float = 0.1  # navigation dropout
+    p_state_drop: float = 0.3  # ego-velocity dropout in ISI (training; only with dit.isi_dim 7)
     align_weight: float = 0.75  # alpha
     align_layer: int = 3  # k: student DiT block (1-based)
     teacher_dim: int = 192  # teacher DiT width (projection head output)
@@ -46,6 +47,7 @@ class LatentPlanner(nn.Module):
         assert cfg.dit.n_embd == cfg.encoder.n_embd and 1 <= cfg.align_layer <= cfg.dit.n_layer
         self.cfg = cfg
         self.n_predicted = cfg.n_predicted
+        self.isi_kinematics = cfg.dit.isi_dim > 4
         self.encoder = SceneEncoder(cfg.encoder)
         self.route = RouteEncoder(cfg.encoder)
         self.null_route = nn.Parameter(torch.zeros(cfg.encoder.n_embd))
@@ -55,13 +57,14 @@ class LatentPlanner(nn.Module):
         self.register_buffer("state_std", torch.tensor(FUTURE_STD), persistent=False)
         self.schedule = VPSchedule()
 
-    def context(self, f: Dict[str, torch.Tensor], use_route: torch.Tensor):
+    def context(self, f: Dict[str, torch.Tensor], use_route: torch.Tensor,
+                ego_kinematics_keep: Optional[torch.Tensor] = None):
         scene, scene_mask = self.encoder(f)
         route = self.route(f)
         u = use_route.to(route.dtype).unsqueeze(-1)
         route = route * u + self.null_route * (1.0 - u)
-        init, agent_mask = current_states(f, self.n_predicted)
-        init_n = (init - self.state_mean) / self.state_std * agent_mask.to(init.dtype).unsqueeze(-1)
+        init_n, agent_mask = initial_state(f, self.n_predicted, self.state_mean, self.state_std,
+                                           self.isi_kinematics, ego_kinematics_keep)
         return scene, scene_mask, route, agent_mask, init_n
 
     def denoise(
@@ -76,7 +79,8 @@ class LatentPlanner(nn.Module):
         """z0 [B, A, L] scaled latents of the target; agent_w [B, A] (1 = fully valid future)."""
         B = z0.shape[0]
         use_route = torch.rand(B, device=z0.device) >= self.cfg.p_uncond
-        ctx = self.context(f, use_route)
+        keep_ego_v = torch.rand(B, device=z0.device) >= self.cfg.p_state_drop
+        ctx = self.context(f, use_route, keep_ego_v)
         t = torch.rand(B, device=z0.device) * (1.0 - T_END) + T_END
         z_t = self.schedule.add_noise(z0, t, torch.randn_like(z0))
         pred, feats = self.denoise(z_t, t, *ctx)

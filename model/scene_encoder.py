@@ -7,7 +7,7 @@ constants) and multiplied by their masks first, so padded slots cannot influence
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Tuple
+from typing import Dict, Optional, Tuple
 
 import torch
 import torch.nn as nn
@@ -173,3 +173,35 @@ def current_states(f: Dict[str, torch.Tensor], n_predicted: int) -> Tuple[torch.
     ego[:, :, 2] = 1.0
     ones = torch.ones(B, 1, dtype=torch.bool, device=nb.device)
     return torch.cat([ego, nb], dim=1), torch.cat([ones, nb_mask], dim=1)
+
+
+KINEMATICS_SCALE = 10.0  # m/s per unit of the initial-state velocity columns
+
+
+def initial_state(f: Dict[str, torch.Tensor], n_predicted: int, pose_mean: torch.Tensor, pose_std: torch.Tensor,
+                  kinematics: bool, ego_kinematics_keep: Optional[torch.Tensor] = None,
+                  kinematics_scale: float = KINEMATICS_SCALE) -> Tuple[torch.Tensor, torch.Tensor]:
+    """The initial state that ISI injects, [B, 1+M, 4] or [B, 1+M, 7], and the agent mask.
+
+    Columns 0-3: the normalised pose (x, y, cos, sin); the waypoint planner re-imposes exactly these.
+    With `kinematics`, columns 4-6 are (vx, vy) / KINEMATICS_SCALE in the ego frame and a "known"
+    flag. The paper injects the agents' "instantaneous kinematic states"; a pose alone does not say
+    how fast anyone moves, and in the ego's own frame the ego's pose is a constant, so without
+    these columns the planner cannot see the ego's speed at all. `ego_kinematics_keep` [B] bool
+    (training only) drops the ego's velocity to "unknown" on the False rows, the state dropout of
+    PlanTF that keeps the planner from copying the current speed instead of reading the scene.
+    """
+    pose, agent_mask = current_states(f, n_predicted)
+    m = agent_mask.to(pose.dtype).unsqueeze(-1)
+    pose_n = (pose - pose_mean) / pose_std * m
+    if not kinematics:
+        return pose_n, agent_mask
+    B = pose.shape[0]
+    ego_v = f["ego_current_state"][:, 4:6].unsqueeze(1)
+    nb_v = f["neighbor_agents_past"][:, :n_predicted, -1, 4:6]
+    vel = torch.cat([ego_v, nb_v], dim=1) / kinematics_scale
+    known = agent_mask.unsqueeze(-1)
+    if ego_kinematics_keep is not None:
+        known = torch.cat([ego_kinematics_keep.view(B, 1, 1), known[:, 1:]], dim=1)
+    vel = torch.where(known, vel, torch.zeros_like(vel))  # padded slots may hold anything, NaN included
+    return torch.cat([pose_n, vel, known.to(pose.dtype)], dim=-1), agent_mask

@@ -107,6 +107,35 @@ def build_model(stage: str, cfg: Config) -> nn.Module:
     raise KeyError(stage)
 
 
+@torch.no_grad()
+def warm_start(model: nn.Module, state: Dict[str, torch.Tensor]) -> list[str]:
+    """Load a finished stage's weights into a model whose inputs may have grown.
+
+    A weight that is wider in its last (input) dimension keeps the old columns and gets zeros in
+    the new ones, so the warm-started network computes exactly what the old one did until training
+    moves the new weights (how the ISI input grew from 4 to 7 columns). Any other mismatch is an
+    error: the two networks are not the same architecture. Returns the names that were widened.
+    """
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    if missing or unexpected:
+        raise ValueError(f"warm start: the checkpoint is another architecture (missing {missing[:4]}, "
+                         f"unexpected {unexpected[:4]}); start this stage from scratch instead")
+    widened = []
+    for name, old in state.items():
+        new = own[name]
+        if new.shape == old.shape:
+            new.copy_(old)
+        elif new.dim() == old.dim() == 2 and new.shape[0] == old.shape[0] and new.shape[1] > old.shape[1]:
+            new.zero_()
+            new[:, : old.shape[1]] = old
+            widened.append(name)
+        else:
+            raise ValueError(f"warm start: {name} is {tuple(old.shape)} in the checkpoint and {tuple(new.shape)} here")
+    return widened
+
+
 # ----------------------------------------------------------------------------- per-stage losses
 def vae_batch(batch, device):
     traj = batch["target"].to(device).reshape(-1, 80, 4)
@@ -226,7 +255,7 @@ def latent_std(vae: TrajectoryVAE, loader_iter, n_batches: int) -> float:
 
 # ----------------------------------------------------------------------------- the loop
 def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Path, steps: int | None = None,
-                val_dir: str | Path | None = None,
+                val_dir: str | Path | None = None, init_from: str | Path | None = None,
                 device: str = "cpu", progress: bool = True, log: Callable[[str], None] | None = None) -> dict:
     assert stage in STAGES
     log = log or (lambda msg: print(msg, flush=True))
@@ -278,6 +307,13 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
     ema = copy.deepcopy(model).eval()
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     step, history, best = 0, [], None
+    if resume is None and init_from is not None:
+        init_ck = torch.load(Path(init_from) / f"{stage}.pt", map_location=device, weights_only=False)
+        widened = warm_start(model, init_ck["model"])
+        ema.load_state_dict(model.state_dict())
+        history = [{"step": 0, "warm_start": str(init_from), "from_step": init_ck["step"], "widened": widened,
+                    "wall_s_before": round(init_ck.get("wall_s", 0.0), 1)}]
+        log(f"[{stage}] warm start from {init_from}/{stage}.pt (step {init_ck['step']}); widened {widened}")
     if resume is not None:
         model.load_state_dict(resume["model"])
         ema.load_state_dict(resume["ema"])

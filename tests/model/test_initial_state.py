@@ -1,0 +1,96 @@
+"""Kinematic initial-state injection: the planners see the agents' velocities, the ego's can be
+dropped in training, and a pose-only checkpoint warm-starts into the wider input unchanged."""
+import copy
+import dataclasses
+
+import pytest
+import torch
+
+from model.configs import get_config
+from model.dpm_solver import DPMSolver
+from model.export import LAPSampler, WaypointSampler, noise_shape
+from model.scene_encoder import KINEMATICS_SCALE, initial_state
+from model.train import warm_start
+from model.waypoint_planner import WaypointPlanner
+
+from model_test_utils import inputs_of, perturb
+
+
+def _with_ego_speed(f, vx):
+    g = dict(f)
+    ego = f["ego_current_state"].clone()
+    ego[:, 4] = vx
+    g["ego_current_state"] = ego
+    return g
+
+
+def test_initial_state_has_velocities_and_known_flags(tiny_models, scene_batch):
+    _, teacher, _ = tiny_models
+    f = inputs_of(scene_batch)
+    M = teacher.n_predicted
+    init, mask = initial_state(f, M, teacher.fut_mean, teacher.fut_std, True)
+    assert init.shape == (10, 1 + M, 7)
+    torch.testing.assert_close(init[:, 0, 4:6], f["ego_current_state"][:, 4:6] / KINEMATICS_SCALE)
+    nb_valid = f["neighbor_agents_mask"][:, :M, -1]
+    nb_v = f["neighbor_agents_past"][:, :M, -1, 4:6] / KINEMATICS_SCALE
+    torch.testing.assert_close(init[:, 1:, 4:6][nb_valid], nb_v[nb_valid])
+    assert (init[:, 1:, 4:][~nb_valid] == 0).all()
+    assert (init[:, :, 6] == mask.float()).all()
+    # pose-only form: the first four columns, nothing else
+    pose, _ = initial_state(f, M, teacher.fut_mean, teacher.fut_std, False)
+    torch.testing.assert_close(pose, init[..., :4])
+
+
+def test_state_dropout_hides_only_the_ego_velocity(tiny_models, scene_batch):
+    _, teacher, _ = tiny_models
+    f = inputs_of(scene_batch)
+    keep = torch.tensor([True, False] * 5)
+    full, _ = initial_state(f, teacher.n_predicted, teacher.fut_mean, teacher.fut_std, True)
+    dropped, _ = initial_state(f, teacher.n_predicted, teacher.fut_mean, teacher.fut_std, True, keep)
+    assert (dropped[~keep, 0, 4:] == 0).all()
+    torch.testing.assert_close(dropped[keep], full[keep])
+    torch.testing.assert_close(dropped[:, 1:], full[:, 1:])
+    # a dropped ego speed is really gone: the ISI input no longer depends on it
+    g = _with_ego_speed(f, 25.0)
+    dropped_g, _ = initial_state(g, teacher.n_predicted, teacher.fut_mean, teacher.fut_std, True, keep)
+    torch.testing.assert_close(dropped_g[~keep], dropped[~keep])
+
+
+def test_both_planners_plan_differently_for_a_different_ego_speed(tiny_models, scene_batch):
+    vae, teacher, lap = tiny_models
+    f = inputs_of(scene_batch)
+    for s in (LAPSampler(lap, vae, DPMSolver(1, 1), 1), WaypointSampler(teacher, DPMSolver(2, 2, multistep=True), 1)):
+        noise = torch.randn(noise_shape(s, 10), generator=torch.Generator().manual_seed(3))
+        slow = s(_with_ego_speed(f, 2.0), noise)["trajectories"][:, :, 0]
+        fast = s(_with_ego_speed(f, 20.0), noise)["trajectories"][:, :, 0]
+        assert (slow - fast).abs().max() > 1e-3, type(s).__name__
+
+
+def test_warm_start_from_a_pose_only_checkpoint_computes_the_same(scene_batch):
+    cfg = get_config("tiny")
+    old_cfg = copy.deepcopy(cfg.teacher)
+    old_cfg.dit = dataclasses.replace(old_cfg.dit, isi_dim=4)
+    torch.manual_seed(0)
+    old = WaypointPlanner(old_cfg)
+    perturb(old, 1)
+    new = WaypointPlanner(cfg.teacher)
+    assert cfg.teacher.dit.isi_dim == 7
+    assert warm_start(new, old.state_dict()) == ["dit.isi.fc1.weight"]
+    f = inputs_of(scene_batch)
+    a = WaypointSampler(old.eval(), DPMSolver(2, 2, multistep=True), 1)
+    b = WaypointSampler(new.eval(), DPMSolver(2, 2, multistep=True), 1)
+    noise = torch.randn(noise_shape(a, 10), generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a(f, noise)["trajectories"], b(f, noise)["trajectories"])
+
+
+def test_warm_start_refuses_another_architecture():
+    cfg = get_config("tiny")
+    other = copy.deepcopy(cfg.teacher)
+    other.dit = dataclasses.replace(other.dit, n_embd=48)
+    other.encoder = dataclasses.replace(other.encoder, n_embd=48)
+    with pytest.raises(ValueError, match="in the checkpoint"):
+        warm_start(WaypointPlanner(cfg.teacher), WaypointPlanner(other).state_dict())
+    state = WaypointPlanner(cfg.teacher).state_dict()
+    state.pop("null_route")
+    with pytest.raises(ValueError, match="another architecture"):
+        warm_start(WaypointPlanner(cfg.teacher), state)
