@@ -4,6 +4,7 @@
     lap-bench loop    [--scenario smoke] [--cycles 3000] [--budget-ms 60]   the runtime on the HIL rig
     lap-bench bus     [--frames 200000] [--clients 2 4]             the loopback hub
     lap-bench train   [--config small] [--steps 20] [--data DIR]    training samples/s per stage
+    lap-bench features [--set smoke] [--steps 60]                   the feature builder, lane cache on/off
     lap-bench report  FILE.json ... [--readme README.md]            the README's performance section
 
 How to read each figure and the targets: docs/performance.md. Run on a quiet machine: the JSON
@@ -23,6 +24,7 @@ SUBCOMMANDS = {
     "loop": ("lap_bench.loop", "planning-cycle times, deadline misses and setpoint jitter of the runtime on the rig"),
     "bus": ("lap_bench.bus", "loopback hub throughput and one-way latency with 2 and 4 clients"),
     "train": ("lap_bench.train", "training samples per second for each stage (vae, teacher, lap)"),
+    "features": ("lap_bench.features", "build_features per cycle on real scenes, with and without the lane cache"),
 }
 
 

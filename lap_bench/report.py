@@ -90,7 +90,19 @@ def _train(res: dict, path: Path) -> list[str]:
     return L + [""]
 
 
-RENDER = {"latency": _latency, "loop": _loop, "bus": _bus, "train": _train}
+def _features(res: dict, path: Path) -> list[str]:
+    L = [f"#### Feature builder (`lap-bench features`)", "", _provenance(res, path, threads=False) + ".", "",
+         f"`{res['set']}`: {res['snapshots']} expert-driven snapshots of {res['scenarios']} scenarios, "
+         f"{res['repeats']} interleaved passes; {res['lanes_per_snapshot']['mean']:.1f} lanes per snapshot "
+         f"(max {res['lanes_per_snapshot']['max']}), {res['agents_per_snapshot']['mean']:.1f} agents.", "",
+         "| build_features | p50 ms | p90 ms | p99 ms | max ms |", "|---|---:|---:|---:|---:|"]
+    for key, label in (("uncached_ms", "every lane cut on every call"), ("cached_ms", "with the LaneCache (runtime)")):
+        r = res[key]
+        L.append(f"| {label} | {r['p50']:.2f} | {r['p90']:.2f} | {r['p99']:.2f} | {r['max']:.2f} |")
+    return L + ["", f"Speed-up at p50: {res['speedup_p50']:.2f}×.", ""]
+
+
+RENDER = {"latency": _latency, "loop": _loop, "bus": _bus, "train": _train, "features": _features}
 
 
 def render(paths: list[Path]) -> str:

@@ -163,3 +163,19 @@ def test_train_every_stage_fp32_and_bf16(tmp_path):
     for key, r in res["stages"].items():
         assert r["amp"] == ("bf16" if key.endswith("_bf16") else "fp32")
         assert r["samples_per_s"] > 0 and r["step_ms"]["p50"] > 0, key
+
+
+def test_features_checks_equality_and_reports_both_builders(tmp_path):
+    from lap_bench.cli import main
+
+    out = tmp_path / "features.json"
+    assert main(["features", "--set", "smoke", "--steps", "6", "--every", "3", "--repeats", "1", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["benchmark"] == "features" and res["scenarios"] == 10 and res["snapshots"] == 20
+    for key in ("uncached_ms", "cached_ms"):
+        assert res[key]["n"] == 20 and res[key]["p50"] > 0, key
+    assert res["lanes_per_snapshot"]["max"] >= 1
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- lap-bench report: begin -->\n<!-- lap-bench report: end -->\n")
+    assert main(["report", str(out), "--readme", str(readme)]) == 0
+    assert f"| with the LaneCache (runtime) | {res['cached_ms']['p50']:.2f} |" in readme.read_text()
