@@ -106,7 +106,8 @@ def _components(config: dict, clock, bus, plan, map_context):
                         timeouts_s={"OBJECT_LIST_HEADER": config["inputs"]["object_list_timeout_s"]})
     stream = SetpointStream(bus, clock, max_plan_age_s=loop_cfg["max_plan_age_s"],
                             safe_stop_decel=loop_cfg["safe_stop_decel"],
-                            safe_stop_jerk=loop_cfg["safe_stop_jerk"])
+                            safe_stop_jerk=loop_cfg["safe_stop_jerk"],
+                            realtime_priority=config["runtime"]["setpoint_rt_priority"])
     watchdog = LatencyWatchdog(budget_s=loop_cfg["budget_ms"] / 1e3)
     tracker_cfg = config["tracker"]
     loop = PlanningLoop(
@@ -126,7 +127,7 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
                        "incomplete_object_cycles": inputs.incomplete_cycles,
                        "stale_at_end": inputs.stale()},
             "setpoints": {"commands_sent": stream.sent_commands, "status_sent": stream.sent_status,
-                          "send_errors": stream.send_errors},
+                          "send_errors": stream.send_errors, "thread_priority": stream.realtime},
             "model_errors": loop.model_errors, "final_state": loop.state, **more}
 
 
@@ -241,8 +242,8 @@ def run(args) -> int:
     next_report = started + config["runtime"]["report_every_s"]
     next_console = started
     print(f"lap-vehicle: planner {model_path.name} ({artifact.metadata.get('planner', '?')}, "
-          f"K={artifact.num_proposals}) on {args.can}, budget {config['loop']['budget_ms']:.0f} ms",
-          flush=True)
+          f"K={artifact.num_proposals}) on {args.can}, budget {config['loop']['budget_ms']:.0f} ms, "
+          f"setpoint thread {stream.realtime}", flush=True)
     try:
         while not stop.is_set():
             if args.duration is not None and clock.now() - started >= args.duration:

@@ -39,4 +39,7 @@ def load_config(path: str | Path | None = None) -> dict:
     if not config["runtime"]["gil_switch_interval_ms"] > 0:
         raise ConfigError(f"{path}: [runtime] gil_switch_interval_ms: must be > 0 ms, got "
                           f"{config['runtime']['gil_switch_interval_ms']!r}")
+    if not 0 <= config["runtime"]["setpoint_rt_priority"] <= 99:
+        raise ConfigError(f"{path}: [runtime] setpoint_rt_priority: must be 0 (normal priority) or a SCHED_FIFO "
+                          f"priority 1..99, got {config['runtime']['setpoint_rt_priority']!r}")
     return config

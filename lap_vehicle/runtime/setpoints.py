@@ -18,7 +18,7 @@ import can
 
 from ..bus.codec import Encoder
 from .smoothing import SmoothedTrajectory, VehicleNow, safe_stop_trajectory
-from .timing import CONTROL_PERIOD_S, HEARTBEAT_PERIOD_S, Clock, DeadlineScheduler
+from .timing import CONTROL_PERIOD_S, HEARTBEAT_PERIOD_S, Clock, DeadlineScheduler, apply_realtime_priority
 
 MODE_OFF, MODE_DRIVE, MODE_SAFE_STOP, MODE_HOLD = 0, 1, 2, 3
 STATE_INIT, STATE_STANDBY, STATE_ACTIVE, STATE_DEGRADED, STATE_SAFE_STOP, STATE_FAULT = range(6)
@@ -40,7 +40,7 @@ class PlannerStatus:
 class SetpointStream:
     def __init__(self, bus: can.BusABC | None, clock: Clock, encoder: Encoder | None = None,
                  max_plan_age_s: float = 1.0, safe_stop_decel: float = -3.0,
-                 safe_stop_jerk: float = 2.5):
+                 safe_stop_jerk: float = 2.5, realtime_priority: int = 0):
         self.bus = bus
         self.clock = clock
         self.encoder = encoder or Encoder()
@@ -59,6 +59,9 @@ class SetpointStream:
         self._thread: threading.Thread | None = None
         self._ticks = 0
         self._heartbeat_every = max(1, round(HEARTBEAT_PERIOD_S / CONTROL_PERIOD_S))
+        self.realtime_priority = realtime_priority  # SCHED_FIFO priority of the thread, 0 = off
+        self.realtime = "not started"  # what the thread got (apply_realtime_priority)
+        self._priority_set = threading.Event()
 
     # --- planning-loop side --------------------------------------------------------------------
     def update(self, trajectory: SmoothedTrajectory | None, status: PlannerStatus) -> None:
@@ -129,8 +132,11 @@ class SetpointStream:
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="setpoints", daemon=True)
         self._thread.start()
+        self._priority_set.wait(1.0)  # so `realtime` says what the thread got
 
     def _run(self) -> None:
+        self.realtime = apply_realtime_priority(self.realtime_priority)
+        self._priority_set.set()
         scheduler = DeadlineScheduler(CONTROL_PERIOD_S, self.clock)
         while not self._stop.is_set():
             scheduler.wait()

@@ -7,6 +7,7 @@ skips to the next future deadline and is counted.
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -94,3 +95,22 @@ class DeadlineScheduler:
         tick = Tick(self._index, deadline, max(0.0, self.clock.now() - deadline), skipped)
         self._index += 1
         return tick
+
+
+def apply_realtime_priority(priority: int) -> str:
+    """Put the calling thread under SCHED_FIFO at `priority` (1..99); 0 leaves it as it is.
+
+    On Linux a thread is its own task, so pid 0 means this thread only: the 20 ms setpoint thread
+    then preempts the rig's other processes (hub, ECU, world) when its deadline comes, as a control
+    task would on the vehicle's computer. Needs CAP_SYS_NICE; without it the thread runs at normal
+    priority and the returned status says so (the run goes on: the ECU's own timeout is the safety
+    net, the priority only narrows jitter). Linux's RT throttling (sched_rt_runtime_us) still
+    reserves CPU for everything else should the thread ever spin.
+    """
+    if priority <= 0:
+        return "off"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(priority)))
+    except (AttributeError, OSError) as exc:  # not Linux, or not permitted
+        return f"not granted ({exc}); normal priority"
+    return f"SCHED_FIFO {int(priority)}"

@@ -46,6 +46,9 @@ def test_config_errors_name_the_field(tmp_path):
     bad.write_text("[loops]\n")
     with pytest.raises(ConfigError, match=r"unknown section \[loops\]"):
         load_config(bad)
+    bad.write_text("[runtime]\nsetpoint_rt_priority = 100\n")
+    with pytest.raises(ConfigError, match=r"\[runtime\] setpoint_rt_priority: must be 0 .* 1..99, got 100"):
+        load_config(bad)
     bad.write_text("[runtime]\ngil_switch_interval_ms = 0\n")
     with pytest.raises(ConfigError, match=r"\[runtime\] gil_switch_interval_ms: must be > 0 ms"):
         load_config(bad)

@@ -246,3 +246,23 @@ def test_ecu_constants_are_the_dbc_values():
     assert (str(state[pl.ECU_STANDBY]), str(state[pl.ECU_ENGAGED]), str(state[pl.ECU_SAFE_STOP])) == \
         ("STANDBY", "ENGAGED", "SAFE_STOP")
     assert str(reason[pl.ECU_REASON_COMMAND_TIMEOUT]) == "COMMAND_TIMEOUT"
+
+
+def test_setpoint_thread_priority_is_its_own_and_reported():
+    """SCHED_FIFO (where granted) on the setpoint thread only; the caller's policy is untouched,
+    and `realtime` says what the thread got either way."""
+    import os
+
+    from lap_vehicle.runtime.setpoints import SetpointStream
+    from lap_vehicle.runtime.timing import MonotonicClock, apply_realtime_priority
+
+    assert apply_realtime_priority(0) == "off"
+    before = os.sched_getscheduler(0)
+    # a real clock: a lock-step FakeClock would let a SCHED_FIFO thread tick without ever sleeping
+    stream = SetpointStream(None, MonotonicClock(), realtime_priority=5)
+    stream.start()
+    try:
+        assert stream.realtime == "SCHED_FIFO 5" or stream.realtime.startswith("not granted ("), stream.realtime
+    finally:
+        stream.stop(disengage=False)
+    assert os.sched_getscheduler(0) == before
