@@ -31,6 +31,10 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="checkpoint directory (default checkpoints/<config>)")
     p.add_argument("--steps", type=int, default=None, help="override the stage's step count")
     p.add_argument("--lr", type=float, default=None, help="override the peak learning rate")
+    p.add_argument("--vae-frame", choices=("ego", "agent"), default=None,
+                   help="VAE trajectories in the ego frame (the config's default) or in each agent's own frame")
+    p.add_argument("--vae-per-step", action="store_true", default=None,
+                   help="VAE normalisation statistics per waypoint instead of per channel")
     p.add_argument("--init-from", default=None,
                    help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
     p.add_argument("--batch-size", type=int, default=None)
@@ -68,6 +72,10 @@ def _cfg(args):
         cfg.train.amp = args.amp
     if args.lr:
         cfg.train.lr = args.lr
+    if args.vae_frame:
+        cfg.vae.frame = args.vae_frame
+    if args.vae_per_step:
+        cfg.vae.per_step = True
     return cfg
 
 

@@ -22,7 +22,8 @@ from lap_vehicle.features.builder import FEATURE_SHAPES, FEATURE_SPEC_VERSION, F
 
 from .dpm_solver import DPMSolver
 from .lap import LatentPlanner
-from .vae import TrajectoryVAE
+from .scene_encoder import current_states
+from .vae import TrajectoryVAE, from_agent_frame
 from .waypoint_planner import WaypointPlanner
 
 ARTIFACT_DIR = Path(__file__).resolve().parent / "artifacts"
@@ -50,6 +51,7 @@ class _VAEDecoder(nn.Module):
             vae.from_z, vae.wp_queries, vae.dec, vae.dec_norm, vae.out)
         self.register_buffer("traj_mean", vae.traj_mean.clone())
         self.register_buffer("traj_std", vae.traj_std.clone())
+        self.agent_frame = vae.agent_frame  # decoded trajectories are in each agent's own frame
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         N = z.shape[0]
@@ -134,6 +136,10 @@ class LAPSampler(nn.Module):
         z0 = x * self.latent_std
         zd = z0.view(B, K, self.A, self.L)[:, :, : self.D]
         traj = self.vae(zd.reshape(B * K * self.D, self.L))
+        if self.vae.agent_frame:  # back to the ego frame from each agent's current pose
+            pose, _ = current_states(inputs, self.A - 1)
+            pose = pose[:, : self.D].unsqueeze(1).expand(B, K, self.D, 4).reshape(B * K * self.D, 4)
+            traj = from_agent_frame(traj, pose)
         traj = traj.view(B, K, self.D, self.T, 4)
         cs = traj[..., 2:4] / traj[..., 2:4].pow(2).sum(dim=-1, keepdim=True).sqrt().clamp(min=1e-6)
         decoded_mask = agent_mask[:, : self.D].to(traj.dtype)

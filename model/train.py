@@ -28,7 +28,8 @@ from .data import ShardLoader, shard_files
 from .dpm_solver import DPMSolver
 from .export import LAPSampler, WaypointSampler, fingerprint_files
 from .lap import LatentPlanner
-from .vae import TrajectoryVAE
+from .scene_encoder import current_states
+from .vae import TrajectoryVAE, to_agent_frame
 from .waypoint_planner import WaypointPlanner
 
 STAGES = ("vae", "teacher", "lap")
@@ -138,15 +139,20 @@ def warm_start(model: nn.Module, state: Dict[str, torch.Tensor]) -> list[str]:
 
 # ----------------------------------------------------------------------------- per-stage losses
 def vae_batch(batch, device):
-    traj = batch["target"].to(device).reshape(-1, 80, 4)
+    """(trajectories [N, 80, 4] ego frame, weights [N], current poses [N, 4]) of every agent slot."""
+    tgt = batch["target"].to(device)
+    B, A = tgt.shape[:2]
+    traj = tgt.reshape(B * A, 80, 4)
     w = batch["target_valid"].to(device).all(-1).reshape(-1).float()
-    return traj, w
+    f = {k: batch[k].to(device) for k in ("neighbor_agents_past", "neighbor_agents_mask")}
+    pose, _ = current_states(f, A - 1)
+    return traj, w, pose.reshape(B * A, 4)
 
 
 def _vae_loss(model, batch):
-    traj, w = batch
+    traj, w, pose = batch
     keep = w > 0  # train on the fully valid trajectories only (training-time gather is fine)
-    return model.loss(traj[keep], w[keep])
+    return model.loss(traj[keep], w[keep], pose[keep])
 
 
 def _teacher_loss(model, batch):
@@ -178,7 +184,8 @@ class LatentTargets:
         B, A = tgt.shape[:2]
         w = batch["target_valid"].to(self.device).all(-1).float()
         keep = w.reshape(-1) > 0  # only fully valid futures have a meaningful latent
-        mu, logvar = self.vae.encode(self.vae.normalize(tgt.reshape(B * A, 80, 4)[keep]))
+        pose, _ = current_states(f, A - 1)
+        mu, logvar = self.vae.encode_trajectories(tgt.reshape(B * A, 80, 4)[keep], pose.reshape(B * A, 4)[keep])
         z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)  # z0 ~ q(z | T)
         z0 = torch.zeros(B * A, mu.shape[-1], device=self.device)
         z0[keep] = z / self.latent_std
@@ -195,10 +202,12 @@ def validate(stage: str, model: nn.Module, val_batches, device: str, aux=None, s
     n = 0
     for b in val_batches:
         if stage == "vae":
-            traj, w = vae_batch(b, device)
+            traj, w, pose = vae_batch(b, device)
             torch.manual_seed(0)
-            loss, logs = model.loss(traj, w)
-            logs = {**logs, "ade_m": model.ade(traj, w), "ego_ade_m": model.ade(traj.view(-1, 11, 80, 4)[:, 0], w.view(-1, 11)[:, 0])}
+            loss, logs = model.loss(traj, w, pose)
+            A = b["target"].shape[1]
+            logs = {**logs, "ade_m": model.ade(traj, w, pose),
+                    "ego_ade_m": model.ade(traj.view(-1, A, 80, 4)[:, 0], w.view(-1, A)[:, 0], pose.view(-1, A, 4)[:, 0])}
         elif stage == "teacher":
             torch.manual_seed(0)
             loss, logs = model.loss(features(b, device), b["target"].to(device), b["target_valid"].to(device))
@@ -233,22 +242,36 @@ def sample_metrics(stage, model, batch, device, aux=None, k: int = 4) -> dict:
 
 
 # ----------------------------------------------------------------------------- data statistics
+# Smallest per-waypoint scale: 0.5 m for x, y and 0.05 for cos, sin. Lateral motion over the
+# first 0.1 s spreads by centimetres; a scale that small would make centimetre errors cost more
+# than metres at 8 s.
+PER_STEP_STD_FLOOR = (0.5, 0.5, 0.05, 0.05)
+
+
 @torch.no_grad()
-def trajectory_stats(loader_iter, n_batches: int):
+def trajectory_stats(loader_iter, n_batches: int, frame: str = "ego", per_step: bool = False):
+    """Normalisation statistics of the fully valid trajectories, in the VAE's frame: per channel
+    ([4] lists) or per waypoint and channel ([80][4] lists, the std floored at PER_STEP_STD_FLOOR)."""
     xs = []
     for _ in range(n_batches):
-        traj, w = vae_batch(next(loader_iter), "cpu")
-        xs.append(traj[w > 0].reshape(-1, 4))
-    x = torch.cat(xs)
-    return x.mean(0).tolist(), x.std(0).clamp(min=1e-3).tolist()
+        traj, w, pose = vae_batch(next(loader_iter), "cpu")
+        keep = w > 0
+        traj = to_agent_frame(traj[keep], pose[keep]) if frame == "agent" else traj[keep]
+        xs.append(traj)
+    x = torch.cat(xs)  # [N, 80, 4]
+    if not per_step:
+        x = x.reshape(-1, 4)
+        return x.mean(0).tolist(), x.std(0).clamp(min=1e-3).tolist()
+    floor = torch.tensor(PER_STEP_STD_FLOOR)
+    return x.mean(0).tolist(), torch.maximum(x.std(0), floor).tolist()
 
 
 @torch.no_grad()
 def latent_std(vae: TrajectoryVAE, loader_iter, n_batches: int) -> float:
     mus = []
     for _ in range(n_batches):
-        traj, w = vae_batch(next(loader_iter), "cpu")
-        mu, _ = vae.encode(vae.normalize(traj[w > 0]))
+        traj, w, pose = vae_batch(next(loader_iter), "cpu")
+        mu, _ = vae.encode_trajectories(traj[w > 0], pose[w > 0])
         mus.append(mu)
     return float(torch.cat(mus).std())
 
@@ -290,7 +313,8 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
         cfg = config_from_dict(resume["config"])
     aux = None
     if stage == "vae" and resume is None:
-        cfg.vae.traj_mean, cfg.vae.traj_std = trajectory_stats(iter(ShardLoader(data_dir, tc.batch_size, "train", seed=1)), 8)
+        cfg.vae.traj_mean, cfg.vae.traj_std = trajectory_stats(
+            iter(ShardLoader(data_dir, tc.batch_size, "train", seed=1)), 8, cfg.vae.frame, cfg.vae.per_step)
     if stage == "lap":
         vae, vae_cfg, _ = load_stage(out_dir, "vae", device)
         teacher, _, _ = load_stage(out_dir, "teacher", device) if (out_dir / "teacher.pt").exists() else (None, None, None)

@@ -3,13 +3,19 @@
 Encoder: the waypoints are embedded, learnable query tokens are appended, a transformer encoder
 (self-attention) runs over both, and the queries give mu and log-variance. Decoder: learnable
 waypoint queries cross-attend to tokens projected from z and are projected back to waypoints.
-Trajectories arrive z-normalised (per-channel mean/std buffers, computed from training data).
-Loss: MSE + lambda * MSE of forward temporal differences + beta * KL (paper eq. 1).
+Trajectories arrive z-normalised (mean/std buffers computed from training data: per channel, or
+with `per_step` per waypoint and channel). With `frame = "agent"` every trajectory is first
+expressed in its own agent's current frame (origin at the agent, x along its heading): then each
+waypoint's statistics describe motion, not where the agent happens to stand, and a per-waypoint
+scale weights the near-term points as much as the far ones (with one global scale, set by
+neighbours tens of metres away, the first 0.1 s of the ego's plan was 2 m off). For the ego the
+two frames coincide. Loss: MSE + lambda * MSE of forward temporal differences + beta * KL
+(paper eq. 1), on the normalised trajectory.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import torch
 import torch.nn as nn
@@ -29,9 +35,29 @@ class VAEConfig:
     patch: int = 1  # waypoints per token (1 = one token per waypoint, the paper's layout)
     beta: float = 1e-6  # KL weight
     diff_weight: float = 0.01  # lambda, temporal-difference loss weight
+    # "ego": trajectories in the ego frame, as they come; "agent": each in its agent's current frame
+    frame: str = "ego"
+    per_step: bool = False  # statistics per waypoint ([horizon][4]) instead of per channel ([4])
     # z-normalisation of (x, y, cos, sin); overwritten from data statistics before training
-    traj_mean: List[float] = field(default_factory=lambda: [10.0, 0.0, 0.0, 0.0])
-    traj_std: List[float] = field(default_factory=lambda: [20.0, 20.0, 1.0, 1.0])
+    traj_mean: list = field(default_factory=lambda: [10.0, 0.0, 0.0, 0.0])
+    traj_std: list = field(default_factory=lambda: [20.0, 20.0, 1.0, 1.0])
+
+
+def to_agent_frame(traj: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """[N, T, 4] (x, y, cos, sin) ego frame -> the frame of `pose` [N, 4] (x, y, cos, sin)."""
+    c, s = pose[:, 2:3], pose[:, 3:4]
+    dx, dy = traj[..., 0] - pose[:, 0:1], traj[..., 1] - pose[:, 1:2]
+    x, y = c * dx + s * dy, -s * dx + c * dy
+    ca, sa = traj[..., 2], traj[..., 3]
+    return torch.stack([x, y, c * ca + s * sa, c * sa - s * ca], dim=-1)
+
+
+def from_agent_frame(traj: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """The inverse of to_agent_frame."""
+    c, s = pose[:, 2:3], pose[:, 3:4]
+    x, y = traj[..., 0], traj[..., 1]
+    ca, sa = traj[..., 2], traj[..., 3]
+    return torch.stack([pose[:, 0:1] + c * x - s * y, pose[:, 1:2] + s * x + c * y, c * ca - s * sa, s * ca + c * sa], dim=-1)
 
 
 class TrajectoryVAE(nn.Module):
@@ -43,6 +69,8 @@ class TrajectoryVAE(nn.Module):
         assert cfg.horizon % P == 0
         T = cfg.horizon // P  # tokens
         self.patch, self.horizon = P, cfg.horizon
+        assert cfg.frame in ("ego", "agent"), cfg.frame
+        self.agent_frame = cfg.frame == "agent"
         self.register_buffer("traj_mean", torch.tensor(cfg.traj_mean, dtype=torch.float32))
         self.register_buffer("traj_std", torch.tensor(cfg.traj_std, dtype=torch.float32))
         self.inp = nn.Linear(4 * P, D)
@@ -56,6 +84,19 @@ class TrajectoryVAE(nn.Module):
         self.dec = nn.ModuleList([CrossBlock(D, cfg.n_head) for _ in range(cfg.n_layer)])
         self.dec_norm = nn.LayerNorm(D)
         self.out = nn.Linear(D, 4 * P)
+
+    def to_model_frame(self, traj: torch.Tensor, pose: Optional[torch.Tensor]) -> torch.Tensor:
+        """Ego-frame trajectories [N, T, 4] -> the frame this VAE works in (pose [N, 4]: each
+        agent's current x, y, cos, sin in the ego frame; needed for frame "agent")."""
+        if not self.agent_frame:
+            return traj
+        if pose is None:
+            raise ValueError("this VAE works in each agent's frame: give the agents' current poses")
+        return to_agent_frame(traj, pose)
+
+    def encode_trajectories(self, traj: torch.Tensor, pose: Optional[torch.Tensor] = None):
+        """Ego-frame trajectories [N, T, 4] metres -> mu, logvar."""
+        return self.encode(self.normalize(self.to_model_frame(traj, pose)))
 
     def normalize(self, traj: torch.Tensor) -> torch.Tensor:
         return (traj - self.traj_mean) / self.traj_std
@@ -88,9 +129,9 @@ class TrajectoryVAE(nn.Module):
         z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu
         return self.decode(z), mu, logvar
 
-    def loss(self, traj: torch.Tensor, weight: torch.Tensor) -> Tuple[torch.Tensor, dict]:
-        """traj [N, T, 4] metres; weight [N] (1 = a fully valid trajectory)."""
-        x = self.normalize(traj)
+    def loss(self, traj: torch.Tensor, weight: torch.Tensor, pose: Optional[torch.Tensor] = None) -> Tuple[torch.Tensor, dict]:
+        """traj [N, T, 4] metres, ego frame; weight [N] (1 = a fully valid trajectory); pose [N, 4]."""
+        x = self.normalize(self.to_model_frame(traj, pose))
         rec, mu, logvar = self(x)
         w = weight / weight.sum().clamp(min=1.0)
         mse = ((rec - x) ** 2).mean(dim=(1, 2))
@@ -100,8 +141,9 @@ class TrajectoryVAE(nn.Module):
         return loss, {"mse": (w * mse).sum().detach(), "kl": (w * kl).sum().detach()}
 
     @torch.no_grad()
-    def ade(self, traj: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        """Mean reconstruction displacement error [m] of the posterior mean."""
+    def ade(self, traj: torch.Tensor, weight: torch.Tensor, pose: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """Mean reconstruction displacement error [m] of the posterior mean (frame-invariant)."""
+        traj = self.to_model_frame(traj, pose)
         rec = self.denormalize(self(self.normalize(traj), sample=False)[0])
         d = (rec[..., :2] - traj[..., :2]).norm(dim=-1).mean(-1)
         return (d * weight).sum() / weight.sum().clamp(min=1.0)

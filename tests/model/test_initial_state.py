@@ -94,3 +94,70 @@ def test_warm_start_refuses_another_architecture():
     state.pop("null_route")
     with pytest.raises(ValueError, match="another architecture"):
         warm_start(WaypointPlanner(cfg.teacher), state)
+
+
+def test_agent_frame_round_trip():
+    from model.vae import from_agent_frame, to_agent_frame
+
+    g = torch.Generator().manual_seed(0)
+    traj = torch.randn(7, 80, 4, generator=g) * 20
+    traj[..., 2:] = torch.nn.functional.normalize(traj[..., 2:], dim=-1)
+    th = torch.rand(7, generator=g) * 6.3
+    pose = torch.stack([torch.randn(7, generator=g) * 30, torch.randn(7, generator=g) * 30, th.cos(), th.sin()], -1)
+    a = to_agent_frame(traj, pose)
+    torch.testing.assert_close(from_agent_frame(a, pose), traj, atol=1e-4, rtol=0)
+    # an agent standing at its pose is at the origin, facing +x, in its own frame
+    at_pose = pose[:, None].expand(7, 80, 4)
+    torch.testing.assert_close(to_agent_frame(at_pose, pose), torch.tensor([0.0, 0.0, 1.0, 0.0]).expand(7, 80, 4),
+                               atol=1e-4, rtol=0)
+
+
+def test_agent_frame_vae_decodes_back_to_the_ego_frame(scene_batch):
+    """With frame "agent" the sampler maps every decoded slot back through its agent's pose, so the
+    output is the decoder's trajectory seen from the ego (eager and scripted alike)."""
+    from model.export import script
+    from model.lap import LatentPlanner
+    from model.scene_encoder import current_states
+    from model.train import vae_batch
+    from model.vae import TrajectoryVAE, from_agent_frame
+
+    cfg = get_config("tiny")
+    cfg.vae.frame, cfg.vae.per_step = "agent", True
+    cfg.vae.traj_mean = [[1.0, 0.0, 1.0, 0.0]] * 80
+    cfg.vae.traj_std = [[5.0, 1.0, 0.1, 0.1]] * 80
+    torch.manual_seed(0)
+    vae, lap = TrajectoryVAE(cfg.vae), LatentPlanner(cfg.lap)
+    perturb(vae, 0)
+    perturb(lap, 2)
+    f = inputs_of(scene_batch)
+    sampler = LAPSampler(lap.eval(), vae.eval(), DPMSolver(1, 1), 1, decode_agents=0)
+    noise = torch.randn(noise_shape(sampler, 10), generator=torch.Generator().manual_seed(5))
+    out = sampler(f, noise)
+    z = out["latents"][:, 0].reshape(-1, cfg.lap.latent_dim)
+    pose, mask = current_states(f, lap.n_predicted)
+    with torch.no_grad():
+        expect = from_agent_frame(vae.denormalize(vae.decode(z)), pose.reshape(-1, 4)).view(10, 11, 80, 4)
+    expect = torch.cat([expect[..., :2], torch.nn.functional.normalize(expect[..., 2:], dim=-1)], -1)
+    expect = expect * mask[:, :, None, None]
+    torch.testing.assert_close(out["trajectories"][:, 0], expect, atol=1e-4, rtol=0)
+    torch.testing.assert_close(script(sampler)(f, noise)["trajectories"], out["trajectories"], atol=1e-4, rtol=0)
+    # and the VAE's own loss and ADE take the agents' poses
+    traj, w, pose_n = vae_batch(scene_batch, "cpu")
+    loss, _ = vae.loss(traj[w > 0], w[w > 0], pose_n[w > 0])
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="current poses"):
+        vae.loss(traj[w > 0], w[w > 0])
+
+
+def test_per_step_statistics_in_the_agent_frame(scene_batch):
+    from model.train import PER_STEP_STD_FLOOR, trajectory_stats
+
+    mean, std = trajectory_stats(iter([scene_batch] * 2), 2, "agent", True)
+    mean, std = torch.tensor(mean), torch.tensor(std)
+    assert mean.shape == std.shape == (80, 4)
+    assert (std >= torch.tensor(PER_STEP_STD_FLOOR) - 1e-6).all()
+    # in its own frame every agent starts near its origin facing +x: the first waypoint's mean is
+    # a short step ahead, far smaller than the ego-frame x of the neighbours
+    assert abs(float(mean[0, 1])) < 1.0 and float(mean[0, 2]) > 0.9
+    ego_mean, _ = trajectory_stats(iter([scene_batch] * 2), 2)
+    assert len(ego_mean) == 4

@@ -79,7 +79,7 @@ def test_vae_round_trip_tiny(tiny_cfg, scene_batch):
 
     torch.manual_seed(0)
     vae = TrajectoryVAE(tiny_cfg.vae)
-    traj, w = vae_batch(scene_batch, "cpu")
+    traj, w, _ = vae_batch(scene_batch, "cpu")
     traj = traj[w > 0][:48]
     w = torch.ones(traj.shape[0])
     opt = torch.optim.Adam(vae.parameters(), lr=3e-3)
@@ -112,8 +112,8 @@ def _one_step_reduces(model, loss_fn, lr=1e-3):
 def test_one_step_reduces_loss(tiny_models, scene_batch):
     vae, teacher, lap = (copy.deepcopy(m).train() for m in tiny_models)
     f = inputs_of(scene_batch)
-    traj, w = vae_batch(scene_batch, "cpu")
-    _one_step_reduces(vae, lambda: vae.loss(traj, w))
+    traj, w, pose = vae_batch(scene_batch, "cpu")
+    _one_step_reduces(vae, lambda: vae.loss(traj, w, pose))
     _one_step_reduces(teacher, lambda: teacher.loss(f, scene_batch["target"], scene_batch["target_valid"]))
     aux = LatentTargets(copy.deepcopy(vae), copy.deepcopy(teacher), 1.0, "cpu")
     torch.manual_seed(0)
