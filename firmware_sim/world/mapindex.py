@@ -61,6 +61,10 @@ class Path:
         else:
             lo = max(0, int((s_hint - window / 4) / PATH_DS))
             hi = min(len(self.xy), int((s_hint + window) / PATH_DS) + 2)
+            # a hint past either end (an ego that drove off the end of its path) still searches
+            # the nearest end's points: the projection then lies beyond it, never an empty search
+            lo = min(lo, len(self.xy) - 1)
+            hi = max(hi, lo + 1)
         q = self.xy[lo:hi]
         d2 = ((pts[:, None, :] - q[None, :, :]) ** 2).sum(-1)
         k = np.argmin(d2, axis=1)

@@ -102,3 +102,23 @@ def test_cli_eval_on_a_directory(tmp_path, capsys):
     for r in rep["scenarios"]:
         assert set(r) >= {"id", "type", "score", "collision", "drivable", "progress", "ttc", "speed", "comfort"}
     assert "CLS-NR (idm on" in capsys.readouterr().out
+
+
+def test_a_planner_that_drives_off_the_end_of_its_path_is_scored_not_a_crash():
+    """A runaway plan (30 m/s more than the ego, reactive agents need the ego's path position)
+    ends with a score; the path projection beyond the route's end finds the last points."""
+    from firmware_sim.world.mapindex import map_index
+
+    scn = generate("follow_lead", 21, duration=12.0)
+
+    def runaway(obs):
+        t = (np.arange(80) + 1) * 0.1
+        d = (obs.ego_v + 30.0) * t
+        return np.stack([obs.ego_x + d * np.cos(obs.ego_hd), obs.ego_y + d * np.sin(obs.ego_hd), np.full(80, obs.ego_hd)], 1)
+
+    res = run_scenario(scn, runaway, reactive=True)
+    assert 0.0 <= res.score["score"] <= 1.0
+    path = map_index(scn).path(list(scn.route))
+    end = path.xy[-1] + 50.0 * np.array([np.cos(path.hd[-1]), np.sin(path.hd[-1])])
+    s, d = path.project(end[None], s_hint=path.length + 200.0)
+    assert s[0] > path.length and abs(d[0]) < 1e-6
