@@ -8,7 +8,7 @@ added to the first block's input and to the last block's output.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Tuple
+from typing import List, Optional, Tuple
 
 import torch
 import torch.nn as nn
@@ -47,11 +47,11 @@ class DiTBlock(nn.Module):
         nn.init.zeros_(self.ada.weight)
         nn.init.zeros_(self.ada.bias)
 
-    def forward(self, x, c, agent_mask, scene, scene_mask):
+    def forward(self, x, c, agent_mask, scene, scene_mask, scene_kv: Optional[Tuple[torch.Tensor, torch.Tensor]] = None):
         s1, sc1, g1, s2, sc2, g2 = self.ada(F.silu(c)).chunk(6, dim=-1)
         h = _modulate(self.norm1(x), s1, sc1)
         x = x + g1.unsqueeze(1) * self.attn(h, h, agent_mask)
-        x = x + self.cross(self.norm_c(x), scene, scene_mask)
+        x = x + self.cross(self.norm_c(x), scene, scene_mask, scene_kv)
         x = x + g2.unsqueeze(1) * self.mlp(_modulate(self.norm2(x), s2, sc2))
         return x
 
@@ -76,6 +76,13 @@ class DiT(nn.Module):
             nn.init.zeros_(m.weight)
             nn.init.zeros_(m.bias)
 
+    def scene_kv(self, scene: torch.Tensor) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+        """Every block's cross-attention keys and values of the scene tokens [B, S, D]."""
+        out: List[Tuple[torch.Tensor, torch.Tensor]] = []
+        for blk in self.blocks:
+            out.append(blk.cross.project_kv(scene))
+        return out
+
     def forward(
         self,
         x: torch.Tensor,  # [B, A, token_dim]
@@ -85,6 +92,7 @@ class DiT(nn.Module):
         scene_mask: torch.Tensor,  # [B, S] bool
         agent_mask: torch.Tensor,  # [B, A] bool; ego always valid
         init_state: torch.Tensor,  # [B, A, isi_dim] normalised current state (scene_encoder.initial_state)
+        scene_kv: Optional[List[Tuple[torch.Tensor, torch.Tensor]]] = None,  # per block, from scene_kv()
     ) -> Tuple[torch.Tensor, List[torch.Tensor]]:
         """Returns the output tokens and the hidden state after every block (for alignment)."""
         c = route + self.t_mlp(timestep_embedding(t, self.n_embd))
@@ -93,8 +101,11 @@ class DiT(nn.Module):
         if self.use_isi:
             h = h + e_init
         feats: List[torch.Tensor] = []
-        for blk in self.blocks:
-            h = blk(h, c, agent_mask, scene, scene_mask)
+        for i, blk in enumerate(self.blocks):
+            kv: Optional[Tuple[torch.Tensor, torch.Tensor]] = None
+            if scene_kv is not None:
+                kv = scene_kv[i]
+            h = blk(h, c, agent_mask, scene, scene_mask, kv)
             feats.append(h)
         if self.use_isi:
             h = h + e_init

@@ -13,7 +13,7 @@ import json
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Dict, List, Optional, Tuple
 
 import torch
 import torch.nn as nn
@@ -70,6 +70,15 @@ def _per_proposal(K: int, scene: torch.Tensor, scene_mask: torch.Tensor, route: 
             agent_mask.repeat_interleave(K, 0), init_n.repeat_interleave(K, 0))
 
 
+def _scene_kv_per_proposal(K: int, kv: List[Tuple[torch.Tensor, torch.Tensor]]) -> List[Tuple[torch.Tensor, torch.Tensor]]:
+    """The DiT's cross-attention keys/values of the scene, projected once per scene (not once per
+    proposal and solver call) and shared by the K proposals: the scene is the same for all."""
+    out: List[Tuple[torch.Tensor, torch.Tensor]] = []
+    for k, v in kv:
+        out.append((k.repeat_interleave(K, 0), v.repeat_interleave(K, 0)))
+    return out
+
+
 class LAPSampler(nn.Module):
     """Scene features -> K LAP proposals [B, K, D, 80, 4] (ego frame, metres, cos/sin).
 
@@ -100,10 +109,11 @@ class LAPSampler(nn.Module):
         for p in self.parameters():
             p.requires_grad_(False)
 
-    def _denoise(self, x, t, scene, scene_mask, route, null_route, agent_mask, init_n):
-        out, _ = self.planner.denoise(x, t, scene, scene_mask, route, agent_mask, init_n)
+    def _denoise(self, x, t, scene, scene_mask, route, null_route, agent_mask, init_n,
+                 scene_kv: List[Tuple[torch.Tensor, torch.Tensor]]):
+        out, _ = self.planner.denoise(x, t, scene, scene_mask, route, agent_mask, init_n, scene_kv)
         if self.cfg_scale != 1.0:
-            unc, _ = self.planner.denoise(x, t, scene, scene_mask, null_route, agent_mask, init_n)
+            unc, _ = self.planner.denoise(x, t, scene, scene_mask, null_route, agent_mask, init_n, scene_kv)
             out = unc + self.cfg_scale * (out - unc)
         return out
 
@@ -114,6 +124,7 @@ class LAPSampler(nn.Module):
         use_route = torch.ones(B, dtype=torch.bool, device=ego.device)
         scene, scene_mask, route, agent_mask, init_n = self.planner.context(inputs, use_route)
         null_route = self.planner.null_route.unsqueeze(0).expand(B * K, route.shape[1])
+        kv = _scene_kv_per_proposal(K, self.planner.dit.scene_kv(scene))
         scene, scene_mask, route, agent_mask_k, init_n = _per_proposal(K, scene, scene_mask, route, agent_mask, init_n)
         if noise is None:
             x = torch.randn(B * K, self.A, self.L, dtype=ego.dtype, device=ego.device) * self.temperature
@@ -122,11 +133,11 @@ class LAPSampler(nn.Module):
         prev = torch.zeros_like(x)
         for i in range(self.steps):
             t = self.solver.t[i].expand(B * K)
-            x0a = self._denoise(x, t, scene, scene_mask, route, null_route, agent_mask_k, init_n)
+            x0a = self._denoise(x, t, scene, scene_mask, route, null_route, agent_mask_k, init_n, kv)
             if self.singlestep2:
                 u = self.solver.ux[i] * x + self.solver.u0[i] * x0a
                 s1 = self.solver.s1[i].expand(B * K)
-                d = self._denoise(u, s1, scene, scene_mask, route, null_route, agent_mask_k, init_n) - x0a
+                d = self._denoise(u, s1, scene, scene_mask, route, null_route, agent_mask_k, init_n, kv) - x0a
             elif self.multistep:
                 d = x0a - prev
                 prev = x0a
@@ -170,6 +181,7 @@ class WaypointSampler(nn.Module):
         K = self.K
         use_route = torch.ones(B, dtype=torch.bool, device=ego.device)
         scene, scene_mask, route, agent_mask, init_n = self.planner.context(inputs, use_route)
+        kv = _scene_kv_per_proposal(K, self.planner.dit.scene_kv(scene))
         scene, scene_mask, route, agent_mask_k, init_n = _per_proposal(K, scene, scene_mask, route, agent_mask, init_n)
         shape = [B * K, self.A, 1 + self.T, 4]
         if noise is None:
@@ -181,12 +193,12 @@ class WaypointSampler(nn.Module):
         prev = torch.zeros_like(x)
         for i in range(self.steps):
             t = self.solver.t[i].expand(B * K)
-            x0a, _ = self.planner.denoise(x, t, scene, scene_mask, route, agent_mask_k, init_n)
+            x0a, _ = self.planner.denoise(x, t, scene, scene_mask, route, agent_mask_k, init_n, kv)
             if self.singlestep2:
                 u = self.solver.ux[i] * x + self.solver.u0[i] * x0a
                 u = torch.cat([pose_n, u[:, :, 1:]], dim=2)
                 s1 = self.solver.s1[i].expand(B * K)
-                x0b, _ = self.planner.denoise(u, s1, scene, scene_mask, route, agent_mask_k, init_n)
+                x0b, _ = self.planner.denoise(u, s1, scene, scene_mask, route, agent_mask_k, init_n, kv)
                 d = x0b - x0a
             elif self.multistep:
                 d = x0a - prev

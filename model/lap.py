@@ -70,9 +70,10 @@ class LatentPlanner(nn.Module):
     def denoise(
         self, z_t: torch.Tensor, t: torch.Tensor, scene: torch.Tensor, scene_mask: torch.Tensor,
         route: torch.Tensor, agent_mask: torch.Tensor, init_n: torch.Tensor,
+        scene_kv: Optional[List[Tuple[torch.Tensor, torch.Tensor]]] = None,
     ) -> Tuple[torch.Tensor, List[torch.Tensor]]:
         """z_t [B, A, L] (scaled latents) -> z0 prediction, block outputs."""
-        return self.dit(z_t, t, route, scene, scene_mask, agent_mask, init_n)
+        return self.dit(z_t, t, route, scene, scene_mask, agent_mask, init_n, scene_kv)
 
     def loss(self, f: Dict[str, torch.Tensor], z0: torch.Tensor, agent_w: torch.Tensor,
              teacher_feat: Optional[torch.Tensor] = None):

@@ -6,7 +6,7 @@ every module scripts with static shapes and no data-dependent indexing.
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import Optional, Tuple
 
 import torch
 import torch.nn as nn
@@ -50,14 +50,25 @@ class Attention(nn.Module):
         self.kv = nn.Linear(kv_dim, 2 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, ctx: torch.Tensor, key_mask: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def project_kv(self, ctx: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor]:
+        """Keys and values [B, heads, S, C / heads] of a context: computed once, they serve every
+        query against the same context (the DiT's cross-attention to the scene, over all
+        proposals and solver steps of a plan)."""
+        B, S = ctx.shape[0], ctx.shape[1]
+        C = self.proj.out_features
+        h = self.n_head
+        k, v = self.kv(ctx).split(C, dim=-1)
+        return k.view(B, S, h, C // h).transpose(1, 2), v.view(B, S, h, C // h).transpose(1, 2)
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, key_mask: Optional[torch.Tensor] = None,
+                kv: Optional[Tuple[torch.Tensor, torch.Tensor]] = None) -> torch.Tensor:
         B, T, C = x.shape
-        S = ctx.shape[1]
         h = self.n_head
         q = self.q(x).view(B, T, h, C // h).transpose(1, 2)
-        k, v = self.kv(ctx).split(C, dim=-1)
-        k = k.view(B, S, h, C // h).transpose(1, 2)
-        v = v.view(B, S, h, C // h).transpose(1, 2)
+        if kv is None:
+            k, v = self.project_kv(ctx)
+        else:
+            k, v = kv
         mask: Optional[torch.Tensor] = None
         if key_mask is not None:
             mask = key_mask[:, None, None, :]

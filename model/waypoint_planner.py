@@ -69,10 +69,11 @@ class WaypointPlanner(nn.Module):
     def denoise(
         self, x_t: torch.Tensor, t: torch.Tensor, scene: torch.Tensor, scene_mask: torch.Tensor,
         route: torch.Tensor, agent_mask: torch.Tensor, init_n: torch.Tensor,
+        scene_kv: Optional[List[Tuple[torch.Tensor, torch.Tensor]]] = None,
     ) -> Tuple[torch.Tensor, List[torch.Tensor]]:
         """x_t [B, A, 81, 4] normalised -> x0 prediction (current state re-imposed), block outputs."""
         B, A = x_t.shape[0], x_t.shape[1]
-        out, feats = self.dit(x_t.reshape(B, A, -1), t, route, scene, scene_mask, agent_mask, init_n)
+        out, feats = self.dit(x_t.reshape(B, A, -1), t, route, scene, scene_mask, agent_mask, init_n, scene_kv)
         out = out.view(B, A, 1 + self.horizon, 4)
         return torch.cat([init_n[..., :4].unsqueeze(2), out[:, :, 1:]], dim=2), feats
 

@@ -120,3 +120,23 @@ def test_one_step_reduces_loss(tiny_models, scene_batch):
     args = aux(scene_batch)
     assert args[3] is not None
     _one_step_reduces(lap, lambda: lap.loss(*args))
+
+
+def test_cached_scene_keys_and_values_change_nothing(tiny_models, scene_batch):
+    """The samplers project the scene's cross-attention K/V once per scene; the DiT computes the
+    same with them as without, and K copies of them equal the K/V of K copies of the scene."""
+    _, teacher, lap = tiny_models
+    f = inputs_of(scene_batch)
+    for planner, x in ((lap, torch.randn(10, 11, 10)), (teacher, torch.randn(10, 11, 81, 4))):
+        scene, scene_mask, route, agent_mask, init_n = planner.context(f, torch.ones(10, dtype=torch.bool))
+        t = torch.rand(10)
+        plain, _ = planner.denoise(x, t, scene, scene_mask, route, agent_mask, init_n)
+        cached, _ = planner.denoise(x, t, scene, scene_mask, route, agent_mask, init_n, planner.dit.scene_kv(scene))
+        torch.testing.assert_close(cached, plain, atol=1e-5, rtol=0)
+    from model.export import _scene_kv_per_proposal
+
+    scene = lap.context(f, torch.ones(10, dtype=torch.bool))[0]
+    for (k1, v1), (k2, v2) in zip(_scene_kv_per_proposal(3, lap.dit.scene_kv(scene)),
+                                  lap.dit.scene_kv(scene.repeat_interleave(3, 0))):
+        torch.testing.assert_close(k1, k2, atol=1e-5, rtol=0)
+        torch.testing.assert_close(v1, v2, atol=1e-5, rtol=0)
