@@ -32,9 +32,9 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=None, help="override the stage's step count")
     p.add_argument("--lr", type=float, default=None, help="override the peak learning rate")
     p.add_argument("--vae-frame", choices=("ego", "agent"), default=None,
-                   help="VAE trajectories in the ego frame (the config's default) or in each agent's own frame")
-    p.add_argument("--vae-per-step", action="store_true", default=None,
-                   help="VAE normalisation statistics per waypoint instead of per channel")
+                   help="VAE trajectories in each agent's own frame (default of small/paper) or in the ego frame")
+    p.add_argument("--vae-per-step", action=argparse.BooleanOptionalAction, default=None,
+                   help="VAE normalisation statistics per waypoint (default of small/paper) or per channel")
     p.add_argument("--init-from", default=None,
                    help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
     p.add_argument("--batch-size", type=int, default=None)
@@ -74,8 +74,8 @@ def _cfg(args):
         cfg.train.lr = args.lr
     if args.vae_frame:
         cfg.vae.frame = args.vae_frame
-    if args.vae_per_step:
-        cfg.vae.per_step = True
+    if args.vae_per_step is not None:
+        cfg.vae.per_step = args.vae_per_step
     return cfg
 
 

@@ -64,11 +64,13 @@ def _make(name: str, d: int, heads: int, layers: int, mixer: int, mixer_layers: 
 
 def get_config(name: str) -> Config:
     if name == "paper":
-        return _make("paper", 192, 6, 3, 192, 3, VAEConfig(), TrainConfig(batch_size=1024, steps=200_000, warmup_steps=5000))
+        return _make("paper", 192, 6, 3, 192, 3, VAEConfig(frame="agent", per_step=True), TrainConfig(batch_size=1024, steps=200_000, warmup_steps=5000))
     if name == "small":
         # VAE: the paper's 3 blocks x 128 x 4 heads, but 4 waypoints per token (20 tokens, not 80)
         # so it trains on 2 CPU cores; the paper config keeps one token per waypoint.
-        return _make("small", 128, 4, 3, 64, 2, VAEConfig(patch=4), TrainConfig(
+        # VAE in each agent's frame with per-waypoint statistics: the shipped planners' VAE
+        # (model/README.md); the ego's first waypoints are 40x more accurate than per channel.
+        return _make("small", 128, 4, 3, 64, 2, VAEConfig(patch=4, frame="agent", per_step=True), TrainConfig(
             batch_size=32, steps=1000, vae_steps=1500, teacher_steps=1000, lap_steps=700, warmup_steps=50,
             val_every=100, ckpt_every=100, lr=1e-3))
     if name == "tiny":
