@@ -182,10 +182,10 @@ class LatentTargets:
         f = features(batch, self.device)
         tgt = batch["target"].to(self.device)
         B, A = tgt.shape[:2]
-        w = batch["target_valid"].to(self.device).all(-1).float()
-        keep = w.reshape(-1) > 0  # only fully valid futures have a meaningful latent
-        pose, _ = current_states(f, A - 1)
-        mu, logvar = self.vae.encode_trajectories(tgt.reshape(B * A, 80, 4)[keep], pose.reshape(B * A, 4)[keep])
+        traj, w_flat, pose = vae_batch(batch, self.device)  # every agent slot, as the VAE was trained
+        keep = w_flat > 0  # only fully valid futures have a meaningful latent
+        w = w_flat.view(B, A)
+        mu, logvar = self.vae.encode_trajectories(traj[keep], pose[keep])
         z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)  # z0 ~ q(z | T)
         z0 = torch.zeros(B * A, mu.shape[-1], device=self.device)
         z0[keep] = z / self.latent_std
