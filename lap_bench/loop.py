@@ -94,12 +94,21 @@ def bus_figures(log_path: Path) -> dict:
             "late_ticks": int(np.sum(dt > 1.5 * period)), "status_cycle_times_s": cycle_s}
 
 
+def _sum_causes(watchdogs: list[dict]) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for w in watchdogs:
+        for cause, n in w.get("miss_causes", {}).items():
+            total[cause] = total.get(cause, 0) + n
+    return total
+
+
 def _run_row(r: dict) -> dict:
     wd = r["watchdog"] or {}
     stages = wd.get("stages", {})
     return {"scenario": r["scenario"], "outcome": r["outcome"], "detail": r["detail"], "wall_s": r["wall_s"],
             "planning_cycles": r["planning_cycles"], "cycles": wd.get("cycles"),
-            "deadline_misses": wd.get("deadline_misses"), "outcomes": wd.get("outcomes"),
+            "deadline_misses": wd.get("deadline_misses"), "rejected_plans": wd.get("rejected_plans", 0),
+            "miss_causes": wd.get("miss_causes", {}), "outcomes": wd.get("outcomes"),
             "watchdog_cycle_ms": stages.get("cycle"), "watchdog_inference_ms": stages.get("inference"), "bus": r["bus"]}
 
 
@@ -134,6 +143,10 @@ def run(args) -> dict:
         "runs": len(runs), "cycles_requested": args.cycles,
         "cycles": sum(w["cycles"] for w in wds), "planning_cycles": planning,
         "deadline_misses": sum(w["deadline_misses"] for w in wds),
+        # On time, but the plan was unusable (model error, or the smoother found no trajectory
+        # within the limits): not a timing figure, but a cycle without a fresh plan all the same.
+        "rejected_plans": sum(w.get("rejected_plans", 0) for w in wds),
+        "miss_causes": _sum_causes(wds),
         "longest_miss_streak": max((w["longest_miss_streak"] for w in wds), default=0),
         "cycle_ms": percentiles_ms(status),
         "cycle_max_ms_watchdog": max((w["stages"]["cycle"]["max_ms"] for w in wds), default=float("nan")),
@@ -152,13 +165,16 @@ def table(res: dict) -> str:
     c, j = res["cycle_ms"], res["setpoint_jitter_ms"]
     lines = [f"lap-bench loop: {res['runs']} run(s) of {res['scenario']}, budget {res['budget_ms']:.0f} ms, "
              f"report in {res['report_dir']}",
-             f"{'scenario':34s} {'outcome':10s} {'planning':>8s} {'misses':>6s} {'wd p50':>7s} {'wd p99':>7s} {'wd max':>7s}"]
+             f"{'scenario':34s} {'outcome':10s} {'planning':>8s} {'misses':>6s} {'reject':>6s} {'wd p50':>7s} {'wd p99':>7s} {'wd max':>7s}"]
     for r in res["per_run"]:
         w = {k: (r["watchdog_cycle_ms"] or {}).get(k, float("nan")) for k in ("p50_ms", "p99_ms", "max_ms")}
         lines.append(f"{r['scenario']:34.34s} {r['outcome']:10s} {r['planning_cycles']:8d} {r['deadline_misses'] or 0:6d} "
+                     f"{r.get('rejected_plans') or 0:6d} "
                      f"{w['p50_ms']:7.2f} {w['p99_ms']:7.2f} {w['max_ms']:7.2f}")
     lines += [f"planning cycles {res['planning_cycles']} (of {res['cycles']} watchdog cycles), deadline misses "
-              f"{res['deadline_misses']}, longest streak {res['longest_miss_streak']}",
+              f"{res['deadline_misses']}, rejected plans {res.get('rejected_plans', 0)}, longest streak without a "
+              f"fresh plan {res['longest_miss_streak']}"
+              + (f"; causes: {'; '.join(f'{k}: {v}' for k, v in res['miss_causes'].items())}" if res.get('miss_causes') else ""),
               f"planning-cycle time (PLANNER_STATUS, inputs valid, n={c['n']}): p50 {c['p50']:.2f} ms, p99 {c['p99']:.2f} ms, "
               f"max {c['max']:.2f} ms; watchdog max {res['cycle_max_ms_watchdog']:.2f} ms",
               f"setpoint jitter |dt - 20 ms| over {res['setpoint_frames']} PLANNER_COMMAND frames: p50 {j['p50']:.3f} ms, "

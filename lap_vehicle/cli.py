@@ -269,7 +269,7 @@ def run(args) -> int:
         path = watchdog.write_report(report_dir, _report_extra(
             loop, inputs, stream, skipped_deadlines=scheduler.skipped_total))
         print(f"\nlap-vehicle: {len(watchdog.records)} cycles, {watchdog.deadline_misses} deadline "
-              f"misses; report in {path.parent}/report.html", flush=True)
+              f"misses, {watchdog.rejected_plans} rejected plans; report in {path.parent}/report.html", flush=True)
     return 0
 
 

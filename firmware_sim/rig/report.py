@@ -340,7 +340,7 @@ def write_report(report_dir: Path, run_dirs: list[Path], header: dict) -> Path:
                         f"the plot shows wall-clock inference and cycle times, {w.get('wall_over_budget')} cycles "
                         "over the budget in wall time. ") if w.get("mode") == "lock-step" else ""
             parts.append(f"<h3>Planner latency</h3><p>{lockstep}{w.get('cycles')} cycles, {w.get('deadline_misses')} deadline "
-                         f"misses, longest streak {w.get('longest_miss_streak')}, budget {w.get('budget_ms')} ms. "
+                         f"misses, {w.get('rejected_plans', 0)} rejected plans, longest streak {w.get('longest_miss_streak')}, budget {w.get('budget_ms')} ms. "
                          f"<a href='{rel}/watchdog/report.html'>Full watchdog report</a>.</p>"
                          f"<img alt='latency' src='{rel}/latency.png'>")
         else:

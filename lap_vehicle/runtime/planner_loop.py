@@ -32,11 +32,12 @@ from .smoothing import (SmoothedTrajectory, SmoothStatus, TrajectorySmoother, Ve
                         safe_stop_trajectory)
 from .timing import Clock
 from .tracking import MultiObjectTracker, detections_from_ego_frame
-from .watchdog import CycleRecord, LatencyWatchdog
+from .watchdog import MISS_MODEL_ERROR, MISS_OVERRUN, CycleRecord, LatencyWatchdog
 
 # PLANNER_STATUS.FAULT_CODE values (DBC value table).
 FAULT_NONE, FAULT_STALE_VEHICLE_STATE, FAULT_STALE_EGO_POSE, FAULT_STALE_OBJECTS = 0, 1, 2, 3
 FAULT_E2E, FAULT_INVALID_INPUT, FAULT_DEADLINE_MISSES, FAULT_MODEL_ERROR, FAULT_ECU_NOT_READY = 4, 5, 6, 7, 8
+FAULT_PLAN_REJECTED = 9  # the smoother found no trajectory within the limits for the plan
 _STALE_FAULT = {"VEHICLE_STATE": FAULT_STALE_VEHICLE_STATE, "EGO_POSE": FAULT_STALE_EGO_POSE,
                 "OBJECT_LIST_HEADER": FAULT_STALE_OBJECTS, "ECU_STATUS": FAULT_ECU_NOT_READY}
 ECU_STANDBY, ECU_ENGAGED, ECU_SAFE_STOP = 1, 2, 3
@@ -227,7 +228,8 @@ class PlanningLoop:
             reused = False
         else:
             self.miss_streak += 1
-            self.fault = FAULT_MODEL_ERROR if not valid_output else FAULT_DEADLINE_MISSES
+            self.fault = (FAULT_MODEL_ERROR if not valid_output else FAULT_DEADLINE_MISSES if not on_time
+                          else FAULT_PLAN_REJECTED)
             plan_age = start - self.trajectory.start_time if self.trajectory is not None else math.inf
             if self.state == STATE_SAFE_STOP or self.miss_streak >= self.config.misses_to_safe_stop \
                     or plan_age > self.config.max_plan_age_s:
@@ -239,14 +241,22 @@ class PlanningLoop:
         t = clock.now()
         self._publish(inputs_valid=True, reused=reused)
         stages["transmit"] = clock.now() - t
-        return self._record(start, stages, missed=not on_time or status is not SmoothStatus.OK,
-                            outcome=outcome)
+        if not on_time:
+            cause = MISS_OVERRUN
+        elif not valid_output:
+            cause = MISS_MODEL_ERROR
+        elif status is not SmoothStatus.OK:
+            cause = f"smoother {status.value}: {self.smoother.last_rejection}"
+        else:
+            cause = ""
+        return self._record(start, stages, missed=bool(cause), outcome=outcome, cause=cause)
 
-    def _record(self, start: float, stages: dict, missed: bool, outcome: str) -> CycleRecord:
+    def _record(self, start: float, stages: dict, missed: bool, outcome: str, cause: str = "") -> CycleRecord:
         end = self.clock.now()
         age = stages.get("input_age", float("nan"))
         record = CycleRecord(index=self.index, start=start, stages=stages, total=end - start,
-                             missed=missed, end_to_end_age=age + (end - start), outcome=outcome)
+                             missed=missed, end_to_end_age=age + (end - start), outcome=outcome,
+                             cause=cause)
         self.watchdog.record(record)
         self.index += 1
         return record

@@ -117,10 +117,14 @@ class TrajectorySmoother:
         assert self._otg.max_number_of_waypoints == 0
         self._input.per_dof_control_interface = [ControlInterface.Velocity, ControlInterface.Position]
         self._input.synchronization = Synchronization.No  # the two DOFs are independent
+        # Why the last call was not OK: the broken limits' names, or ruckig's result code, so a
+        # rejected plan is a reason in the watchdog's record, not just a status.
+        self.last_rejection: str = ""
 
     def smooth(self, plan_xy: np.ndarray, plan_dt: float, now: VehicleNow,
                start_heading: float = 0.0) -> tuple[SmoothStatus, SmoothedTrajectory | None]:
         """Smooth `plan_xy` ([N, 2] m, first row = current ego position, spaced `plan_dt` s)."""
+        self.last_rejection = ""
         plan_xy = np.asarray(plan_xy, dtype=float)
         if plan_xy.ndim != 2 or plan_xy.shape[1] != 2 or len(plan_xy) < 3 \
                 or not np.all(np.isfinite(plan_xy)) or not all(
@@ -170,11 +174,21 @@ class TrajectorySmoother:
             result = self._otg.update(inp, out)
             if result not in (Result.Working, Result.Finished):
                 self._otg.reset()
+                self.last_rejection = f"{getattr(result, 'name', result)} at step {k}"
                 return SmoothStatus.RUCKIG_ERROR, None
             s[k], kappa[k] = out.new_position
             v[k], kappa_rate[k] = out.new_velocity
             a[k] = out.new_acceleration[0]
             out.pass_to_input(inp)
+            if v[k] < 0.0:
+                # Standstill. Braking at a0 < 0 cannot reach v = 0 with a = 0 in less than
+                # a0^2 / (2 jerk) of speed (1.1 m/s from -3 m/s^2), so ruckig undershoots into
+                # reverse. A vehicle does not: its brakes hold it at zero while the commanded
+                # deceleration is released at the jerk limit. Model exactly that: speed and
+                # position held, acceleration command left on ruckig's jerk-limited ramp.
+                v[k], s[k] = 0.0, s[k - 1]
+                inp.current_position = [s[k], kappa[k]]
+                inp.current_velocity = [0.0, kappa_rate[k]]
         heading = np.empty(n)
         x, y = np.empty(n), np.empty(n)
         heading[0], x[0], y[0] = start_heading, plan_xy[0, 0], plan_xy[0, 1]
@@ -185,8 +199,10 @@ class TrajectorySmoother:
             y[k] = y[k - 1] + ds * math.sin(mid)
             heading[k] = heading[k - 1] + 0.5 * (kappa[k - 1] + kappa[k]) * ds
         trajectory = SmoothedTrajectory(t, s, v, a, kappa, kappa_rate, x, y, heading)
-        if not self.within_limits(trajectory):
+        broken = self.violations(trajectory)
+        if broken:
             self._otg.reset()
+            self.last_rejection = ",".join(broken)
             return SmoothStatus.LIMIT_VIOLATION, None
         return SmoothStatus.OK, trajectory
 

@@ -4,7 +4,14 @@ The loop hands over one `CycleRecord` per cycle (stage durations measured on its
 watchdog keeps them all (a 10 Hz loop makes 36,000 per hour, a few MB), counts deadline misses
 and the longest run of consecutive misses, and writes:
 
-- `report.json`: {"cycles", "deadline_misses", "longest_miss_streak", "budget_ms",
+A cycle can end without a fresh plan for three reasons, kept apart because they have different
+fixes: it overran the budget (a *deadline miss*, the only timing figure), the model gave no usable
+output, or the smoother found no trajectory within the limits for the plan (a *rejected plan*).
+`longest_miss_streak` counts consecutive cycles without a fresh plan, whatever the cause: that is
+what the loop's safe-stop rule sees.
+
+- `report.json`: {"cycles", "deadline_misses", "rejected_plans", "miss_causes": {CAUSE: n},
+  "longest_miss_streak", "budget_ms",
   "stages": {NAME: {"p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms", "mean_ms"}}, ...}
 - `report.html` with two PNGs (matplotlib): a histogram of cycle time and a timeline of cycle
   time against the budget.
@@ -14,6 +21,7 @@ No timing is asserted anywhere in tests: budgets live here and in the benchmarks
 from __future__ import annotations
 
 import base64
+import html
 import io
 import json
 import math
@@ -32,9 +40,14 @@ class CycleRecord:
     start: float  # [s] monotonic time the cycle started
     stages: dict[str, float]  # [s] per stage; input_age is the age of the newest input used
     total: float  # [s] cycle wall time, start to plan handed to the setpoint stream
-    missed: bool  # total exceeded the budget (or no plan was produced in time)
+    missed: bool  # no fresh plan went out this cycle (see `cause`)
     end_to_end_age: float = float("nan")  # [s] oldest input age when the plan went out
     outcome: str = "planned"  # planned / reused / safe_stop / idle
+    cause: str = ""  # why it missed: MISS_OVERRUN, MISS_MODEL_ERROR or "smoother <status>: <limits>"
+
+
+MISS_OVERRUN = "overrun"  # the cycle took longer than the budget: a deadline miss
+MISS_MODEL_ERROR = "model error"  # the planner raised or returned a non-finite/ill-shaped output
 
 
 def _percentiles(values_s: np.ndarray) -> dict[str, float]:
@@ -50,14 +63,21 @@ def _percentiles(values_s: np.ndarray) -> dict[str, float]:
 class LatencyWatchdog:
     budget_s: float
     records: list[CycleRecord] = field(default_factory=list)
-    deadline_misses: int = 0
-    longest_miss_streak: int = 0
+    deadline_misses: int = 0  # cycles over the budget
+    rejected_plans: int = 0  # cycles on time whose plan was unusable (model error, smoother)
+    longest_miss_streak: int = 0  # consecutive cycles without a fresh plan, any cause
+    miss_causes: dict[str, int] = field(default_factory=dict)
     _streak: int = 0
 
     def record(self, cycle: CycleRecord) -> None:
         self.records.append(cycle)
         if cycle.missed:
-            self.deadline_misses += 1
+            cause = cycle.cause or MISS_OVERRUN  # a record without a cause predates causes: timing
+            if cause == MISS_OVERRUN:
+                self.deadline_misses += 1
+            else:
+                self.rejected_plans += 1
+            self.miss_causes[cause] = self.miss_causes.get(cause, 0) + 1
             self._streak += 1
             self.longest_miss_streak = max(self.longest_miss_streak, self._streak)
         else:
@@ -78,6 +98,7 @@ class LatencyWatchdog:
         for r in self.records:
             outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
         return {"cycles": len(self.records), "deadline_misses": self.deadline_misses,
+                "rejected_plans": self.rejected_plans, "miss_causes": dict(self.miss_causes),
                 "longest_miss_streak": self.longest_miss_streak,
                 "budget_ms": self.budget_s * 1e3, "stages": stages,
                 "end_to_end_age": _percentiles(ages), "outcomes": outcomes}
@@ -89,7 +110,8 @@ class LatencyWatchdog:
         recent = np.array([r.total for r in self.records[-100:]]) * 1e3
         return (f"cycle {last.index:6d} {last.outcome:9s} {last.total * 1e3:6.1f} ms "
                 f"(p50 {np.median(recent):5.1f}, max {recent.max():6.1f} of {self.budget_s * 1e3:.0f} ms) "
-                f"misses {self.deadline_misses} (streak {self.longest_miss_streak})")
+                f"misses {self.deadline_misses} rejected {self.rejected_plans} "
+                f"(streak {self.longest_miss_streak})" + (f" [{last.cause}]" if last.cause else ""))
 
     def write_report(self, directory: str | os.PathLike, extra: dict | None = None) -> Path:
         """Write report.json and report.html into `directory`; returns the JSON path."""
@@ -149,6 +171,8 @@ class LatencyWatchdog:
                                              ("p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms"))
             + "</tr>" for name, stats in summary["stages"].items())
         outcomes = ", ".join(f"{k}: {v}" for k, v in summary["outcomes"].items())
+        causes = "; ".join(f"{html.escape(k)}: {v}" for k, v in summary.get("miss_causes", {}).items())
+        causes = f" Causes of cycles without a fresh plan: {causes}." if causes else ""
         mode = ""
         if summary.get("mode") == "lock-step":
             wi, wc = summary.get("wall_inference", {}), summary.get("wall_cycle", {})
@@ -162,7 +186,8 @@ class LatencyWatchdog:
 <style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}</style></head>
 <body><h1>Latency watchdog</h1>
 <p>{summary['cycles']} cycles, budget {summary['budget_ms']:.0f} ms, {summary['deadline_misses']} deadline misses,
-longest miss streak {summary['longest_miss_streak']}. Outcomes: {outcomes}.</p>
+{summary['rejected_plans']} rejected plans, longest streak without a fresh plan {summary['longest_miss_streak']}.
+Outcomes: {outcomes}.{causes}</p>
 {mode}
 <table><tr><th>stage</th><th>p50 ms</th><th>p90 ms</th><th>p99 ms</th><th>p99.9 ms</th><th>max ms</th></tr>{rows}</table>
 <h2>Cycle time</h2><img alt="histogram" src="data:image/png;base64,{histogram}">

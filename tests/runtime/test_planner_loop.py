@@ -136,6 +136,22 @@ def test_invalid_model_output_is_never_executed():
     record, _ = rig.cycle()
     assert record.outcome == "reused" and rig.loop.trajectory is plan_before
     assert rig.loop.model_errors == 1
+    # On time, so no deadline miss: a rejected plan, with its cause, and its own fault code.
+    assert record.missed and record.cause == "model error"
+    assert rig.watchdog.deadline_misses == 0 and rig.watchdog.rejected_plans == 1
+    assert rig.watchdog.miss_causes == {"model error": 1}
+    assert rig.stream.status.fault_code == 7  # MODEL_ERROR
+
+
+def test_overruns_and_rejections_are_counted_apart_and_both_break_the_streak_rule():
+    rig = Rig(planner_slow=[2, 4], nan_on=[3])
+    records = [rig.cycle()[0] for _ in range(6)]
+    assert [r.cause for r in records] == ["", "", "overrun", "model error", "overrun", ""]
+    assert rig.watchdog.deadline_misses == 2 and rig.watchdog.rejected_plans == 1
+    assert rig.watchdog.longest_miss_streak == 3  # cycles 2-4 had no fresh plan, whatever the cause
+    summary = rig.watchdog.summary()
+    assert summary["miss_causes"] == {"overrun": 2, "model error": 1}
+    assert "misses 2 rejected 1 (streak 3)" in rig.watchdog.console_line()
 
 
 def test_stale_vehicle_state_leads_to_safe_stop():

@@ -47,6 +47,39 @@ def test_limits_hold_on_adversarial_plans(name):
     _check_limits(tr, smoother.limits, smoother.dt)
 
 
+@pytest.mark.parametrize("speed,accel", [(0.3, -3.0), (1.0, -3.5), (0.05, -1.0), (0.0, -2.0)])
+def test_stopping_while_braking_holds_at_zero_instead_of_reversing(speed, accel):
+    # Found on the rig (stop-and-go scenarios): nearly stopped at a0 < 0, ruckig's jerk-limited
+    # release of the brake needs a0^2 / (2 jerk) of speed it does not have, so its profile went
+    # below zero and every plan of the stop was rejected (no_reverse) until the safe stop.
+    smoother = TrajectorySmoother()
+    plan = np.stack([np.linspace(0.0, 0.02, 81), 0 * T], 1)  # a standing plan, 2 cm of noise
+    status, tr = smoother.smooth(plan, 0.1, VehicleNow(speed, accel, 0))
+    assert status is SmoothStatus.OK, smoother.last_rejection
+    _check_limits(tr, smoother.limits, smoother.dt)
+    assert np.all(np.diff(tr.s) >= 0)
+    stopped = int(np.argmax(tr.v <= 0))
+    assert tr.v[stopped] == 0 and tr.v[stopped:].max() < 0.01  # held (the plan's 2 cm crept at mm/s)
+    assert tr.s[-1] <= speed ** 2 / (2 * 1.0) + 0.03  # no further than braking from `speed`, plus the plan
+    assert tr.a[-1] == pytest.approx(0.0, abs=1e-3)  # the brake command released to zero, on the ramp
+    # and when the plan moves off again, the vehicle follows from standstill
+    go = np.stack([0.5 * 1.0 * np.maximum(T - 1.0, 0) ** 2, 0 * T], 1)
+    status, tr = smoother.smooth(go, 0.1, VehicleNow(speed, accel, 0))
+    assert status is SmoothStatus.OK and tr.v[-1] > 3.0
+
+
+def test_a_rejection_names_the_broken_limit():
+    smoother = TrajectorySmoother()
+    # 20 m/s at 0.1 1/m (2 m/s^2) with the curvature still rising at its limit rate: braking that
+    # rate takes the lateral acceleration over its bound whatever the plan says, so no output
+    # can be within the limits, and the reason is the limit's name.
+    status, tr = smoother.smooth(np.stack([20 * T, 0 * T], 1), 0.1, VehicleNow(20.0, 0, 0.1, 0.1))
+    assert status is SmoothStatus.LIMIT_VIOLATION and tr is None
+    assert smoother.last_rejection == "max_lat_accel"
+    status, _ = smoother.smooth(np.stack([20 * T, 0 * T], 1), 0.1, VehicleNow(20.0, 0, 0.0))
+    assert status is SmoothStatus.OK and smoother.last_rejection == ""  # cleared by the next call
+
+
 def test_follows_a_feasible_plan():
     smoother = TrajectorySmoother()
     xy = np.stack([10 * T + 0.5 * 1.0 * T ** 2, 0 * T], 1)  # 1 m/s^2 from 10 m/s
