@@ -37,6 +37,8 @@ def _train_args(p: argparse.ArgumentParser) -> None:
                    help="VAE normalisation statistics per waypoint (default of small/paper) or per channel")
     p.add_argument("--init-from", default=None,
                    help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
+    p.add_argument("--state-perturbation", type=float, default=None, metavar="P",
+                   help="share of moving samples (teacher, LAP) started off the expert's state (model/augment.py)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch threads per process (default 1)")
     p.add_argument("--device", default="cpu")
@@ -76,6 +78,8 @@ def _cfg(args):
         cfg.vae.frame = args.vae_frame
     if args.vae_per_step is not None:
         cfg.vae.per_step = args.vae_per_step
+    if args.state_perturbation is not None:
+        cfg.train.state_perturbation = args.state_perturbation
     return cfg
 
 

@@ -35,6 +35,10 @@ class TrainConfig:
     # 1.38x faster teacher steps on this machine's avx512_bf16 CPU (docs/performance.md); off for
     # the VAE by default, whose 0.2 m target is finer than bf16's 3 significant digits.
     amp: str = ""
+    # Share of the moving training samples of the teacher and LAP stages whose ego starts from a
+    # perturbed state and recovers to the logged future (model/augment.py; Diffusion Planner's
+    # augmentation, which the LAP paper uses). 0 = off. Validation is never perturbed.
+    state_perturbation: float = 0.0
 
 
 @dataclass
@@ -64,7 +68,8 @@ def _make(name: str, d: int, heads: int, layers: int, mixer: int, mixer_layers: 
 
 def get_config(name: str) -> Config:
     if name == "paper":
-        return _make("paper", 192, 6, 3, 192, 3, VAEConfig(frame="agent", per_step=True), TrainConfig(batch_size=1024, steps=200_000, warmup_steps=5000))
+        return _make("paper", 192, 6, 3, 192, 3, VAEConfig(frame="agent", per_step=True), TrainConfig(batch_size=1024, steps=200_000, warmup_steps=5000,
+                                                                                                         state_perturbation=0.5))
     if name == "small":
         # VAE: the paper's 3 blocks x 128 x 4 heads, but 4 waypoints per token (20 tokens, not 80)
         # so it trains on 2 CPU cores; the paper config keeps one token per waypoint.
@@ -72,7 +77,7 @@ def get_config(name: str) -> Config:
         # (model/README.md); the ego's first waypoints are 40x more accurate than per channel.
         return _make("small", 128, 4, 3, 64, 2, VAEConfig(patch=4, frame="agent", per_step=True), TrainConfig(
             batch_size=32, steps=1000, vae_steps=1500, teacher_steps=1000, lap_steps=700, warmup_steps=50,
-            val_every=100, ckpt_every=100, lr=1e-3))
+            val_every=100, ckpt_every=100, lr=1e-3, state_perturbation=0.5))
     if name == "tiny":
         return _make("tiny", 32, 2, 2, 16, 1, VAEConfig(n_embd=32, n_head=2, n_layer=1, patch=4), TrainConfig(
             batch_size=8, steps=4, warmup_steps=1, val_every=2, val_batches=1, ckpt_every=2))

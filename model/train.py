@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from lap_vehicle.features.builder import MODEL_INPUT_KEYS
 
+from .augment import perturb_ego
 from .configs import Config, config_from_dict, config_to_dict
 from .data import ShardLoader, shard_files
 from .dpm_solver import DPMSolver
@@ -355,9 +356,12 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
     if distributed:
         wrapped = nn.parallel.DistributedDataParallel(wrapped)
 
+    perturbation_rng = torch.Generator().manual_seed(tc.seed + 7919 * (rank + 1) + step)
+
     def make_batch(b):
         if stage == "vae":
             return vae_batch(b, device)
+        b = perturb_ego(b, tc.state_perturbation, perturbation_rng)
         if stage == "teacher":
             return features(b, device), b["target"].to(device), b["target_valid"].to(device)
         return aux(b)

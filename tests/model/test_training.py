@@ -96,3 +96,15 @@ def test_bf16_autocast_training_keeps_fp32_weights_and_finite_losses(shards, tmp
     assert main(["train", *args, "--steps", "4"]) == 0
     lap = torch.load(out / "lap.ckpt", weights_only=False)
     assert lap["step"] == 4 and all(np.isfinite([h["train_loss"] for h in lap["history"]]))
+
+
+def test_state_perturbation_trains_both_planner_stages(shards, tmp_path):
+    out = tmp_path / "perturbed"
+    args = ["--config", "tiny", "--data", str(shards), "--out", str(out), "--no-progress"]
+    assert main(["train-vae", *args, "--steps", "2"]) == 0
+    for stage in ("train-teacher", "train"):
+        assert main([stage, *args, "--steps", "4", "--state-perturbation", "1.0"]) == 0
+    for st in ("teacher", "lap"):
+        ck = torch.load(out / f"{st}.ckpt", weights_only=False)
+        assert ck["config"]["train"]["state_perturbation"] == 1.0
+        assert all(np.isfinite([h["train_loss"] for h in ck["history"]]))
