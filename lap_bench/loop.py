@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_sim.rig.bench import HUB_RT_PRIORITY
+
 from . import percentiles_ms, scenario_for_spec
 
 REPO = Path(__file__).resolve().parent.parent
@@ -55,14 +57,15 @@ def _config_file(run_dir: Path, budget_ms: float) -> Path:
     return path
 
 
-def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_factor: float) -> dict:
+def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_factor: float,
+                 hub_rt_priority: int = 0) -> dict:
     """One scenario on a fresh bench, exactly as lap-rig runs it, with the given planning budget."""
     from argparse import Namespace
 
     from firmware_sim.rig.cli import Rig
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    rig = Rig(Namespace(can=None, model=model, timeout_factor=timeout_factor))
+    rig = Rig(Namespace(can=None, model=model, timeout_factor=timeout_factor, hub_rt_priority=hub_rt_priority))
     record = rig.run_scenario(scn, run_dir, vehicle_args=("--config", str(_config_file(run_dir, budget_ms))))
     report = run_dir / "watchdog" / "report.json"
     record["watchdog"] = json.loads(report.read_text()) if report.is_file() else None
@@ -126,7 +129,8 @@ def run(args) -> dict:
     while planning < args.cycles and len(runs) < args.max_runs:
         scn = scns[len(runs) % len(scns)]
         print(f"lap-bench loop: run {len(runs) + 1}: {scn.id} ({planning}/{args.cycles} planning cycles so far)", flush=True)
-        rec = run_scenario(scn, out / f"{len(runs):03d}-{scn.id}", model, args.budget_ms, args.timeout_factor)
+        rec = run_scenario(scn, out / f"{len(runs):03d}-{scn.id}", model, args.budget_ms, args.timeout_factor,
+                           args.hub_rt_priority)
         wd = rec["watchdog"] or {}
         rec["planning_cycles"] = sum(n for k, n in wd.get("outcomes", {}).items() if k != "idle")
         planning += rec["planning_cycles"]
@@ -140,7 +144,7 @@ def run(args) -> dict:
     wds = [r["watchdog"] for r in runs if r["watchdog"]]
     res = {
         "report_dir": str(out), "model": str(model), "budget_ms": args.budget_ms, "scenario": args.scenario,
-        "runs": len(runs), "cycles_requested": args.cycles,
+        "runs": len(runs), "cycles_requested": args.cycles, "hub_rt_priority": args.hub_rt_priority,
         "cycles": sum(w["cycles"] for w in wds), "planning_cycles": planning,
         "deadline_misses": sum(w["deadline_misses"] for w in wds),
         # On time, but the plan was unusable (model error, or the smoother found no trajectory
@@ -192,3 +196,5 @@ def add_args(p) -> None:
     p.add_argument("--report-dir", default=None, metavar="DIR", help="default reports/lap-bench/loop-<UTC time>")
     p.add_argument("--max-runs", type=int, default=200, help="stop after this many scenario runs in any case")
     p.add_argument("--timeout-factor", type=float, default=3.0, help="as lap-rig --timeout-factor")
+    p.add_argument("--hub-rt-priority", type=int, default=HUB_RT_PRIORITY, metavar="N",
+                   help=f"as lap-rig --hub-rt-priority (default {HUB_RT_PRIORITY})")

@@ -63,7 +63,9 @@ def _loop(res: dict, path: Path) -> list[str]:
             f"| {res['planning_cycles']} | {res['deadline_misses']} | {c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.1f} | "
             f"{j['p50']:.3f} | {j['p99']:.3f} | {j['max']:.3f} | {res['setpoint_late_ticks']} |", "",
             f"{res['runs']} run(s) of `{res['scenario']}`, budget {res['budget_ms']:.0f} ms; lap-vehicle with its "
-            f"default configuration (1 torch thread), the hub, the ECU and the world simulator all on these cores.", ""] + _targets(res) + [""]
+            f"default configuration (1 torch thread), the hub, the ECU and the world simulator all on these cores; "
+            f"the hub {'under SCHED_FIFO ' + str(res['hub_rt_priority']) if res.get('hub_rt_priority') else 'at normal priority'}. "
+            f"Rejected plans (on time, but not usable: {res.get('rejected_plans', 'not recorded')}) are not deadline misses.", ""] + _targets(res) + [""]
 
 
 def _bus(res: dict, path: Path) -> list[str]:

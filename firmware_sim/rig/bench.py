@@ -40,6 +40,10 @@ HUB_START_TIMEOUT_S = 20.0
 ECU_START_TIMEOUT_S = 120.0  # includes a first build of the firmware (gcc) on a cold checkout
 QUIET_S = 0.3  # [s] without a new frame before the recorder is considered drained
 SYNC_TIMEOUT_S = 30.0  # [s] for the hub's answer to one barrier
+# lap-vcan --rt-priority for the rig's own hub. 0 until a measurement says otherwise
+# (docs/performance.md): a real-time hub preempts the world, the ECU and the planner's
+# inference, which is what a bus does, but under a flooding node it also competes for a core.
+HUB_RT_PRIORITY = 0
 _SOCKETCAND = re.compile(r"^socketcand://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})/")
 
 _HUB_LISTENING = re.compile(r"lap-vcan: listening on 127\.0\.0\.1:(\d+)")
@@ -88,12 +92,13 @@ class SenderCounts:
 
 
 class Bench:
-    def __init__(self, run_dir: str | Path, can_spec: str | None = None):
+    def __init__(self, run_dir: str | Path, can_spec: str | None = None, hub_rt_priority: int = 0):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.log_dir = self.run_dir / "logs"
         self.group = ProcessGroup(self.log_dir)
         self.requested_spec = can_spec
+        self.hub_rt_priority = int(hub_rt_priority)  # lap-vcan --rt-priority (0: normal scheduling)
         self.spec: str | None = can_spec
         self.hub: Child | None = None
         self.bus_log = self.run_dir / "bus.log"
@@ -110,7 +115,8 @@ class Bench:
     # ------------------------------------------------------------------ bring-up
     def start(self) -> "Bench":
         if self.spec is None:
-            self.hub = self.group.start("lap-vcan", [sys.executable, "-m", "lap_vehicle.bus.hub", "--port", "0"])
+            self.hub = self.group.start("lap-vcan", [sys.executable, "-m", "lap_vehicle.bus.hub", "--port", "0",
+                                                     "--rt-priority", str(self.hub_rt_priority)])
             port = self._wait_log(self.hub, _HUB_LISTENING, HUB_START_TIMEOUT_S)
             self.spec = f"socketcand://127.0.0.1:{int(port.group(1))}/vcan0"
         self._bus = open_bus(self.spec)

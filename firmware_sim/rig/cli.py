@@ -42,7 +42,7 @@ import time
 from datetime import datetime, timezone
 from pathlib import Path
 
-from .bench import Bench, BenchError
+from .bench import HUB_RT_PRIORITY, Bench, BenchError
 from .lockstep import LockstepMaster
 
 REPO = Path(__file__).resolve().parents[2]
@@ -158,7 +158,7 @@ class Rig:
         scenario_file = save_scenario(scn, run_dir / "scenario.json.gz")
         record: dict = {"scenario": scn.id, "type": getattr(scn, "type", "?"), "outcome": "running",
                         "detail": "", "crashes": [], "started_utc": _utc()}
-        bench = Bench(run_dir, a.can)
+        bench = Bench(run_dir, a.can, hub_rt_priority=getattr(a, "hub_rt_priority", 0))
         t_start = time.monotonic()
         master = None
         try:
@@ -237,6 +237,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="planner artifact (default: the shipped one)")
     p.add_argument("--timeout-factor", type=float, default=3.0,
                    help="give a scenario this many times its duration (plus 30 s) before calling it a timeout")
+    p.add_argument("--hub-rt-priority", type=int, default=HUB_RT_PRIORITY, metavar="N",
+                   help=f"run the loopback hub under SCHED_FIFO N, 0 = normal scheduling (default {HUB_RT_PRIORITY}; "
+                        "ignored with --can)")
     return p
 
 

@@ -44,6 +44,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from ..runtime.timing import apply_realtime_priority
+
 DEFAULT_PORT = 29536
 JOIN_HOLD_S = 0.1  # [s] hold-back after rawmode, see module doc
 MAX_COMMAND_BYTES = 256  # longest legal command is about 70 bytes
@@ -428,11 +430,14 @@ async def _serve(args) -> int:
     hosts = [args.host] if args.host else _loopback_hosts()
     await hub.start(hosts if args.port != 0 else hosts[:1], args.port)
     listening = ", ".join(f"[{h}]:{p}" if ":" in h else f"{h}:{p}" for h, p in hub.addresses)
-    print(f"lap-vcan: listening on {listening} (socketcand raw mode)", flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
+    # Before the "listening" line: a supervisor may signal as soon as it has read it.
     for signum in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(signum, stop.set)
+    priority = apply_realtime_priority(args.rt_priority)
+    print(f"lap-vcan: listening on {listening} (socketcand raw mode)"
+          + (f", {priority}" if args.rt_priority else ""), flush=True)
 
     async def report() -> None:
         last = (time.monotonic(), hub.stats.frames_in, hub.stats.frames_out)
@@ -471,7 +476,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="permit a --host that is not loopback (the bus has no authentication)")
     parser.add_argument("--stats", action="store_true", help="print frames/s and drops every interval")
     parser.add_argument("--stats-interval", type=float, default=1.0, help="[s] (default 1)")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="run the hub under SCHED_FIFO N (1-99; 0 = normal, the default). A real "
+                             "bus delivers a frame when it is sent; on a loaded machine a normal-priority "
+                             "hub relays (and time-stamps) it whenever it is scheduled next")
     args = parser.parse_args(argv)
+    if not 0 <= args.rt_priority <= 99:
+        parser.error(f"--rt-priority {args.rt_priority}: expected 0 (off) to 99")
     if args.host and args.host not in ("127.0.0.1", "::1", "localhost") \
             and not args.host.startswith("127."):
         if not args.allow_remote:

@@ -208,5 +208,19 @@ def test_non_loopback_bind_needs_explicit_flag():
     assert proc.returncode != 0 and "--allow-remote" in proc.stderr
 
 
+def test_rt_priority_is_reported_or_refused():
+    proc = subprocess.run([sys.executable, "-m", "lap_vehicle.bus.hub", "--rt-priority", "100"],
+                          capture_output=True, text=True, timeout=10)
+    assert proc.returncode == 2 and "--rt-priority 100" in proc.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "lap_vehicle.bus.hub", "--port", "0", "--rt-priority", "5"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    listening = proc.stdout.readline().strip()
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=10)
+    assert proc.returncode == 0 and "listening on 127.0.0.1:" in listening
+    # granted where the process may (root, CAP_SYS_NICE), otherwise said so; never silent
+    assert listening.endswith("SCHED_FIFO 5") or "not granted" in listening
+
+
 def test_hub_binds_loopback_only(hub):
     assert all(host.startswith("127.") or host == "::1" for host, _ in hub.hub.addresses)
