@@ -40,10 +40,12 @@ HUB_START_TIMEOUT_S = 20.0
 ECU_START_TIMEOUT_S = 120.0  # includes a first build of the firmware (gcc) on a cold checkout
 QUIET_S = 0.3  # [s] without a new frame before the recorder is considered drained
 SYNC_TIMEOUT_S = 30.0  # [s] for the hub's answer to one barrier
-# lap-vcan --rt-priority for the rig's own hub. 0 until a measurement says otherwise
-# (docs/performance.md): a real-time hub preempts the world, the ECU and the planner's
-# inference, which is what a bus does, but under a flooding node it also competes for a core.
-HUB_RT_PRIORITY = 0
+# lap-vcan --rt-priority for the rig's own hub. A bus delivers (and a SocketCAN kernel stamps) a
+# frame when it is sent; a normal-priority hub on 2 shared cores relays and stamps it whenever it
+# is next scheduled. Under SCHED_FIFO it preempts the world, the ECU and the planner's inference
+# instead: setpoint jitter p99 3.40 -> 0.81 ms on `lap-bench loop` (docs/performance.md). Above
+# the setpoint thread's 10: the hub only relays, a few microseconds per frame.
+HUB_RT_PRIORITY = 20
 _SOCKETCAND = re.compile(r"^socketcand://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})/")
 
 _HUB_LISTENING = re.compile(r"lap-vcan: listening on 127\.0\.0\.1:(\d+)")
