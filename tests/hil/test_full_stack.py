@@ -104,6 +104,14 @@ def _no_collision(w: dict) -> None:
     assert w["collision"] == 1.0 and not w["details"]["collisions"], w["details"]["collisions"]
 
 
+def _no_at_fault_collision(w: dict) -> None:
+    """The ego hit nothing (nuPlan's at-fault rules, firmware_sim/world/metrics.py). Being hit
+    while standing is not the ego's doing: a stop forced at an arbitrary moment can leave the car
+    where the scenario's traffic, scripted around a moving ego, runs into it."""
+    assert w["collision"] == 1.0 and not any(ev["at_fault"] for ev in w["details"]["collisions"]), \
+        w["details"]["collisions"]
+
+
 def _engaged_throughout(log, t_end: float) -> None:
     """ENGAGED once, and no SAFE_STOP before the scenario's end (t_end, log time)."""
     engaged = log.first_state("ENGAGED")
@@ -190,7 +198,7 @@ def _cut_in_ahead(scn, ground_truth: Path) -> None:
 @needs_stack
 def test_planner_sigkill_mid_run(bench, tmp_path):
     """lap-vehicle SIGKILLed while driving: SAFE_STOP within 3 command periods (ECU clock, from the
-    log), then a stop within the ECU's deceleration and jerk bounds, and no collision."""
+    log), then a stop within the ECU's deceleration and jerk bounds, and no at-fault collision."""
     scn, path = _scenario("curvy_road", tmp_path, duration_s=12)  # engage, 2 s of driving, a ~4 s stop
     vehicle, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
     bench.wait_for(lambda: bench.ecu_state() == ENGAGED, 30, "the planner to engage")
@@ -206,7 +214,7 @@ def test_planner_sigkill_mid_run(bench, tmp_path):
     assert periods <= 3 * COMMAND_PERIOD_S / ECU_PERIOD_S + 2, (periods, fault.t - t_last)
     assert log.first_state("SAFE_STOP").reason == "COMMAND_TIMEOUT"
     _bounded_stop(log, fault.t)
-    _no_collision(r.world)
+    _no_at_fault_collision(r.world)
 
 
 @needs_stack
