@@ -55,17 +55,13 @@ def _vectors(v: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
     return torch.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], dim=-1)
 
 
-def _angles(cs: torch.Tensor, c: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-    """(cos h, sin h) -> (cos(h - yaw), sin(h - yaw))."""
-    return _vectors(cs, c, s)
-
-
-def _rigid(x: torch.Tensor, d, c, s, pts=(0,), vecs=(), angs=()) -> torch.Tensor:
-    """Re-express channel pairs of x [..., C]: points at `pts`, vectors at `vecs`, cos/sin at `angs`."""
+def _rigid(x: torch.Tensor, d, c, s, pts=(0,), vecs=()) -> torch.Tensor:
+    """Re-express channel pairs of x [..., C]: points at `pts`, vectors at `vecs`. A heading's
+    (cos h, sin h) is a unit vector: rotated by -yaw it is (cos(h - yaw), sin(h - yaw))."""
     out = x.clone()
     for i in pts:
         out[..., i:i + 2] = _points(x[..., i:i + 2], d, c, s)
-    for i in tuple(vecs) + tuple(angs):
+    for i in vecs:
         out[..., i:i + 2] = _vectors(x[..., i:i + 2], c, s)
     return out
 
@@ -123,9 +119,9 @@ def apply_perturbation(batch: dict, chosen: torch.Tensor, d: torch.Tensor, yaw: 
     c, s = torch.cos(yaw), torch.sin(yaw)  # yaw 0, d 0 for the others: the identity
 
     out = dict(batch)
-    neighbours = _rigid(batch["neighbor_agents_past"], d, c, s, pts=(0,), angs=(2,), vecs=(4,))
+    neighbours = _rigid(batch["neighbor_agents_past"], d, c, s, pts=(0,), vecs=(2, 4))
     out["neighbor_agents_past"] = neighbours * batch["neighbor_agents_mask"][..., None]
-    statics = _rigid(batch["static_objects"], d, c, s, pts=(0,), angs=(2,))
+    statics = _rigid(batch["static_objects"], d, c, s, pts=(0,), vecs=(2,))
     out["static_objects"] = statics * batch["static_objects_mask"][..., None]
     for key in ("lanes", "route_lanes"):
         lanes = _rigid(batch[key], d, c, s, pts=(0,), vecs=(2, 4, 6))
@@ -134,10 +130,9 @@ def apply_perturbation(batch: dict, chosen: torch.Tensor, d: torch.Tensor, yaw: 
     ego_out = ego.clone()
     # velocity along the new heading at the new speed (the ego's lateral velocity is kept)
     scale = torch.where(chosen, new_speed / speed.clamp(min=1e-6), torch.ones_like(speed))
-    ego_out[:, 4] = ego[:, 4] * scale
-    ego_out[:, 5] = ego[:, 5] * scale
+    ego_out[:, 4:6] = ego[:, 4:6] * scale[:, None]
     out["ego_current_state"] = ego_out
-    target = _rigid(batch["target"], d, c, s, pts=(0,), angs=(2,))
+    target = _rigid(batch["target"], d, c, s, pts=(0,), vecs=(2,))
     blended = _hermite_ego(target[:, 0], ego_out[:, 4])
     target[:, 0] = torch.where(chosen[:, None, None], blended, target[:, 0])
     out["target"] = target * batch["target_valid"][..., None]

@@ -193,7 +193,7 @@ class PlanningLoop:
             else:
                 self.state, self.trajectory, outcome = STATE_STANDBY, None, "idle"
             self._publish(inputs_valid=False, reused=False)
-            return self._record(start, stages, missed=False, outcome=outcome)
+            return self._record(start, stages, outcome=outcome)
 
         t = clock.now()
         snapshot = self._snapshot(start, vehicle)
@@ -221,7 +221,16 @@ class PlanningLoop:
 
         elapsed = clock.now() - start
         on_time = elapsed <= self.config.budget_s
-        if status is SmoothStatus.OK and on_time:
+        # Why this cycle has no fresh plan ("" = it has one); an overrun counts first.
+        if not on_time:
+            cause = MISS_OVERRUN
+        elif not valid_output:
+            cause = MISS_MODEL_ERROR
+        elif status is not SmoothStatus.OK:
+            cause = f"smoother {status.value}: {self.smoother.last_rejection}"
+        else:
+            cause = ""
+        if not cause:
             self.trajectory = smoothed.shifted(start)
             self.plan_map_xy = _ego_to_map(proposals[choice.index, :, :2], snapshot.ego)
             self.state, self.fault, self.miss_streak, outcome = STATE_ACTIVE, FAULT_NONE, 0, "planned"
@@ -241,21 +250,13 @@ class PlanningLoop:
         t = clock.now()
         self._publish(inputs_valid=True, reused=reused)
         stages["transmit"] = clock.now() - t
-        if not on_time:
-            cause = MISS_OVERRUN
-        elif not valid_output:
-            cause = MISS_MODEL_ERROR
-        elif status is not SmoothStatus.OK:
-            cause = f"smoother {status.value}: {self.smoother.last_rejection}"
-        else:
-            cause = ""
-        return self._record(start, stages, missed=bool(cause), outcome=outcome, cause=cause)
+        return self._record(start, stages, outcome=outcome, cause=cause)
 
-    def _record(self, start: float, stages: dict, missed: bool, outcome: str, cause: str = "") -> CycleRecord:
+    def _record(self, start: float, stages: dict, outcome: str, cause: str = "") -> CycleRecord:
         end = self.clock.now()
         age = stages.get("input_age", float("nan"))
         record = CycleRecord(index=self.index, start=start, stages=stages, total=end - start,
-                             missed=missed, end_to_end_age=age + (end - start), outcome=outcome,
+                             missed=bool(cause), end_to_end_age=age + (end - start), outcome=outcome,
                              cause=cause)
         self.watchdog.record(record)
         self.index += 1
