@@ -83,8 +83,10 @@ def assert_bounded_stop(log, t_fault: float):
     settled = log.kinematics(t_from=t_fault + LON_SETTLE_S)
     assert np.abs(settled["jerk_ecu"]).max() <= SAFE_STOP_JERK_BOUND + 0.2, np.abs(settled["jerk_ecu"]).max()
     # Entered while accelerating, the speed keeps rising until the lagged acceleration crosses
-    # zero: by at most a0 over the actuator's settle time plus a0^2 / (2 jerk) of the ramp down.
-    a0 = max(float(k["accel"][0]), 0.0)
+    # zero: by at most a0 over the actuator's settle time plus a0^2 / (2 jerk) of the ramp down,
+    # a0 being the highest acceleration reached: the lagged actuator still climbs towards the last
+    # command for its settle time after the fault (seen in CI: 1.005 at the fault, 1.101 later).
+    a0 = max(float(log.kinematics(t_from=t_fault, t_to=t_fault + LON_SETTLE_S)["accel"].max()), 0.0)
     rise_bound = a0 * LON_SETTLE_S + a0 ** 2 / (2 * SAFE_STOP_JERK_BOUND * 0.8) + 0.02
     assert k["speed"].max() - k["speed"][0] <= rise_bound, (k["speed"].max() - k["speed"][0], rise_bound)
     braking = int(np.argmax(k["accel"] <= 0.0))
