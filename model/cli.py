@@ -39,6 +39,9 @@ def _train_args(p: argparse.ArgumentParser) -> None:
                    help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
     p.add_argument("--state-perturbation", type=float, default=None, metavar="P",
                    help="share of moving samples (teacher, LAP) started off the expert's state (model/augment.py)")
+    p.add_argument("--vae-decoder-only", action="store_true",
+                   help="train-vae: refine the decoder of the --init-from VAE and keep its encoder (its latent "
+                        "space, so a LAP trained on it stays valid)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch threads per process (default 1)")
     p.add_argument("--device", default="cpu")
@@ -80,6 +83,8 @@ def _cfg(args):
         cfg.vae.per_step = args.vae_per_step
     if args.state_perturbation is not None:
         cfg.train.state_perturbation = args.state_perturbation
+    if getattr(args, "vae_decoder_only", False):
+        cfg.train.vae_decoder_only = True
     return cfg
 
 

@@ -39,6 +39,10 @@ class TrainConfig:
     # perturbed state and recovers to the logged future (model/augment.py; Diffusion Planner's
     # augmentation, which the LAP paper uses). 0 = off. Validation is never perturbed.
     state_perturbation: float = 0.0
+    # VAE stage only: train the decoder and keep the encoder (and so the latent space) as it is.
+    # A warm start (`--init-from`) is then required; a latent planner trained on that encoder's
+    # latents stays valid, and decodes them with the refined decoder.
+    vae_decoder_only: bool = False
 
 
 @dataclass

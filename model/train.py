@@ -313,7 +313,13 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
     if resume is not None:
         cfg = config_from_dict(resume["config"])
     aux = None
-    if stage == "vae" and resume is None:
+    init_ck = None
+    if resume is None and init_from is not None:
+        init_ck = torch.load(Path(init_from) / f"{stage}.pt", map_location=device, weights_only=False)
+    if stage == "vae" and init_ck is not None:
+        # the warm-started encoder is only valid with the normalisation it was trained with
+        cfg.vae = config_from_dict(init_ck["config"]).vae
+    elif stage == "vae" and resume is None:
         cfg.vae.traj_mean, cfg.vae.traj_std = trajectory_stats(
             iter(ShardLoader(data_dir, tc.batch_size, "train", seed=1)), 8, cfg.vae.frame, cfg.vae.per_step)
     if stage == "lap":
@@ -329,14 +335,22 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
         aux = LatentTargets(vae, teacher, cfg.lap.latent_std, device)
 
     model = build_model(stage, cfg).to(device)
+    decoder_only = stage == "vae" and cfg.train.vae_decoder_only
+    if decoder_only:
+        if resume is None and init_from is None:
+            raise ValueError("--vae-decoder-only refines a trained VAE's decoder: give the VAE to refine with "
+                             "--init-from DIR (DIR/vae.pt)")
+        for p in model.encoder_parameters():
+            p.requires_grad_(False)
     ema = copy.deepcopy(model).eval()
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=tc.lr,
+                            weight_decay=tc.weight_decay)
     step, history, best = 0, [], None
-    if resume is None and init_from is not None:
-        init_ck = torch.load(Path(init_from) / f"{stage}.pt", map_location=device, weights_only=False)
+    if init_ck is not None:
         widened = warm_start(model, init_ck["model"])
         ema.load_state_dict(model.state_dict())
         history = [{"step": 0, "warm_start": str(init_from), "from_step": init_ck["step"], "widened": widened,
+                    "decoder_only": decoder_only,
                     "wall_s_before": round(init_ck.get("wall_s", 0.0), 1)}]
         log(f"[{stage}] warm start from {init_from}/{stage}.pt (step {init_ck['step']}); widened {widened}")
     if resume is not None:

@@ -85,6 +85,11 @@ class TrajectoryVAE(nn.Module):
         self.dec_norm = nn.LayerNorm(D)
         self.out = nn.Linear(D, 4 * P)
 
+    def encoder_parameters(self) -> list[nn.Parameter]:
+        """The parameters that define the latent space (trajectory -> mu, logvar)."""
+        parts = [self.inp, self.enc, self.enc_norm, self.to_stats]
+        return [self.pos, self.queries] + [p for m in parts for p in m.parameters()]
+
     def to_model_frame(self, traj: torch.Tensor, pose: Optional[torch.Tensor]) -> torch.Tensor:
         """Ego-frame trajectories [N, T, 4] -> the frame this VAE works in (pose [N, 4]: each
         agent's current x, y, cos, sin in the ego frame; needed for frame "agent")."""

@@ -108,3 +108,27 @@ def test_state_perturbation_trains_both_planner_stages(shards, tmp_path):
         ck = torch.load(out / f"{st}.ckpt", weights_only=False)
         assert ck["config"]["train"]["state_perturbation"] == 1.0
         assert all(np.isfinite([h["train_loss"] for h in ck["history"]]))
+
+
+def test_vae_decoder_only_refinement_keeps_the_latent_space(shards, tmp_path):
+    base, refined = tmp_path / "base", tmp_path / "refined"
+    args = ["--config", "tiny", "--data", str(shards), "--no-progress"]
+    assert main(["train-vae", *args, "--out", str(base), "--steps", "4"]) == 0
+    with pytest.raises(ValueError, match="--init-from"):
+        main(["train-vae", *args, "--out", str(tmp_path / "cold"), "--steps", "2", "--vae-decoder-only"])
+    assert main(["train-vae", *args, "--out", str(refined), "--steps", "6", "--lr", "1e-2",
+                 "--init-from", str(base), "--vae-decoder-only"]) == 0
+    before = torch.load(base / "vae.pt", weights_only=False)
+    after = torch.load(refined / "vae.pt", weights_only=False)
+    from model.configs import config_from_dict
+    from model.vae import TrajectoryVAE
+
+    vae = TrajectoryVAE(config_from_dict(after["config"]).vae)
+    encoder = {n for n, p in vae.named_parameters() if any(p is q for q in vae.encoder_parameters())}
+    assert encoder and {"inp.weight", "queries", "to_stats.bias"} <= encoder and "out.weight" not in encoder
+    for name in before["model"]:
+        same = torch.equal(before["model"][name], after["model"][name])
+        assert same == (name in encoder or name.startswith("traj_")), name  # encoder and statistics kept
+    # the normalisation is the warm start's, not recomputed
+    assert after["config"]["vae"]["traj_std"] == before["config"]["vae"]["traj_std"]
+    assert after["history"][0]["decoder_only"] is True
