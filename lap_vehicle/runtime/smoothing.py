@@ -11,6 +11,10 @@ comfort and actuator limits, so the plan is re-timed on a fixed step by two onli
   plan's curvature at the current arc length, clipped to the speed-dependent bound
   a_lat_max / v^2; the speed is in turn capped by sqrt(a_lat_max / |kappa|).
 
+Before either, the plan's positions are denoised (`denoise_plan`): a learned plan carries a few
+centimetres of waypoint-to-waypoint jitter, and curvature read from 0.2 m segments of it swings
+sign every segment (+-0.05..0.1 1/m on a LAP plan of a straight road, a 10 m radius).
+
 A 1-D arc-length limiter does not bound curvature terms (NOTES.md), hence the second DOF. The
 output poses are integrated from (s, kappa), so the trajectory is kinematically consistent with
 what the setpoint stream sends. Every output is checked against every limit; a violation, a
@@ -20,6 +24,7 @@ after any error so the next call cannot follow a stale internal trajectory.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from dataclasses import dataclass
 
@@ -83,6 +88,37 @@ class VehicleNow:
     curvature_rate: float = 0.0  # [1/(m s)]
 
 
+# Whittaker smoothing weight of `denoise_plan`, per sample of a 10 Hz plan (dimensionless). Its
+# response 1 / (1 + lam (2 sin(w/2))^6) halves a period of 1.1 s and passes 3 s at 99.7 %, so the
+# 0.2-0.4 s jitter is cut by 200x or more while a lane change (4 s) or the onset of a turn keeps
+# its shape to a centimetre (tests/runtime/test_smoothing.py checks both). On a 50 m arc with 4 cm
+# of waypoint noise the smoothed trajectory's curvature error falls 4-5x (10: 2.5x, 100: 7x).
+PLAN_SMOOTHING = 30.0
+
+
+@functools.lru_cache(maxsize=8)
+def _whittaker(n: int, lam: float) -> np.ndarray:
+    """[n, n] operator of the smoother: argmin_z |z - y|^2 + lam |D3 z|^2, with z_0 = y_0."""
+    d3 = np.diff(np.eye(n), 3, axis=0)  # third differences, [n-3, n]
+    w = np.ones(n)
+    w[0] = 1e9  # the first row is the ego's own position: the fit goes through it
+    return np.linalg.solve(np.diag(w) + lam * d3.T @ d3, np.diag(w))
+
+
+def denoise_plan(xy: np.ndarray, plan_dt: float, smoothing: float = PLAN_SMOOTHING) -> np.ndarray:
+    """The plan's positions [N, 2] m fitted by the jerk-penalised curve through its first row.
+
+    nuPlan's tracker fits its reference by regularised least squares for the same reason; this
+    is that fit on the positions, so speed and curvature are read from a curve, not from noise.
+    `smoothing` is per 0.1 s sample; other spacings keep the same cut-off in seconds.
+    """
+    n = len(xy)
+    if smoothing <= 0.0 or n < 5:
+        return xy
+    lam = smoothing * (0.1 / plan_dt) ** 6  # third differences scale with dt^3
+    return _whittaker(n, float(lam)) @ xy
+
+
 def plan_profile(xy: np.ndarray, plan_dt: float):
     """Arc length, speed and curvature-vs-arc-length of a pose sequence starting at the ego."""
     steps = np.diff(xy, axis=0)
@@ -105,8 +141,9 @@ def plan_profile(xy: np.ndarray, plan_dt: float):
 
 class TrajectorySmoother:
     def __init__(self, limits: SmootherLimits | None = None, dt: float = 0.05,
-                 horizon_s: float = 8.0, position_gain: float = 0.8):
+                 horizon_s: float = 8.0, position_gain: float = 0.8, plan_smoothing: float = PLAN_SMOOTHING):
         self.limits = limits or SmootherLimits()
+        self.plan_smoothing = plan_smoothing  # denoise_plan's weight; 0 reads the plan as it is
         self.dt = dt  # [s]
         self.steps = int(round(horizon_s / dt))
         self.position_gain = position_gain  # [1/s] arc-length error → speed correction
@@ -131,6 +168,7 @@ class TrajectorySmoother:
                     math.isfinite(v) for v in (now.speed, now.accel, now.curvature, plan_dt)):
             return SmoothStatus.INVALID_PLAN, None
         lim = self.limits
+        plan_xy = denoise_plan(plan_xy, plan_dt, self.plan_smoothing)
         s_plan, v_plan, kappa_s, kappa_plan = plan_profile(plan_xy, plan_dt)
         t_plan = np.arange(len(plan_xy)) * plan_dt
         inp, out = self._input, self._output

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from lap_vehicle.runtime.smoothing import (SmootherLimits, SmoothStatus, TrajectorySmoother,
-                                           VehicleNow, safe_stop_trajectory)
+                                           VehicleNow, denoise_plan, plan_profile, safe_stop_trajectory)
 
 T = np.arange(81) * 0.1  # [s] the model's 8 s at 10 Hz
 RNG = np.random.default_rng(0)
@@ -93,6 +93,42 @@ def test_follows_a_feasible_plan():
     assert status is SmoothStatus.OK
     assert np.abs(tr.kappa - 1 / radius).max() < 0.003
     assert np.hypot(tr.x[-1] - xy[-1, 0], tr.y[-1] - xy[-1, 1]) < 2.0
+
+
+def _arc(radius, speed):
+    return np.stack([radius * np.sin(speed * T / radius), radius * (1 - np.cos(speed * T / radius))], 1)
+
+
+def test_denoising_keeps_driving_shapes_and_the_ego_position():
+    lane_change = np.stack([10 * T, 3.5 * np.clip((1 - np.cos(np.pi * (T - 1) / 4)) / 2, 0, 1) * (T > 1)], 1)
+    stop = np.stack([np.where(T < 10 / 3, 10 * T - 1.5 * T ** 2, 100 / 6), 0 * T], 1)
+    for clean in (_arc(50.0, 10.0), _arc(15.0, 5.0), lane_change, stop):
+        fitted = denoise_plan(clean, 0.1)
+        assert np.abs(fitted - clean).max() < 0.02  # [m]
+        assert np.allclose(fitted[0], clean[0], atol=1e-6)  # the fit goes through the ego
+    # another plan spacing keeps the same cut-off in seconds: a 5 Hz plan of the same lane change
+    assert np.abs(denoise_plan(lane_change[::2], 0.2) - lane_change[::2]).max() < 0.02
+    assert denoise_plan(lane_change, 0.1, smoothing=0.0) is lane_change
+
+
+def test_denoising_removes_waypoint_jitter_from_the_curvature():
+    # a LAP plan's waypoints carry a few cm of jitter; curvature read from 0.2-1 m segments of it
+    # swings sign every segment (diagnosed on val60 curvy_road: +-0.05..0.1 1/m)
+    radius = 50.0
+    clean = _arc(radius, 10.0)
+    noisy = clean + np.random.default_rng(3).normal(0.0, 0.04, clean.shape) * (np.arange(81) > 0)[:, None]
+    raw_error = plan_profile(noisy, 0.1)[3][5:75] - 1 / radius
+    fitted_error = plan_profile(denoise_plan(noisy, 0.1), 0.1)[3][5:75] - 1 / radius
+    rms = lambda e: float(np.sqrt(np.mean(e ** 2)))
+    assert rms(raw_error) > 0.05 and rms(fitted_error) < rms(raw_error) / 10
+    # so the smoothed trajectory's curvature stays at the arc's, instead of at the clip
+    # (over the first 6 s: the loop replans every 0.1 s, and the fit's free end is the least sure)
+    status, tr = TrajectorySmoother().smooth(noisy, 0.1, VehicleNow(10, 0, 1 / radius))
+    assert status is SmoothStatus.OK
+    error = np.abs(tr.kappa - 1 / radius)[tr.t <= 6.0].max()
+    assert error < 0.008
+    status, raw = TrajectorySmoother(plan_smoothing=0.0).smooth(noisy, 0.1, VehicleNow(10, 0, 1 / radius))
+    assert np.abs(raw.kappa - 1 / radius)[raw.t <= 6.0].max() > 3 * error
 
 
 def test_never_worse_than_an_initial_state_outside_the_limits():
