@@ -14,6 +14,18 @@ if [ ! -x .venv/bin/python ]; then
 fi
 stamp=.venv/.lap-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  # The install needs about 8 GiB: the venv is 5.7 GiB (torch from the index is the CUDA build)
+  # and pip unpacks the wheels in TMPDIR first. Say so up front, not as pip's "No space left".
+  need_kib=$((8 * 1024 * 1024))
+  for dir in . "${TMPDIR:-/tmp}"; do
+    free_kib=$(df -Pk "$dir" | awk 'NR == 2 {print $4}')
+    if [ "${free_kib:-0}" -lt "$need_kib" ]; then
+      echo "bootstrap: only $((free_kib / 1024 / 1024)) GiB free on the file system of $(cd "$dir" && pwd);" \
+           "installing lap-vehicle needs about 8 GiB (torch). Free some space (an old clone's .venv is" \
+           "about 5.7 GiB) and run this again." >&2
+      exit 1
+    fi
+  done
   echo "bootstrap: installing lap-vehicle and its dependencies into .venv (torch is large: a few minutes on a cold cache)"
   .venv/bin/python -m pip install --quiet --upgrade pip
   .venv/bin/python -m pip install --quiet -e '.[test]'
