@@ -7,6 +7,11 @@ score = collision x drivable x (5 progress + 5 ttc + 2 comfort) / 12, all in the
 - progress (weight 5): arc length, relative to the longest proposal;
 - ttc (weight 5): no agent within 0.95 s at constant velocity along the plan;
 - comfort (weight 2): finite-difference accelerations and jerk within nuPlan's bounds.
+When every proposal scores 0, the least bad one is taken, not the first: a proposal that hits
+nothing (it only leaves the road) before one that collides, and of those the one that leaves it
+least; of colliding ones the latest first collision (the most room to brake), then the shortest
+path. A learned planner that misjudges a stopped car
+proposes only colliding plans for a few cycles; the shortest of them is the one that stops.
 All vectorised over proposals; a few milliseconds for K = 8.
 """
 from __future__ import annotations
@@ -82,6 +87,7 @@ def select_proposal(proposals: np.ndarray, agents: list[AgentHistory], drivable:
     horizon = min(steps, int(round(collision_horizon_s / DT)))
     times = DT * np.arange(1, steps + 1)
     collision = np.zeros(k, dtype=bool)
+    first_hit = np.full(k, np.inf)  # [s] time of each proposal's first collision
     ttc_bad = np.zeros(k, dtype=bool)
     for agent in agents:
         if not agent.valid[-1]:
@@ -91,18 +97,23 @@ def select_proposal(proposals: np.ndarray, agents: list[AgentHistory], drivable:
         future = pos + times[:, None] * vel  # [T, 2]
         radius = ego_radius + 0.5 * np.hypot(agent.length, agent.width) * 0.8
         dist = np.linalg.norm(discs - future[None, :, None, :], axis=-1).min(axis=2)  # [K, T]
-        collision |= (dist[:, :horizon] < radius).any(axis=1)
+        hit = dist[:, :horizon] < radius
+        collision |= hit.any(axis=1)
+        first_hit = np.minimum(first_hit, np.where(hit.any(axis=1), times[np.argmax(hit, axis=1)], np.inf))
         # Time to collision: keep moving at the current plan velocity for 0.95 s.
         ahead = xy + 0.95 * seg / DT
         future_ttc = future + 0.95 * vel
         ttc_bad |= (np.linalg.norm(ahead - future_ttc[None], axis=-1)[:, :horizon] < radius).any(axis=1)
     offroad = np.zeros(k, dtype=bool)
+    worst_outside = np.zeros(k)  # [m] furthest point outside the lanes
     if drivable is not None and not drivable.empty:
         c, s = np.cos(ego_heading), np.sin(ego_heading)
         points = xy.reshape(-1, 2)
         points_map = np.stack([ego_xy[0] + c * points[:, 0] - s * points[:, 1],
                                ego_xy[1] + s * points[:, 0] + c * points[:, 1]], 1)
-        offroad = (drivable.outside(points_map).reshape(k, steps) > 0.3).any(axis=1)
+        outside = drivable.outside(points_map).reshape(k, steps)  # [m]
+        offroad = (outside > 0.3).any(axis=1)
+        worst_outside = np.maximum(outside.max(axis=1), 0.0)
     arc = np.linalg.norm(seg, axis=-1).sum(axis=1)
     progress = arc / max(arc.max(), 1e-3)
     speed = np.linalg.norm(seg, axis=-1) / DT
@@ -112,7 +123,11 @@ def select_proposal(proposals: np.ndarray, agents: list[AgentHistory], drivable:
     comfort = ((accel.min(axis=1) > -4.05) & (accel.max(axis=1) < 2.4)
                & (np.abs(jerk).max(axis=1) < 4.13) & (np.abs(yaw_rate).max(axis=1) < 0.95))
     scores = (~collision) * (~offroad) * finite * (5 * progress + 5 * (~ttc_bad) + 2 * comfort) / 12
-    return SelectionResult(int(np.argmax(scores)), scores, collision, offroad)
+    if scores.max() > 0.0:
+        return SelectionResult(int(np.argmax(scores)), scores, collision, offroad)
+    # Every proposal is out: the least bad one (module docstring). np.lexsort's last key is the primary one.
+    order = np.lexsort((arc, -first_hit, np.where(collision, 0.0, worst_outside), collision, ~finite))
+    return SelectionResult(int(order[0]), scores, collision, offroad)
 
 
 def _half_width(lane: LanePolyline) -> float:

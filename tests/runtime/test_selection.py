@@ -51,3 +51,27 @@ def test_nan_proposal_scores_zero():
     bad[5, 0] = np.nan
     result = select_proposal(np.stack([bad, good]), [], DrivableIndex([_lane()]), (0.0, 0.0), 0.0)
     assert result.scores[0] == 0 and result.index == 1
+
+
+def test_when_every_proposal_is_out_the_least_bad_one_is_taken():
+    car = [_stopped_car(28.0)]
+    fast = np.stack([12 * T, 0 * T], -1)  # hits the car at about 1.8 s
+    slow = np.stack([6.5 * T, 0 * T], -1)  # hits it at 3.8 s: more room to brake
+    creep = np.stack([5 * T, 0 * T], -1) * (T < 3)[:, None] + np.array([15.0, 0.0]) * (T >= 3)[:, None]
+    result = select_proposal(np.stack([fast, slow]), car, DrivableIndex([_lane()]), (0.0, 0.0), 0.0)
+    assert result.collision.all() and result.scores.max() == 0 and result.index == 1
+    # a proposal that only leaves the road beats any collision; a non-finite one is never taken
+    off_road = np.stack([5 * T, 0.8 * T ** 2], -1)
+    nan = creep.copy()
+    nan[3, 1] = np.nan
+    result = select_proposal(np.stack([nan, fast, off_road]), car, DrivableIndex([_lane()]), (0.0, 0.0), 0.0)
+    assert result.collision.tolist() == [False, True, False] and result.offroad[2] and result.index == 2
+    # with the same first collision (3.8 s), the shorter path
+    longer = np.stack([6.5 * T + 2.0 * np.maximum(T - 3.75, 0) ** 2, 0 * T], -1)
+    result = select_proposal(np.stack([longer, slow]), car, DrivableIndex([_lane()]), (0.0, 0.0), 0.0)
+    assert result.index == 1
+    # of two that only leave the road, the one that leaves it least, even if it goes further
+    drift = np.stack([10 * T, 0.05 * T ** 2], -1)  # 1.45 m outside at 8 s, 80 m long
+    sidestep = np.stack([T, 0 * T + 5.0], -1)  # 3.25 m outside, 13 m long
+    result = select_proposal(np.stack([sidestep, drift]), [], DrivableIndex([_lane()]), (0.0, 0.0), 0.0)
+    assert result.offroad.all() and result.index == 1
