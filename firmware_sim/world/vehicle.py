@@ -1,10 +1,18 @@
 """Ego vehicle: kinematic bicycle and a trajectory tracker (pure pursuit + feed-forward speed law).
 
+The tracker reads the reference's speed and acceleration from a least-squares fit over its first
+second, as nuPlan's LQR tracker fits its velocity profile, not from finite differences of the
+first points. Differencing 0.1 s apart turns a learned plan's few centimetres of waypoint noise
+into metres per second squared of commanded acceleration, and the brake's faster jerk limit
+turns that zero-mean noise into net braking: a replanned 8 m/s reference with 4 cm of noise
+used to bring the ego from 7.5 m/s to a stop within 3 s (tests/world/test_sim.py).
+
 Both are vectorised over a batch so the expert can simulate all its proposals at once with the
 same model the closed-loop simulator uses for the ego.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +26,7 @@ A_MIN = -7.0  # [m/s^2] emergency braking capability
 A_MAX = 3.0  # [m/s^2]
 JERK_MAX = 6.0  # [m/s^3] actuator jerk limit (brake jerk is allowed higher, see step)
 LOOKAHEAD_T = 1.0  # [s] longitudinal reference horizon of the tracker
+FIT_T = 1.0  # [s] window of the tracker's least-squares fit of reference speed and acceleration
 
 
 @dataclass
@@ -68,6 +77,14 @@ def bicycle_step(st: EgoState, a_cmd, kappa_cmd, dt: float) -> EgoState:
     return EgoState(x, y, hd, v1, np.where(v1 <= 0.0, np.maximum(a_eff, a), a), steer)
 
 
+@functools.lru_cache(maxsize=8)
+def _quadratic_fit(n: int, dt: float) -> np.ndarray:
+    """[3, n] least-squares operator: positions at t = dt..n dt -> (c0, c1, c2) of c0 + c1 t + c2 t^2."""
+    t = dt * np.arange(1, n + 1)
+    design = np.stack([np.ones(n), t, t * t], axis=1)
+    return np.linalg.pinv(design)
+
+
 def track(st: EgoState, ref: np.ndarray, dt: float = 0.1):
     """Tracker commands for reference poses ref [B, N, 3] at t+dt, t+2dt, ... (map frame).
 
@@ -89,11 +106,18 @@ def track(st: EgoState, ref: np.ndarray, dt: float = 0.1):
     yl = -dx * s[:, None] + dy * c[:, None]
     # feed-forward speed/acceleration of the reference plus feedback on speed and position:
     # a replanning planner (reference starts at the current state) is followed without lag
-    seg = np.hypot(np.diff(ref[:, :, 0], axis=1), np.diff(ref[:, :, 1], axis=1)) / dt  # [B, N-1] m/s
     if N >= 3:
-        v_ref = seg[:, 0]  # speed around t + 1.5 dt
-        a_ref = (seg[:, 1] - seg[:, 0]) / dt
-        e_s = xl[:, 0] - 0.5 * (st.v + v_ref) * dt  # [m] along-track error of the first point
+        # along-track distance of the reference points: the first one's projection, then the
+        # steps projected on the reference heading (signed, so a noisy standing plan stays put)
+        hd_ref = ref[:, :-1, 2]
+        seg = np.diff(ref[:, :, 0], axis=1) * np.cos(hd_ref) + np.diff(ref[:, :, 1], axis=1) * np.sin(hd_ref)  # [B, N-1] m
+        n = min(max(int(round(FIT_T / dt)), 3), N)
+        s_ref = xl[:, :1] + np.concatenate([np.zeros((B, 1)), np.cumsum(seg[:, : n - 1], axis=1)], axis=1)
+        c0, c1, c2 = _quadratic_fit(n, dt) @ s_ref.T  # s(t) = c0 + c1 t + c2 t^2, t from now
+        v_ref = c1 + 3.0 * c2 * dt  # [m/s] reference speed around t + 1.5 dt
+        a_ref = 2.0 * c2  # [m/s^2]
+        s_first = c0 + c1 * dt + c2 * dt * dt  # [m] fitted position of the first point (t + dt)
+        e_s = s_first - 0.5 * (st.v + v_ref) * dt  # [m] along-track error of the first point
         a_cmd = a_ref + 1.0 * (v_ref - st.v) + 0.5 * e_s
         # if the reference jumps (not consistent with the state), fall back to the position law
         far = np.abs(e_s) > 2.0

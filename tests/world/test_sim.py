@@ -122,3 +122,22 @@ def test_a_planner_that_drives_off_the_end_of_its_path_is_scored_not_a_crash():
     end = path.xy[-1] + 50.0 * np.array([np.cos(path.hd[-1]), np.sin(path.hd[-1])])
     s, d = path.project(end[None], s_hint=path.length + 200.0)
     assert s[0] > path.length and abs(d[0]) < 1e-6
+
+
+@pytest.mark.parametrize("noise_m", [0.0, 0.04, 0.08])
+def test_tracker_holds_the_speed_of_a_noisy_reference(noise_m):
+    """A learned plan's waypoints carry centimetres of noise. The tracker must follow the speed
+    the plan describes: differencing the first points used to turn 4 cm of zero-mean noise into
+    net braking (the brake's jerk limit is faster), 7.5 m/s to a stop within 3 s."""
+    from firmware_sim.world.vehicle import EgoState, bicycle_step, track
+
+    rng = np.random.default_rng(0)
+    state = EgoState.make(0.0, 0.0, 0.0, 7.5)
+    t = 0.1 * np.arange(1, 81)
+    speeds = []
+    for _ in range(50):  # replanned every step, 8 m/s ahead of wherever the ego is
+        ref = np.stack([state.x[0] + 8.0 * t + rng.normal(0, noise_m, 80), rng.normal(0, noise_m, 80),
+                        np.zeros(80)], 1)
+        state = bicycle_step(state, *track(state, ref, 0.1), 0.1)
+        speeds.append(float(state.v[0]))
+    assert min(speeds[10:]) > 7.4 and max(speeds) < 8.4, speeds
