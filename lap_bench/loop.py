@@ -58,7 +58,7 @@ def _config_file(run_dir: Path, budget_ms: float) -> Path:
 
 
 def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_factor: float,
-                 hub_rt_priority: int = HUB_RT_PRIORITY) -> dict:
+                 hub_rt_priority: int = 0) -> dict:
     """One scenario on a fresh bench, exactly as lap-rig runs it, with the given planning budget."""
     from argparse import Namespace
 

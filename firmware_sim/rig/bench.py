@@ -94,15 +94,13 @@ class SenderCounts:
 
 
 class Bench:
-    def __init__(self, run_dir: str | Path, can_spec: str | None = None, hub_rt_priority: int = HUB_RT_PRIORITY):
+    def __init__(self, run_dir: str | Path, can_spec: str | None = None, hub_rt_priority: int = 0):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.log_dir = self.run_dir / "logs"
         self.group = ProcessGroup(self.log_dir)
         self.requested_spec = can_spec
-        # lap-vcan --rt-priority (0: normal scheduling). Every bench, the HIL suite's too, runs its
-        # hub as a bus behaves: a frame is delivered when it is sent, not when a core is free.
-        self.hub_rt_priority = int(hub_rt_priority)
+        self.hub_rt_priority = int(hub_rt_priority)  # lap-vcan --rt-priority (0: normal scheduling)
         self.spec: str | None = can_spec
         self.hub: Child | None = None
         self.bus_log = self.run_dir / "bus.log"

@@ -158,7 +158,7 @@ class Rig:
         scenario_file = save_scenario(scn, run_dir / "scenario.json.gz")
         record: dict = {"scenario": scn.id, "type": getattr(scn, "type", "?"), "outcome": "running",
                         "detail": "", "crashes": [], "started_utc": _utc()}
-        bench = Bench(run_dir, a.can, hub_rt_priority=getattr(a, "hub_rt_priority", HUB_RT_PRIORITY))
+        bench = Bench(run_dir, a.can, hub_rt_priority=getattr(a, "hub_rt_priority", 0))
         t_start = time.monotonic()
         master = None
         try:
