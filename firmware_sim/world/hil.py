@@ -66,6 +66,9 @@ class BusListener:
         self.latest: Pose | None = None
         self.speed: float | None = None
         self.bad = 0
+        # why each unusable EGO_POSE was refused, and whether a usable one had come before it
+        # (a receiver that joins a running bus may see a partial first frame): {"bad_crc@join": n, ...}
+        self.bad_by_status: dict[str, int] = {}
         self._stop = threading.Event()
         self._th = threading.Thread(target=self._run, name="lap-sim-rx", daemon=True)
 
@@ -90,6 +93,8 @@ class BusListener:
             if d.name == "EGO_POSE":
                 if not d.usable:
                     self.bad += 1
+                    key = f"{d.status.value}@{'join' if self.latest is None else 'run'}"
+                    self.bad_by_status[key] = self.bad_by_status.get(key, 0) + 1
                     continue
                 p = Pose(float(d.values["X"]), float(d.values["Y"]), float(d.values["HEADING"]), time.monotonic(),
                          self.speed)
@@ -304,6 +309,7 @@ def _run_hil(a, stop: StopRequest) -> int:
     res["steps_planned"] = steps_left
     res.setdefault("steps", len(world.ego_rows))
     res["bad_ego_pose_frames"] = rx.bad
+    res["bad_ego_pose_status"] = rx.bad_by_status
     write_result(res, a.json)
     if a.log and hasattr(world, "log"):
         L = world.log

@@ -41,7 +41,7 @@ def test_world_object_list_matches_its_ground_truth(bench, tmp_path):
     r = bench.finish(world_json=tmp_path / "world.json")
     log, w = r.log, r.world
     assert w["status"] == "completed" and w["steps"] == int(WORLD_SECONDS / scn.dt)
-    assert w["bad_ego_pose_frames"] == 0
+    assert w["bad_ego_pose_frames"] == 0, w.get("bad_ego_pose_status")
     for name in ("OBJECT_LIST_HEADER", "OBJECT_GENERAL", "OBJECT_EXTENDED"):
         assert set(log.e2e_summary()[name]) == {"ok"}, log.e2e_summary()[name]
 
