@@ -109,10 +109,11 @@ def track(st: EgoState, ref: np.ndarray, dt: float = 0.1):
     if N >= 3:
         # along-track distance of the reference points: the first one's projection, then the
         # steps projected on the reference heading (signed, so a noisy standing plan stays put)
-        hd_ref = ref[:, :-1, 2]
-        seg = np.diff(ref[:, :, 0], axis=1) * np.cos(hd_ref) + np.diff(ref[:, :, 1], axis=1) * np.sin(hd_ref)  # [B, N-1] m
         n = min(max(int(round(FIT_T / dt)), 3), N)
-        s_ref = xl[:, :1] + np.concatenate([np.zeros((B, 1)), np.cumsum(seg[:, : n - 1], axis=1)], axis=1)
+        window = ref[:, :n]
+        hd_ref = window[:, :-1, 2]
+        seg = np.diff(window[:, :, 0], axis=1) * np.cos(hd_ref) + np.diff(window[:, :, 1], axis=1) * np.sin(hd_ref)  # [B, n-1] m
+        s_ref = xl[:, :1] + np.concatenate([np.zeros((B, 1)), np.cumsum(seg, axis=1)], axis=1)
         c0, c1, c2 = _quadratic_fit(n, dt) @ s_ref.T  # s(t) = c0 + c1 t + c2 t^2, t from now
         v_ref = c1 + 3.0 * c2 * dt  # [m/s] reference speed around t + 1.5 dt
         a_ref = 2.0 * c2  # [m/s^2]

@@ -98,8 +98,9 @@ def select_proposal(proposals: np.ndarray, agents: list[AgentHistory], drivable:
         radius = ego_radius + 0.5 * np.hypot(agent.length, agent.width) * 0.8
         dist = np.linalg.norm(discs - future[None, :, None, :], axis=-1).min(axis=2)  # [K, T]
         hit = dist[:, :horizon] < radius
-        collision |= hit.any(axis=1)
-        first_hit = np.minimum(first_hit, np.where(hit.any(axis=1), times[np.argmax(hit, axis=1)], np.inf))
+        hits = hit.any(axis=1)
+        collision |= hits
+        first_hit = np.minimum(first_hit, np.where(hits, times[np.argmax(hit, axis=1)], np.inf))
         # Time to collision: keep moving at the current plan velocity for 0.95 s.
         ahead = xy + 0.95 * seg / DT
         future_ttc = future + 0.95 * vel
