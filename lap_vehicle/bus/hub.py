@@ -240,7 +240,10 @@ class _ClientProtocol(asyncio.Protocol):
     def deliver(self, payload: bytes, frames: int, now: float) -> None:
         if self.closed or not self.raw:
             return
-        if now < self.ready_at:
+        # Still held, or the flush is due but its timer has not run yet: asyncio runs this
+        # iteration's I/O callbacks before its due timers, so a frame written directly here would
+        # overtake the held ones (a receiver then sees its counters jump back, a WRONG_SEQUENCE).
+        if now < self.ready_at or self.held is not None:
             if self.held is None:
                 self.held = _Held()
                 self.hub.loop.call_later(self.ready_at - now, self._flush_held)

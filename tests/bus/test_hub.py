@@ -224,3 +224,48 @@ def test_rt_priority_is_reported_or_refused():
 
 def test_hub_binds_loopback_only(hub):
     assert all(host.startswith("127.") or host == "::1" for host, _ in hub.hub.addresses)
+
+
+class _RecordingTransport:
+    """The part of asyncio.Transport the hub's delivery uses: what was written, in order."""
+
+    def __init__(self):
+        self.written: list[bytes] = []
+
+    def get_write_buffer_size(self) -> int:
+        return 0
+
+    def write(self, data: bytes) -> None:
+        self.written.append(data)
+
+
+class _ManualLoop:
+    """Timers that run only when the test says so (asyncio runs due timers after the I/O callbacks
+    of the same iteration, so a frame can arrive after the hold ended and before its flush)."""
+
+    def __init__(self):
+        self.timers: list = []
+
+    def call_later(self, _delay, callback, *args):
+        self.timers.append((callback, args))
+
+    def run_timers(self) -> None:
+        timers, self.timers = self.timers, []
+        for callback, args in timers:
+            callback(*args)
+
+
+def test_frames_after_the_join_hold_never_overtake_the_held_ones():
+    from lap_vehicle.bus.hub import Hub, _ClientProtocol
+    loop = _ManualLoop()
+    client = _ClientProtocol(Hub(loop))
+    client.transport = _RecordingTransport()
+    client.raw = True
+    client.ready_at = 10.0  # [s] monotonic time the join hold ends
+    client.deliver(b"< frame 120 0.0 01 >", 1, now=9.95)  # held
+    client.deliver(b"< frame 120 0.0 02 >", 1, now=10.01)  # hold over, its flush not yet run
+    assert client.transport.written == []
+    loop.run_timers()
+    client.deliver(b"< frame 120 0.0 03 >", 1, now=10.02)  # after the flush: written directly
+    assert b"".join(client.transport.written) == b"< frame 120 0.0 01 >< frame 120 0.0 02 >< frame 120 0.0 03 >"
+    assert client.hub.stats.frames_out == 3
