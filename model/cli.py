@@ -38,7 +38,8 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--init-from", default=None,
                    help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
     p.add_argument("--state-perturbation", type=float, default=None, metavar="P",
-                   help="share of moving samples (teacher, LAP) started off the expert's state (model/augment.py)")
+                   help="share of moving samples (every stage, the VAE's included) started off the expert's state "
+                        "(model/augment.py)")
     p.add_argument("--vae-decoder-only", action="store_true",
                    help="train-vae: refine the decoder of the --init-from VAE and keep its encoder (its latent "
                         "space, so a LAP trained on it stays valid)")

@@ -35,9 +35,10 @@ class TrainConfig:
     # 1.38x faster teacher steps on this machine's avx512_bf16 CPU (docs/performance.md); off for
     # the VAE by default, whose 0.2 m target is finer than bf16's 3 significant digits.
     amp: str = ""
-    # Share of the moving training samples of the teacher and LAP stages whose ego starts from a
-    # perturbed state and recovers to the logged future (model/augment.py; Diffusion Planner's
-    # augmentation, which the LAP paper uses). 0 = off. Validation is never perturbed.
+    # Share of the moving training samples whose ego starts from a perturbed state and recovers to
+    # the logged future (model/augment.py; Diffusion Planner's augmentation, which the LAP paper
+    # uses), in every stage: the VAE must encode the recovery curves that LAP learns the latents
+    # of. 0 = off. Validation is never perturbed.
     state_perturbation: float = 0.0
     # VAE stage only: train the decoder and keep the encoder (and so the latent space) as it is.
     # A warm start (`--init-from`) is then required; a latent planner trained on that encoder's

@@ -373,9 +373,12 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
     perturbation_rng = torch.Generator().manual_seed(tc.seed + 7919 * (rank + 1) + step)
 
     def make_batch(b):
+        # The VAE sees the perturbed targets too: the latent planner is trained on their latents,
+        # and a VAE that never saw a recovery curve encodes it 3x worse (ego ADE 1.9 m against
+        # 0.6 m, checkpoints/tools/diag_vae_perturbed.py), which biased LAP's plans.
+        b = perturb_ego(b, tc.state_perturbation, perturbation_rng)
         if stage == "vae":
             return vae_batch(b, device)
-        b = perturb_ego(b, tc.state_perturbation, perturbation_rng)
         if stage == "teacher":
             return features(b, device), b["target"].to(device), b["target_valid"].to(device)
         return aux(b)

@@ -98,13 +98,27 @@ def test_bf16_autocast_training_keeps_fp32_weights_and_finite_losses(shards, tmp
     assert lap["step"] == 4 and all(np.isfinite([h["train_loss"] for h in lap["history"]]))
 
 
-def test_state_perturbation_trains_both_planner_stages(shards, tmp_path):
+def test_state_perturbation_trains_every_stage(shards, tmp_path, monkeypatch):
+    """The VAE included: LAP learns the latents of the perturbed targets, so the VAE must have seen
+    them (one that had not reconstructed them 3x worse and biased LAP's plans)."""
+    import model.train as train_module
+    perturbed = []  # (share, samples actually moved) per training batch
+
+    def recording(batch, probability, generator=None):
+        out = train_module.perturb_ego.__wrapped__(batch, probability, generator)
+        perturbed.append((probability, int(out["perturbed"].sum()) if "perturbed" in out else 0))
+        return out
+
+    recording.__wrapped__ = train_module.perturb_ego
+    monkeypatch.setattr(train_module, "perturb_ego", recording)
     out = tmp_path / "perturbed"
     args = ["--config", "tiny", "--data", str(shards), "--out", str(out), "--no-progress"]
-    assert main(["train-vae", *args, "--steps", "2"]) == 0
-    for stage in ("train-teacher", "train"):
+    for stage in ("train-vae", "train-teacher", "train"):
+        perturbed.clear()
         assert main([stage, *args, "--steps", "4", "--state-perturbation", "1.0"]) == 0
-    for st in ("teacher", "lap"):
+        assert len(perturbed) >= 4 and all(share == 1.0 for share, _ in perturbed), stage
+        assert sum(n for _, n in perturbed) > 0, f"{stage}: no sample was perturbed"
+    for st in ("vae", "teacher", "lap"):
         ck = torch.load(out / f"{st}.ckpt", weights_only=False)
         assert ck["config"]["train"]["state_perturbation"] == 1.0
         assert all(np.isfinite([h["train_loss"] for h in ck["history"]]))
