@@ -374,8 +374,8 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
 
     def make_batch(b):
         # The VAE sees the perturbed targets too: the latent planner is trained on their latents,
-        # and a VAE that never saw a recovery curve encodes it 3x worse (ego ADE 1.9 m against
-        # 0.6 m, checkpoints/tools/diag_vae_perturbed.py), which biased LAP's plans.
+        # and a VAE that never saw a recovery curve reconstructs it 3x worse (ego ADE 1.9 m against
+        # 0.6 m on val4k; model/results_notes/2026-12-14-s8.md).
         b = perturb_ego(b, tc.state_perturbation, perturbation_rng)
         if stage == "vae":
             return vae_batch(b, device)

@@ -104,12 +104,13 @@ def test_state_perturbation_trains_every_stage(shards, tmp_path, monkeypatch):
     import model.train as train_module
     perturbed = []  # (share, samples actually moved) per training batch
 
+    original = train_module.perturb_ego
+
     def recording(batch, probability, generator=None):
-        out = train_module.perturb_ego.__wrapped__(batch, probability, generator)
+        out = original(batch, probability, generator)
         perturbed.append((probability, int(out["perturbed"].sum()) if "perturbed" in out else 0))
         return out
 
-    recording.__wrapped__ = train_module.perturb_ego
     monkeypatch.setattr(train_module, "perturb_ego", recording)
     out = tmp_path / "perturbed"
     args = ["--config", "tiny", "--data", str(shards), "--out", str(out), "--no-progress"]
