@@ -33,6 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.from_artifact import parity, rebuild_dp, rebuild_lap
+
 from . import percentiles_ms, quiet_torchscript, scenario_for_spec
 
 REPO = Path(__file__).resolve().parent.parent
@@ -45,75 +47,15 @@ PARITY_TOL = 1e-4  # max |difference| [m] between the rebuilt and the shipped mo
 
 
 # ----------------------------------------------------------------------------- artifacts
-def rebuild_lap(artifact, steps: int, order: int, proposals: int):
-    """An eager LAPSampler with the artifact's weights and another sampler / K."""
-    from model.configs import config_from_dict
-    from model.dpm_solver import DPMSolver
-    from model.export import LAPSampler
-    from model.lap import LatentPlanner
-    from model.vae import TrajectoryVAE
-
-    cfg = config_from_dict(artifact.metadata["config"])
-    decoded = int(artifact.metadata["outputs"]["trajectories"]["shape"][2])  # agent slots it decodes
-    module = LAPSampler(LatentPlanner(cfg.lap), TrajectoryVAE(cfg.vae), DPMSolver(steps, order), proposals,
-                        cfg.lap.cfg_scale, cfg.lap.temperature, decode_agents=decoded)
-    return _load_weights(module, artifact)
-
-
-def rebuild_dp(artifact, steps: int | None = None, proposals: int | None = None):
-    """An eager WaypointSampler with the artifact's weights (DPM-Solver++(2M), as exported)."""
-    from model.configs import config_from_dict
-    from model.dpm_solver import DPMSolver
-    from model.export import WaypointSampler
-    from model.waypoint_planner import WaypointPlanner
-
-    cfg = config_from_dict(artifact.metadata["config"])
-    steps = steps or int(artifact.metadata["sampler"]["steps"])
-    module = WaypointSampler(WaypointPlanner(cfg.teacher), DPMSolver(steps, 2, multistep=True),
-                             proposals or artifact.num_proposals, cfg.teacher.noise_scale)
-    return _load_weights(module, artifact)
-
-
-def _load_weights(module: torch.nn.Module, artifact) -> torch.nn.Module:
-    """Copy the scripted module's tensors into the eager one. TorchScript keeps non-persistent
-    buffers (normalisation constants, solver tables) in its state_dict: those are not loaded (the
-    new sampler has its own tables), but the normalisation constants must agree."""
-    scripted = artifact.module.state_dict()
-    own = module.state_dict()
-    module.load_state_dict({k: v for k, v in scripted.items() if k in own}, strict=True)
-    buffers = dict(module.named_buffers())
-    for key in set(scripted) - set(own):
-        if key.startswith("solver."):
-            continue
-        if key not in buffers or not torch.equal(buffers[key], scripted[key]):
-            raise RuntimeError(f"{artifact.path}: constant {key!r} differs from the rebuilt module's")
-    return module.eval()
-
-
+# The rebuild from an artifact's own weights is model/from_artifact.py's (rebuild_lap, rebuild_dp,
+# parity; lap-model export --from-artifact uses it too).
 def derive_artifact(artifact, out_path: Path, steps: int, order: int, proposals: int) -> Path:
     """Script a LAP sampler with other settings from the artifact's weights and save it."""
-    from model.export import build_metadata, save_artifact
+    from model.from_artifact import derive_artifact as derive
 
-    module = rebuild_lap(artifact, steps, order, proposals)
-    meta = artifact.metadata
-    new = build_metadata(meta.get("planner", "lap"), module, meta["config"], meta.get("data_fingerprint", ""),
-                         meta.get("validation", {}), meta.get("training", {}))
-    new["note"] = (f"lap-bench variant of {artifact.path.name}: same weights, DPM-Solver order {order}, "
-                   f"{steps} step(s), K = {proposals}. " + str(meta.get("note", "")))
-    new["derived_from"] = str(artifact.path)
-    return save_artifact(module, out_path, new)
-
-
-def parity(artifact, eager: torch.nn.Module, inputs: dict) -> float:
-    """Max |difference| between an eager module and the artifact, same noise, one scene."""
-    from model.export import noise_shape
-
-    batch = {k: torch.from_numpy(np.ascontiguousarray(v))[None] for k, v in inputs.items()}
-    noise = torch.randn(noise_shape(eager, 1), generator=torch.Generator().manual_seed(0))
-    with torch.inference_mode():
-        a = artifact.module(batch, noise)["trajectories"]
-        b = eager(batch, noise)["trajectories"]
-    return float((a - b).abs().max())
+    note = (f"lap-bench variant of {artifact.path.name}: same weights, DPM-Solver order {order}, "
+            f"{steps} step(s), K = {proposals}. " + str(artifact.metadata.get("note", "")))
+    return derive(artifact, out_path, steps, order, proposals, note)
 
 
 def prepare_planners(lap_path: Path, dp_path: Path, workdir: Path, scene: dict) -> tuple[dict, dict]:

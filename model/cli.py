@@ -143,6 +143,30 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
     return written
 
 
+def export_from_artifact(src: Path, art_dir: Path, args, argv: list[str]) -> Path:
+    """`lap-model export --from-artifact FILE`: model/from_artifact.py's derive_artifact."""
+    from lap_vehicle.planner_artifact import load_planner
+
+    from .from_artifact import derive_artifact, is_lap
+
+    artifact = load_planner(src)
+    given = lambda flag: any(a == flag or a.startswith(flag + "=") for a in argv)  # noqa: E731
+    lap = is_lap(artifact)
+    name = args.lap_name if lap else args.dp_name
+    out = art_dir / f"{name}.pt"
+    steps = (args.lap_steps if given("--lap-steps") else None) if lap else (args.dp_steps if given("--dp-steps") else None)
+    order = args.lap_order if (lap and given("--lap-order")) else None
+    proposals = args.proposals if given("--proposals") else None
+    if out.resolve() == src.resolve():  # re-export in place: read it all before it is overwritten
+        out_tmp = out.with_name(out.name + ".new")
+        derive_artifact(artifact, out_tmp, steps, order, proposals, args.note)
+        out_tmp.replace(out)
+    else:
+        derive_artifact(artifact, out, steps, order, proposals, args.note)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) from {src}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["results"]:  # its own parser (model/results.py)
@@ -160,10 +184,17 @@ def main(argv: list[str] | None = None) -> int:
             _export_args(p)
     p = sub.add_parser("export", help="write TorchScript artifacts")
     p.add_argument("--config", default="small", help="selects the default --ckpt directory")
+    p.add_argument("--from-artifact", default=None, metavar="FILE",
+                   help="re-script a shipped artifact's weights (no checkpoints needed) with the current sampler "
+                        "code; for LAP with --lap-order/--lap-steps/--proposals when given. Writes --lap-name or "
+                        "--dp-name (after the artifact's planner) into --artifacts")
     _export_args(p)
     sub.add_parser("results", help="model/RESULTS.md from a real closed-loop run (lap-model results --help)")
     args = ap.parse_args(argv)
 
+    if args.cmd == "export" and args.from_artifact:
+        export_from_artifact(Path(args.from_artifact), Path(args.art_out), args, argv)
+        return 0
     if args.cmd == "export":
         ck = Path(args.ckpt) if args.ckpt else DEFAULT_OUT / args.config
         export(ck, Path(args.art_out), args.proposals, args.lap_steps, args.lap_order, args.lap_name, args.dp_steps,

@@ -2,6 +2,8 @@
 
 Each artifact is a scripted module `forward(inputs: Dict[str, Tensor], noise: Optional[Tensor])
 -> Dict[str, Tensor]` with normalisation, the K-proposal batch and a fixed DPM-Solver loop inside.
+`noise`, when given, is a standard normal draw of the initial sample; the module scales it by its
+own temperature / noise scale, exactly as it scales the draw it makes when `noise` is None.
 Metadata (feature-spec version, shapes, sampler, config, data fingerprint, validation metrics)
 lives in the archive's extra file `metadata.json`.
 """
@@ -126,10 +128,11 @@ class LAPSampler(nn.Module):
         null_route = self.planner.null_route.unsqueeze(0).expand(B * K, route.shape[1])
         kv = _scene_kv_per_proposal(K, self.planner.dit.scene_kv(scene))
         scene, scene_mask, route, agent_mask_k, init_n = _per_proposal(K, scene, scene_mask, route, agent_mask, init_n)
+        # `noise` is a standard normal draw (reproducible plans); the sampler's own scale applies to
+        # it as to an internal draw, so a given noise means the same plan on the vehicle and in tests.
         if noise is None:
-            x = torch.randn(B * K, self.A, self.L, dtype=ego.dtype, device=ego.device) * self.temperature
-        else:
-            x = noise.reshape(B * K, self.A, self.L)
+            noise = torch.randn(B * K, self.A, self.L, dtype=ego.dtype, device=ego.device)
+        x = noise.reshape(B * K, self.A, self.L) * self.temperature
         prev = torch.zeros_like(x)
         for i in range(self.steps):
             t = self.solver.t[i].expand(B * K)
@@ -184,10 +187,9 @@ class WaypointSampler(nn.Module):
         kv = _scene_kv_per_proposal(K, self.planner.dit.scene_kv(scene))
         scene, scene_mask, route, agent_mask_k, init_n = _per_proposal(K, scene, scene_mask, route, agent_mask, init_n)
         shape = [B * K, self.A, 1 + self.T, 4]
-        if noise is None:
-            x = torch.randn(shape, dtype=ego.dtype, device=ego.device) * self.noise_scale
-        else:
-            x = noise.reshape(shape)
+        if noise is None:  # standard normal; the sampler's scale applies to a given draw too (LAPSampler)
+            noise = torch.randn(shape, dtype=ego.dtype, device=ego.device)
+        x = noise.reshape(shape) * self.noise_scale
         pose_n = init_n[..., :4].unsqueeze(2)  # the current state, re-imposed after every step
         x = torch.cat([pose_n, x[:, :, 1:]], dim=2)
         prev = torch.zeros_like(x)

@@ -53,6 +53,26 @@ def test_eager_vs_torchscript_parity_on_20_scenes(modules):
         assert sm(f1)["trajectories"].shape[0] == 1
 
 
+@pytest.mark.parametrize("kind", ["lap", "dp"])
+def test_given_noise_is_scaled_like_the_internal_draw(tiny_models, kind):
+    """A given `noise` is a standard normal draw: with the same seed, passing it gives the plan the
+    module makes from its own draw, whatever its temperature / noise scale. (Closed-loop
+    evaluation passes its seeded noise; the vehicle lets the module draw. Before, a given draw
+    skipped the scale, so the baseline was evaluated at noise 1.0 but drove at 0.5.)"""
+    vae, teacher, lap = tiny_models
+    if kind == "lap":
+        m = LAPSampler(lap, vae, DPMSolver(2, 1), 2, temperature=0.5)
+    else:
+        m = WaypointSampler(teacher, DPMSolver(3, 2, multistep=True), 2, noise_scale=0.5)
+    f = inputs_of(batch_of(scenes(2, seed=3)))
+    with torch.no_grad():
+        torch.manual_seed(11)
+        own = m(f)["trajectories"]
+        torch.manual_seed(11)
+        given = m(f, torch.randn(noise_shape(m, 2)))["trajectories"]
+    torch.testing.assert_close(given, own, atol=1e-5, rtol=0)
+
+
 def test_artifact_metadata(artifacts):
     meta = read_metadata(artifacts["lap_o1s2"])
     assert meta["feature_spec_version"] == FEATURE_SPEC_VERSION
@@ -133,3 +153,25 @@ def test_ego_only_decoding_is_slot_0_of_the_full_decode(tiny_models, tmp_path, t
     assert torch.equal(a["latents"], b["latents"])  # all agents are still denoised jointly
     meta = build_metadata("lap", ego, config_to_dict(tiny_cfg), "sha256:test", {}, {})
     assert meta["outputs"]["trajectories"]["shape"] == ["B", 3, 1, 80, 4]
+
+
+def test_export_from_artifact_needs_no_checkpoint(artifacts, tmp_path):
+    """`lap-model export --from-artifact`: the weights come across bit for bit, a LAP variant gets
+    its own sampler and K, the metadata keeps the validation figures and names its source."""
+    from model.cli import main
+
+    assert main(["export", "--from-artifact", str(artifacts["dp"]), "--artifacts", str(tmp_path)]) == 0
+    assert main(["export", "--from-artifact", str(artifacts["lap_o1s2"]), "--lap-order", "2", "--lap-steps", "3",
+                 "--proposals", "4", "--lap-name", "lap-o2s3", "--artifacts", str(tmp_path)]) == 0
+    dp_old, dp_new = load_planner(artifacts["dp"]), load_planner(tmp_path / "dp.pt")
+    for key, value in dp_old.module.state_dict().items():
+        assert torch.equal(value, dp_new.module.state_dict()[key]), key
+    scene = {k: v for k, v in scenes(1, seed=5)[0].items() if k in FEATURE_SHAPES}
+    noise = torch.randn([1, *dp_new.metadata["noise"]["shape"][1:]])
+    torch.testing.assert_close(dp_new.plan(scene, noise)["trajectories"], dp_old.plan(scene, noise)["trajectories"],
+                               atol=1e-5, rtol=0)
+    variant = load_planner(tmp_path / "lap-o2s3.pt")
+    assert (variant.metadata["sampler"]["order"], variant.metadata["sampler"]["steps"]) == (2, 3)
+    assert variant.num_proposals == 4 and variant.plan(scene)["trajectories"].shape[0] == 4
+    assert variant.metadata["validation"] == {"loss": 1.0}
+    assert variant.metadata["derived_from"]["file"] == "lap_o1s2.pt"
