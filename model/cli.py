@@ -5,6 +5,7 @@
     lap-model train         --config small --data data/ --out checkpoints/small
     lap-model train-all     --config small --data data/ --out checkpoints/small   (all three + export)
     lap-model export        --ckpt checkpoints/small --artifacts model/artifacts
+    lap-model unpack        --out checkpoints/unpacked   (checkpoints from the shipped artifacts)
     lap-model results       --set test60 --val-data data/val4k   (model/RESULTS.md)
 
 Stages resume from <out>/<stage>.ckpt when it exists. Under `torchrun --nproc_per_node N` the
@@ -13,6 +14,7 @@ training commands run DistributedDataParallel (gloo on CPU, nccl with --device c
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import platform
@@ -43,6 +45,12 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vae-decoder-only", action="store_true",
                    help="train-vae: refine the decoder of the --init-from VAE and keep its encoder (its latent "
                         "space, so a LAP trained on it stays valid)")
+    p.add_argument("--vae-encoder-only", action="store_true",
+                   help="train-vae: fit a new encoder to the --init-from VAE's decoder, which stays as it is (the "
+                        "decoder of a shipped artifact, after lap-model unpack)")
+    p.add_argument("--keep-latent-std", action="store_true",
+                   help="train (LAP) with --init-from: keep the warm start's latent scale instead of measuring it "
+                        "on this VAE (right when the decoder is the one the warm start was trained with)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch threads per process (default 1)")
     p.add_argument("--device", default="cpu")
@@ -60,6 +68,8 @@ def _export_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lap-name", default="lap")
     p.add_argument("--lap-decode", type=int, default=1,
                    help="agent slots LAP decodes to waypoints (1 = the ego, what the runtime drives; 0 = all 1+M)")
+    p.add_argument("--lap-temperature", type=float, default=None,
+                   help="LAP's initial noise scale at sampling (default: the config's, 1.0)")
     p.add_argument("--dp-steps", type=int, default=10)
     p.add_argument("--dp-name", default="dp")
     p.add_argument("--only", choices=("lap", "dp"), default=None)
@@ -86,6 +96,10 @@ def _cfg(args):
         cfg.train.state_perturbation = args.state_perturbation
     if getattr(args, "vae_decoder_only", False):
         cfg.train.vae_decoder_only = True
+    if getattr(args, "vae_encoder_only", False):
+        cfg.train.vae_encoder_only = True
+    if getattr(args, "keep_latent_std", False):
+        cfg.train.keep_latent_std = True
     return cfg
 
 
@@ -108,9 +122,9 @@ def _train(stage: str, args) -> dict:
 
 def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2, lap_order: int = 1,
            lap_name: str = "lap", dp_steps: int = 10, dp_name: str = "dp", only: str | None = None,
-           note: str = "", lap_decode: int = 1) -> list[Path]:
+           note: str = "", lap_decode: int = 1, lap_temperature: float | None = None) -> list[Path]:
     from .dpm_solver import DPMSolver
-    from .export import LAPSampler, WaypointSampler, build_metadata, save_artifact
+    from .export import LAPSampler, WaypointSampler, build_metadata, save_artifact, training_weights
     from .train import load_stage
 
     ckpt_dir = Path(ckpt_dir)
@@ -125,11 +139,14 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
     if only in (None, "lap"):
         lap, lap_cfg, lap_ck = load_stage(ckpt_dir, "lap")
         solver = DPMSolver(lap_steps, lap_order)
+        config = copy.deepcopy(lap_ck["config"])
+        if lap_temperature is not None:
+            config["lap"]["temperature"] = lap_cfg.lap.temperature = float(lap_temperature)
         mod = LAPSampler(lap, vae, solver, proposals, lap_cfg.lap.cfg_scale, lap_cfg.lap.temperature, lap_decode)
-        meta = build_metadata("lap", mod, lap_ck["config"], lap_ck["data_fingerprint"],
+        meta = build_metadata("lap", mod, config, lap_ck["data_fingerprint"],
                               {"vae": vae_ck.get("metrics", {}), "lap": lap_ck.get("metrics", {})}, trained(vae_ck, lap_ck))
         meta["note"] = note
-        written.append(save_artifact(mod, art_dir / f"{lap_name}.pt", meta))
+        written.append(save_artifact(mod, art_dir / f"{lap_name}.pt", meta, training_weights(vae, lap)))
     if only in (None, "dp"):
         dp, dp_cfg, dp_ck = load_stage(ckpt_dir, "teacher")
         solver = DPMSolver(dp_steps, 2, multistep=True)
@@ -159,10 +176,10 @@ def export_from_artifact(src: Path, art_dir: Path, args, argv: list[str]) -> Pat
     proposals = args.proposals if given("--proposals") else None
     if out.resolve() == src.resolve():  # re-export in place: read it all before it is overwritten
         out_tmp = out.with_name(out.name + ".new")
-        derive_artifact(artifact, out_tmp, steps, order, proposals, args.note)
+        derive_artifact(artifact, out_tmp, steps, order, proposals, args.note, args.lap_temperature)
         out_tmp.replace(out)
     else:
-        derive_artifact(artifact, out, steps, order, proposals, args.note)
+        derive_artifact(artifact, out, steps, order, proposals, args.note, args.lap_temperature)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) from {src}")
     return out
 
@@ -189,16 +206,30 @@ def main(argv: list[str] | None = None) -> int:
                         "code; for LAP with --lap-order/--lap-steps/--proposals when given. Writes --lap-name or "
                         "--dp-name (after the artifact's planner) into --artifacts")
     _export_args(p)
+    p = sub.add_parser("unpack", help="checkpoints (vae.pt, lap.pt, teacher.pt) from shipped artifacts, for --init-from")
+    p.add_argument("--lap", default=str(REPO / "model" / "artifacts" / "lap.pt"), help="LAP artifact")
+    p.add_argument("--dp", default=str(REPO / "model" / "artifacts" / "dp.pt"),
+                   help="waypoint-baseline artifact: the alignment teacher ('' for none)")
+    p.add_argument("--out", required=True, help="checkpoint directory to write")
     sub.add_parser("results", help="model/RESULTS.md from a real closed-loop run (lap-model results --help)")
     args = ap.parse_args(argv)
 
+    if args.cmd == "unpack":
+        from lap_vehicle.planner_artifact import load_planner
+
+        from .from_artifact import unpack
+
+        report = unpack(load_planner(args.lap), load_planner(args.dp) if args.dp else None, Path(args.out))
+        for stage, what in report.items():
+            print(f"{Path(args.out) / (stage + '.pt')}: {what}")
+        return 0
     if args.cmd == "export" and args.from_artifact:
         export_from_artifact(Path(args.from_artifact), Path(args.art_out), args, argv)
         return 0
     if args.cmd == "export":
         ck = Path(args.ckpt) if args.ckpt else DEFAULT_OUT / args.config
         export(ck, Path(args.art_out), args.proposals, args.lap_steps, args.lap_order, args.lap_name, args.dp_steps,
-               args.dp_name, args.only, args.note, args.lap_decode)
+               args.dp_name, args.only, args.note, args.lap_decode, args.lap_temperature)
         return 0
     stage = {"train-vae": "vae", "train-teacher": "teacher", "train": "lap"}.get(args.cmd)
     if stage:
@@ -208,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
         _train(st, args)
     if int(os.environ.get("RANK", "0")) == 0:
         export(Path(args.ckpt) if args.ckpt else _out(args), Path(args.art_out), args.proposals, args.lap_steps,
-               args.lap_order, args.lap_name, args.dp_steps, args.dp_name, args.only, args.note, args.lap_decode)
+               args.lap_order, args.lap_name, args.dp_steps, args.dp_name, args.only, args.note, args.lap_decode,
+               args.lap_temperature)
     return 0
 
 

@@ -44,6 +44,8 @@ class TrainConfig:
     # A warm start (`--init-from`) is then required; a latent planner trained on that encoder's
     # latents stays valid, and decodes them with the refined decoder.
     vae_decoder_only: bool = False
+    vae_encoder_only: bool = False  # fit the encoder to a trained VAE's frozen decoder (model/from_artifact.py)
+    keep_latent_std: bool = False  # LAP warm start: keep its latent scale (the decoder, which defines the space, is the same)
 
 
 @dataclass

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import io
 import json
 import warnings
 from contextlib import contextmanager
@@ -31,6 +32,20 @@ from .waypoint_planner import WaypointPlanner
 ARTIFACT_DIR = Path(__file__).resolve().parent / "artifacts"
 ARTIFACT_FORMAT = 1
 METADATA_FILE = "metadata.json"
+# LAP's training-only weights (the VAE encoder, which defines the latent space, and the alignment
+# head), as a torch.save'd dict beside the scripted module: the runtime never reads them, but
+# training can go on from a shipped artifact (`lap-model unpack`, model/from_artifact.py).
+TRAINING_FILE = "training_weights.pt"
+VAE_ENCODER_PREFIXES = ("inp.", "pos", "queries", "enc.", "enc_norm.", "to_stats.")
+
+
+def training_weights(vae: TrajectoryVAE, lap: LatentPlanner) -> bytes:
+    """The bytes of TRAINING_FILE for a LAP artifact."""
+    enc = {k: v.detach().cpu().clone() for k, v in vae.state_dict().items() if k.startswith(VAE_ENCODER_PREFIXES)}
+    proj = {k: v.detach().cpu().clone() for k, v in lap.proj.state_dict().items()}
+    buf = io.BytesIO()
+    torch.save({"vae_encoder": enc, "lap_proj": proj}, buf)
+    return buf.getvalue()
 
 
 @contextmanager
@@ -245,12 +260,16 @@ def build_metadata(planner: str, module: nn.Module, config: dict, data_fingerpri
     }
 
 
-def save_artifact(module: nn.Module, path: Path, metadata: dict) -> Path:
+def save_artifact(module: nn.Module, path: Path, metadata: dict, training: bytes | None = None) -> Path:
+    """Script and save `module` with its metadata (and, for LAP, its training-only weights)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    extra: dict = {METADATA_FILE: json.dumps(metadata, indent=1, sort_keys=True)}
+    if training:
+        extra[TRAINING_FILE] = training
     with quiet_torchscript():
         scripted = torch.jit.script(module.eval())
-        torch.jit.save(scripted, str(path), _extra_files={METADATA_FILE: json.dumps(metadata, indent=1, sort_keys=True)})
+        torch.jit.save(scripted, str(path), _extra_files=extra)
     return path
 
 

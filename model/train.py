@@ -329,19 +329,37 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
             log("warning: no teacher.pt: training LAP without feature alignment")
         cfg.vae = vae_cfg.vae
         if resume is None:
-            cfg.lap.latent_std = latent_std(vae, iter(ShardLoader(data_dir, tc.batch_size, "train", seed=2)), 8)
+            measured = latent_std(vae, iter(ShardLoader(data_dir, tc.batch_size, "train", seed=2)), 8)
+            cfg.lap.latent_std = measured
+            if init_ck is not None and cfg.train.keep_latent_std:
+                cfg.lap.latent_std = config_from_dict(init_ck["config"]).lap.latent_std
+                log(f"[lap] keeping the warm start's latent std {cfg.lap.latent_std:.4f} (this VAE's: {measured:.4f})")
             if teacher is not None:
                 cfg.lap.teacher_dim = teacher.cfg.dit.n_embd
         aux = LatentTargets(vae, teacher, cfg.lap.latent_std, device)
 
     model = build_model(stage, cfg).to(device)
     decoder_only = stage == "vae" and cfg.train.vae_decoder_only
+    encoder_only = stage == "vae" and cfg.train.vae_encoder_only
+    if decoder_only and encoder_only:
+        raise ValueError("--vae-decoder-only and --vae-encoder-only exclude each other")
     if decoder_only:
         if resume is None and init_from is None:
             raise ValueError("--vae-decoder-only refines a trained VAE's decoder: give the VAE to refine with "
                              "--init-from DIR (DIR/vae.pt)")
         for p in model.encoder_parameters():
             p.requires_grad_(False)
+    if encoder_only:
+        # The decoder defines the latent space a trained LAP samples in; an encoder fitted to it
+        # (here: to the decoder of a shipped artifact, which carries no encoder) gives LAP its
+        # training targets in that same space.
+        if resume is None and init_from is None:
+            raise ValueError("--vae-encoder-only fits an encoder to a trained VAE's decoder: give that VAE with "
+                             "--init-from DIR (DIR/vae.pt, e.g. from lap-model unpack)")
+        encoder = {id(p) for p in model.encoder_parameters()}
+        for p in model.parameters():
+            if id(p) not in encoder:
+                p.requires_grad_(False)
     ema = copy.deepcopy(model).eval()
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=tc.lr,
                             weight_decay=tc.weight_decay)
@@ -350,7 +368,7 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
         widened = warm_start(model, init_ck["model"])
         ema.load_state_dict(model.state_dict())
         history = [{"step": 0, "warm_start": str(init_from), "from_step": init_ck["step"], "widened": widened,
-                    "decoder_only": decoder_only,
+                    "decoder_only": decoder_only, "encoder_only": encoder_only,
                     "wall_s_before": round(init_ck.get("wall_s", 0.0), 1)}]
         log(f"[{stage}] warm start from {init_from}/{stage}.pt (step {init_ck['step']}); widened {widened}")
     if resume is not None:

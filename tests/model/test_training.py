@@ -147,3 +147,61 @@ def test_vae_decoder_only_refinement_keeps_the_latent_space(shards, tmp_path):
     # the normalisation is the warm start's, not recomputed
     assert after["config"]["vae"]["traj_std"] == before["config"]["vae"]["traj_std"]
     assert after["history"][0]["decoder_only"] is True
+
+
+def test_training_goes_on_from_the_shipped_artifacts(shards, tmp_path):
+    """`lap-model unpack` turns the artifacts back into checkpoints: every weight the artifact has,
+    the training-only ones (VAE encoder, alignment head) from its training file, and an export of
+    the unpacked checkpoints plans exactly what the artifact plans."""
+    out, art, unpacked, again = tmp_path / "ck", tmp_path / "art", tmp_path / "unpacked", tmp_path / "again"
+    args = ["--config", "tiny", "--data", str(shards), "--no-progress"]
+    assert main(["train-all", *args, "--out", str(out), "--artifacts", str(art)]) == 0
+    assert main(["unpack", "--lap", str(art / "lap.pt"), "--dp", str(art / "dp.pt"), "--out", str(unpacked)]) == 0
+    for stage in ("vae", "lap", "teacher"):
+        original = torch.load(out / f"{stage}.pt", weights_only=False)["model"]
+        restored = torch.load(unpacked / f"{stage}.pt", weights_only=False)["model"]
+        assert set(original) == set(restored), stage
+        for name, value in original.items():
+            assert torch.equal(value, restored[name]), (stage, name)
+    assert main(["export", "--ckpt", str(unpacked), "--only", "lap", "--artifacts", str(again)]) == 0
+    a, b = load_planner(art / "lap.pt"), load_planner(again / "lap.pt")
+    from model_test_utils import scenes
+
+    scene = scenes(1, seed=2)[0]
+    noise = torch.randn([1, *a.metadata["noise"]["shape"][1:]])
+    np.testing.assert_allclose(a.plan(scene, noise)["trajectories"], b.plan(scene, noise)["trajectories"], atol=1e-5)
+
+
+def test_vae_encoder_only_fits_an_encoder_to_a_frozen_decoder(shards, tmp_path):
+    """An artifact without a training file (LAP before 2026-12-16) unpacks with a fresh encoder;
+    `train-vae --vae-encoder-only` fits it and leaves the decoder and statistics bit for bit."""
+    from model.export import METADATA_FILE, quiet_torchscript
+
+    out, art, unpacked, fitted = tmp_path / "ck", tmp_path / "art", tmp_path / "unpacked", tmp_path / "fitted"
+    args = ["--config", "tiny", "--data", str(shards), "--no-progress"]
+    assert main(["train-all", *args, "--out", str(out), "--artifacts", str(art)]) == 0
+    bare = tmp_path / "bare.pt"  # the same artifact without its training file
+    files = {METADATA_FILE: ""}
+    with quiet_torchscript():
+        module = torch.jit.load(str(art / "lap.pt"), _extra_files=files)
+        torch.jit.save(module, str(bare), _extra_files=files)
+    assert main(["unpack", "--lap", str(bare), "--dp", "", "--out", str(unpacked)]) == 0
+    assert not (unpacked / "teacher.pt").exists()
+    with pytest.raises(ValueError, match="--init-from"):
+        main(["train-vae", *args, "--out", str(tmp_path / "cold"), "--steps", "2", "--vae-encoder-only"])
+    assert main(["train-vae", *args, "--out", str(fitted), "--steps", "6", "--lr", "1e-2",
+                 "--init-from", str(unpacked), "--vae-encoder-only"]) == 0
+    trained = torch.load(out / "vae.pt", weights_only=False)["model"]
+    start = torch.load(unpacked / "vae.pt", weights_only=False)
+    after = torch.load(fitted / "vae.pt", weights_only=False)
+    from model.export import VAE_ENCODER_PREFIXES
+
+    encoder = [n for n in after["model"] if n.startswith(VAE_ENCODER_PREFIXES)]
+    assert {"inp.weight", "queries", "to_stats.bias"} <= set(encoder) and "out.weight" not in encoder
+    for name, value in after["model"].items():
+        if name in encoder:
+            assert not torch.equal(value, trained[name]), name  # a fresh encoder, not the trained one
+        else:
+            assert torch.equal(value, trained[name]), name  # decoder and statistics: the artifact's
+    assert not torch.equal(after["model"]["to_stats.weight"], start["model"]["to_stats.weight"])  # fitted
+    assert after["history"][0]["encoder_only"] is True
