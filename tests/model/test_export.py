@@ -162,7 +162,7 @@ def test_export_from_artifact_needs_no_checkpoint(artifacts, tmp_path):
 
     assert main(["export", "--from-artifact", str(artifacts["dp"]), "--artifacts", str(tmp_path)]) == 0
     assert main(["export", "--from-artifact", str(artifacts["lap_o1s2"]), "--lap-order", "2", "--lap-steps", "3",
-                 "--proposals", "4", "--lap-name", "lap-o2s3", "--artifacts", str(tmp_path)]) == 0
+                 "--proposals", "4", "--lap-temperature", "0.5", "--lap-name", "lap-o2s3", "--artifacts", str(tmp_path)]) == 0
     dp_old, dp_new = load_planner(artifacts["dp"]), load_planner(tmp_path / "dp.pt")
     for key, value in dp_old.module.state_dict().items():
         assert torch.equal(value, dp_new.module.state_dict()[key]), key
@@ -175,3 +175,4 @@ def test_export_from_artifact_needs_no_checkpoint(artifacts, tmp_path):
     assert variant.num_proposals == 4 and variant.plan(scene)["trajectories"].shape[0] == 4
     assert variant.metadata["validation"] == {"loss": 1.0}
     assert variant.metadata["derived_from"]["file"] == "lap_o1s2.pt"
+    assert variant.module.temperature == 0.5 and variant.metadata["config"]["lap"]["temperature"] == 0.5
