@@ -121,6 +121,12 @@ def _components(config: dict, clock, bus, plan, map_context):
     return inputs, stream, watchdog, loop
 
 
+def _receive_counters(bus) -> dict:
+    """What the bus client filtered before parsing (FilteringSocketcandBus), when it counts."""
+    names = ("frames_accepted", "frames_filtered", "malformed", "server_errors")
+    return {"client": type(bus).__name__, **{n: getattr(bus, n) for n in names if hasattr(bus, n)}}
+
+
 def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream, **more) -> dict:
     return {"inputs": {"frames": inputs.frames, "e2e": inputs.decoder.summary(),
                        "rejected_out_of_range": inputs.rejected_out_of_range,
@@ -257,7 +263,7 @@ def run(args) -> int:
                 print(f"\r{watchdog.console_line()} state {loop.state}{note}   ", end="", flush=True)
                 next_console = now + 1.0
             if now >= next_report:
-                watchdog.write_report(report_dir, _report_extra(loop, inputs, stream))
+                watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, bus_receive=_receive_counters(bus)))
                 next_report = now + config["runtime"]["report_every_s"]
     finally:
         stream.stop(disengage=True)
@@ -267,7 +273,7 @@ def run(args) -> int:
             notifier.stop()
         bus.shutdown()
         path = watchdog.write_report(report_dir, _report_extra(
-            loop, inputs, stream, skipped_deadlines=scheduler.skipped_total))
+            loop, inputs, stream, skipped_deadlines=scheduler.skipped_total, bus_receive=_receive_counters(bus)))
         print(f"\nlap-vehicle: {len(watchdog.records)} cycles, {watchdog.deadline_misses} deadline "
               f"misses, {watchdog.rejected_plans} rejected plans; report in {path.parent}/report.html", flush=True)
     return 0

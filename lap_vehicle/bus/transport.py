@@ -19,6 +19,8 @@ from urllib.parse import urlsplit
 
 import can
 
+from .socketcand_client import FilteringSocketcandBus
+
 DEFAULT_HUB_PORT = 29536
 _SOCKETCAN_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_.-]{0,14}$")  # IFNAMSIZ is 16 incl. NUL
 
@@ -121,6 +123,9 @@ def _open_socketcand(spec: BusSpec, connect_timeout_s: float = 2.0, **kwargs) ->
     # The client logs a WARNING for every partial TCP read, which is normal at any real rate.
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
     try:
+        if kwargs.get("can_filters"):
+            # Filters before parsing, as kernel filters do on SocketCAN (socketcand_client.py).
+            return FilteringSocketcandBus(spec.channel, spec.host, spec.port, **kwargs)
         return can.Bus(interface="socketcand", channel=spec.channel, host=spec.host,
                        port=spec.port, tcp_tune=True, **kwargs)
     except (OSError, can.CanError) as exc:

@@ -289,14 +289,12 @@ def test_sensor_dropout_one_second(tmp_path, bus_spec):
 
 
 @needs_stack
-@pytest.mark.xfail(strict=False, reason=(
-    "known limitation: passes on an idle machine, fails when other processes load the CPU: at the "
-    "hub's maximum rate (~130k frames/s) python-can's socketcand client in lap-vehicle spends a core "
-    "parsing the flood, its inputs go stale and it disengages; needs receive filtering before Python "
-    "(hub-side per-client filters, or SocketCAN kernel filters)"))
 def test_flood_planner_holds_deadlines(bench, tmp_path):
     """Unknown IDs at the full rate of the contract's 500 kbit/s bus for 3 s while the stack
-    drives: the ECU is unaffected and the planner's watchdog shows no deadline miss."""
+    drives: the ECU is unaffected and the planner's watchdog shows no deadline miss. (An xfail
+    until 2026-12-16: python-can's socketcand client parsed every flood frame before filtering,
+    and under CPU load the planner's inputs went stale; lap_vehicle/bus/socketcand_client.py
+    filters before parsing, as kernel filters do on SocketCAN.)"""
     rate = 500_000 / 114.0  # [frames/s] 8-byte standard frames at the DBC's Baudrate (see test_bus_faults)
     scn, path = _scenario("curvy_road", tmp_path)
     _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
@@ -309,6 +307,9 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
     _engaged_throughout(r.log, _scenario_end(r.log))
     watchdog = json.loads((tmp_path / "watchdog" / "report.json").read_text())
     assert watchdog["deadline_misses"] == 0, watchdog["deadline_misses"]
+    if bench.spec.startswith("socketcand://"):  # the flood was dropped before parsing (socketcand_client.py)
+        assert watchdog["bus_receive"]["client"] == "FilteringSocketcandBus"
+        assert watchdog["bus_receive"]["frames_filtered"] >= frames, watchdog["bus_receive"]
     _fault_caused_no_collision(r.world)
 
 
