@@ -162,6 +162,8 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
 
 def export_from_artifact(src: Path, art_dir: Path, args, argv: list[str]) -> Path:
     """`lap-model export --from-artifact FILE`: model/from_artifact.py's derive_artifact."""
+    import torch
+
     from lap_vehicle.planner_artifact import load_planner
 
     from .from_artifact import derive_artifact, is_lap
@@ -174,12 +176,24 @@ def export_from_artifact(src: Path, art_dir: Path, args, argv: list[str]) -> Pat
     steps = (args.lap_steps if given("--lap-steps") else None) if lap else (args.dp_steps if given("--dp-steps") else None)
     order = args.lap_order if (lap and given("--lap-order")) else None
     proposals = args.proposals if given("--proposals") else None
+    training = None
+    if args.training_from:
+        from .export import VAE_ENCODER_PREFIXES, training_weights
+        from .train import load_stage
+
+        vae, _, _ = load_stage(Path(args.training_from), "vae")
+        decoder = {k[4:]: v for k, v in artifact.module.state_dict().items() if k.startswith("vae.")}
+        for key, value in vae.state_dict().items():  # the encoder must belong to this very decoder
+            if not key.startswith(VAE_ENCODER_PREFIXES) and key in decoder and not torch.equal(value, decoder[key]):
+                raise SystemExit(f"--training-from {args.training_from}: its VAE's {key} is not {src}'s decoder; "
+                                 "fit the encoder to this artifact (lap-model unpack, train-vae --vae-encoder-only)")
+        training = training_weights(vae, None)
     if out.resolve() == src.resolve():  # re-export in place: read it all before it is overwritten
         out_tmp = out.with_name(out.name + ".new")
-        derive_artifact(artifact, out_tmp, steps, order, proposals, args.note, args.lap_temperature)
+        derive_artifact(artifact, out_tmp, steps, order, proposals, args.note, args.lap_temperature, training)
         out_tmp.replace(out)
     else:
-        derive_artifact(artifact, out, steps, order, proposals, args.note, args.lap_temperature)
+        derive_artifact(artifact, out, steps, order, proposals, args.note, args.lap_temperature, training)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) from {src}")
     return out
 
@@ -205,6 +219,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="re-script a shipped artifact's weights (no checkpoints needed) with the current sampler "
                         "code; for LAP with --lap-order/--lap-steps/--proposals when given. Writes --lap-name or "
                         "--dp-name (after the artifact's planner) into --artifacts")
+    p.add_argument("--training-from", default=None, metavar="DIR",
+                   help="with --from-artifact (LAP): store DIR/vae.pt's encoder as the artifact's training-only "
+                        "weights (an encoder fitted with train-vae --vae-encoder-only to this artifact's decoder)")
     _export_args(p)
     p = sub.add_parser("unpack", help="checkpoints (vae.pt, lap.pt, teacher.pt) from shipped artifacts, for --init-from")
     p.add_argument("--lap", default=str(REPO / "model" / "artifacts" / "lap.pt"), help="LAP artifact")

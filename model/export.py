@@ -39,12 +39,14 @@ TRAINING_FILE = "training_weights.pt"
 VAE_ENCODER_PREFIXES = ("inp.", "pos", "queries", "enc.", "enc_norm.", "to_stats.")
 
 
-def training_weights(vae: TrajectoryVAE, lap: LatentPlanner) -> bytes:
-    """The bytes of TRAINING_FILE for a LAP artifact."""
-    enc = {k: v.detach().cpu().clone() for k, v in vae.state_dict().items() if k.startswith(VAE_ENCODER_PREFIXES)}
-    proj = {k: v.detach().cpu().clone() for k, v in lap.proj.state_dict().items()}
+def training_weights(vae: TrajectoryVAE, lap: Optional[LatentPlanner]) -> bytes:
+    """The bytes of TRAINING_FILE for a LAP artifact (without `lap`: the encoder only)."""
+    weights = {"vae_encoder": {k: v.detach().cpu().clone() for k, v in vae.state_dict().items()
+                               if k.startswith(VAE_ENCODER_PREFIXES)}}
+    if lap is not None:
+        weights["lap_proj"] = {k: v.detach().cpu().clone() for k, v in lap.proj.state_dict().items()}
     buf = io.BytesIO()
-    torch.save({"vae_encoder": enc, "lap_proj": proj}, buf)
+    torch.save(weights, buf)
     return buf.getvalue()
 
 

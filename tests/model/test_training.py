@@ -205,3 +205,15 @@ def test_vae_encoder_only_fits_an_encoder_to_a_frozen_decoder(shards, tmp_path):
             assert torch.equal(value, trained[name]), name  # decoder and statistics: the artifact's
     assert not torch.equal(after["model"]["to_stats.weight"], start["model"]["to_stats.weight"])  # fitted
     assert after["history"][0]["encoder_only"] is True
+    # The fitted encoder goes into the artifact (export --from-artifact --training-from), and a
+    # later unpack gives it back; an encoder of another decoder is refused.
+    shipped = tmp_path / "with_encoder"
+    assert main(["export", "--from-artifact", str(bare), "--training-from", str(fitted), "--lap-name", "lap",
+                 "--artifacts", str(shipped)]) == 0
+    assert main(["unpack", "--lap", str(shipped / "lap.pt"), "--dp", "", "--out", str(tmp_path / "again")]) == 0
+    again = torch.load(tmp_path / "again" / "vae.pt", weights_only=False)["model"]
+    assert all(torch.equal(again[k], after["model"][k]) for k in after["model"])
+    other = tmp_path / "other"
+    assert main(["train-vae", *args, "--out", str(other), "--steps", "2"]) == 0  # its own decoder
+    with pytest.raises(SystemExit, match="not .*decoder"):
+        main(["export", "--from-artifact", str(bare), "--training-from", str(other), "--artifacts", str(tmp_path / "x")])
