@@ -170,6 +170,23 @@ def test_training_goes_on_from_the_shipped_artifacts(shards, tmp_path):
     scene = scenes(1, seed=2)[0]
     noise = torch.randn([1, *a.metadata["noise"]["shape"][1:]])
     np.testing.assert_allclose(a.plan(scene, noise)["trajectories"], b.plan(scene, noise)["trajectories"], atol=1e-5)
+    # LAP trains on from there. An encoder other than the one LAP was trained with (here: its
+    # posterior means doubled) would re-measure the latent scale; --keep-latent-std keeps LAP's.
+    scales = {}
+    for keep in (True, False):
+        on = tmp_path / f"on-{keep}"
+        on.mkdir()
+        (on / "teacher.pt").write_bytes((unpacked / "teacher.pt").read_bytes())
+        vae_ck = torch.load(unpacked / "vae.pt", weights_only=False)
+        for key in ("to_stats.weight", "to_stats.bias"):
+            vae_ck["model"][key] = vae_ck["model"][key] * 2.0
+        torch.save(vae_ck, on / "vae.pt")
+        flag = ["--keep-latent-std"] if keep else []
+        assert main(["train", *args, "--out", str(on), "--init-from", str(unpacked), *flag, "--steps", "2"]) == 0
+        warm = torch.load(on / "lap.pt", weights_only=False)
+        assert warm["history"][0]["warm_start"] == str(unpacked)
+        scales[keep] = warm["config"]["lap"]["latent_std"]
+    assert scales[True] == a.metadata["config"]["lap"]["latent_std"] != scales[False]
 
 
 def test_vae_encoder_only_fits_an_encoder_to_a_frozen_decoder(shards, tmp_path):
