@@ -32,7 +32,8 @@ class TrainConfig:
     teacher_steps: int = 0
     lap_steps: int = 0
     # "bf16": matmuls under torch.autocast in bfloat16 (weights, optimiser and losses stay fp32).
-    # 1.38x faster teacher steps on this machine's avx512_bf16 CPU (docs/performance.md); off for
+    # 1.38x faster teacher steps on an avx512_bf16 CPU (docs/performance.md), but several times
+    # slower on a CPU without bf16 instructions (AVX2 only; train_stage warns there); off for
     # the VAE by default, whose 0.2 m target is finer than bf16's 3 significant digits.
     amp: str = ""
     # Share of the moving training samples whose ego starts from a perturbed state and recovers to

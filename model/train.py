@@ -84,6 +84,16 @@ def ema_update(ema: nn.Module, model: nn.Module, step: int, decay: float) -> Non
         be.copy_(bm)
 
 
+def cpu_has_bf16() -> bool:
+    """Whether this CPU computes bfloat16 matmuls natively (AVX512-BF16 or AMX). Without them torch
+    emulates bf16, and autocast makes training several times slower instead of faster (an AVX2-only
+    EPYC here: more than 4 s per LAP step against about 1 s in fp32). Private torch probes: when
+    they are missing, assume yes and stay quiet."""
+    probes = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    probes = [p for p in probes if p is not None]
+    return not probes or any(p() for p in probes)
+
+
 def atomic_save(obj, path: Path) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(obj, tmp)
@@ -292,6 +302,9 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
     tc = copy.deepcopy(tc)
     tc.steps = total
     torch.set_num_threads(tc.num_threads)
+    if tc.amp == "bf16" and device.startswith("cpu") and not cpu_has_bf16():
+        log("warning: --amp bf16 on a CPU without bf16 instructions (no AVX512-BF16, no AMX): torch emulates "
+            "bfloat16 here, so training runs several times slower than in fp32; leave out --amp")
     torch.manual_seed(tc.seed + rank)
     np.random.seed(tc.seed + rank)
     out_dir.mkdir(parents=True, exist_ok=True)

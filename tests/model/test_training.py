@@ -98,6 +98,20 @@ def test_bf16_autocast_training_keeps_fp32_weights_and_finite_losses(shards, tmp
     assert lap["step"] == 4 and all(np.isfinite([h["train_loss"] for h in lap["history"]]))
 
 
+def test_bf16_on_a_cpu_without_bf16_instructions_warns(shards, tmp_path, monkeypatch, capsys):
+    """Emulated bf16 made LAP steps 4x slower than fp32 on an AVX2-only CPU: say so up front."""
+    import model.train
+
+    args = ["--config", "tiny", "--data", str(shards), "--no-progress", "--steps", "2"]
+    monkeypatch.setattr(model.train, "cpu_has_bf16", lambda: False)
+    assert main(["train-teacher", *args, "--out", str(tmp_path / "a"), "--amp", "bf16"]) == 0
+    assert "without bf16 instructions" in capsys.readouterr().out
+    assert main(["train-teacher", *args, "--out", str(tmp_path / "b")]) == 0  # fp32: nothing to say
+    monkeypatch.setattr(model.train, "cpu_has_bf16", lambda: True)
+    assert main(["train-teacher", *args, "--out", str(tmp_path / "c"), "--amp", "bf16"]) == 0
+    assert "without bf16 instructions" not in capsys.readouterr().out
+
+
 def test_state_perturbation_trains_every_stage(shards, tmp_path, monkeypatch):
     """The VAE included: LAP learns the latents of the perturbed targets, so the VAE must have seen
     them (one that had not reconstructed them 3x worse and biased LAP's plans)."""
