@@ -131,14 +131,17 @@ class Node:
 
     def finish(self) -> None:
         time.sleep(0.2)  # let the last frames leave the socket before it closes
+        # The counts first: they are final once sending stopped, and a close that hangs past the
+        # bench's stop timeout (seen once in CI: a flood node whose python-can Notifier did not
+        # stop within 5 s, so it was killed before it wrote them) must not lose them.
+        with open(self.args.out, "w") as handle:
+            json.dump({"sent": {str(k): v for k, v in self.sent.items()}, "events": self.events,
+                       "received": self.listen.received}, handle)
         for close in self.closers:
             close()
         self.close_bus()
         if self.raw is not None:
             self.raw.close()
-        with open(self.args.out, "w") as handle:
-            json.dump({"sent": {str(k): v for k, v in self.sent.items()}, "events": self.events,
-                       "received": self.listen.received}, handle)
 
 
 def run_planner(node: Node) -> None:
