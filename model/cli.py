@@ -162,11 +162,9 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
 
 def export_from_artifact(src: Path, art_dir: Path, args, argv: list[str]) -> Path:
     """`lap-model export --from-artifact FILE`: model/from_artifact.py's derive_artifact."""
-    import torch
-
     from lap_vehicle.planner_artifact import load_planner
 
-    from .from_artifact import derive_artifact, is_lap
+    from .from_artifact import derive_artifact, encoder_weights, is_lap
 
     artifact = load_planner(src)
     given = lambda flag: any(a == flag or a.startswith(flag + "=") for a in argv)  # noqa: E731
@@ -178,16 +176,13 @@ def export_from_artifact(src: Path, art_dir: Path, args, argv: list[str]) -> Pat
     proposals = args.proposals if given("--proposals") else None
     training = None
     if args.training_from:
-        from .export import VAE_ENCODER_PREFIXES, training_weights
         from .train import load_stage
 
         vae, _, _ = load_stage(Path(args.training_from), "vae")
-        decoder = {k[4:]: v for k, v in artifact.module.state_dict().items() if k.startswith("vae.")}
-        for key, value in vae.state_dict().items():  # the encoder must belong to this very decoder
-            if not key.startswith(VAE_ENCODER_PREFIXES) and key in decoder and not torch.equal(value, decoder[key]):
-                raise SystemExit(f"--training-from {args.training_from}: its VAE's {key} is not {src}'s decoder; "
-                                 "fit the encoder to this artifact (lap-model unpack, train-vae --vae-encoder-only)")
-        training = training_weights(vae, None)
+        try:
+            training = encoder_weights(artifact, vae)
+        except ValueError as exc:
+            raise SystemExit(f"--training-from {args.training_from}: {exc}") from exc
     if out.resolve() == src.resolve():  # re-export in place: read it all before it is overwritten
         out_tmp = out.with_name(out.name + ".new")
         derive_artifact(artifact, out_tmp, steps, order, proposals, args.note, args.lap_temperature, training)

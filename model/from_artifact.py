@@ -27,14 +27,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .configs import config_from_dict
+from .configs import config_from_dict, config_to_dict
 from .dpm_solver import DPMSolver
-from .configs import config_to_dict
 from .export import (TRAINING_FILE, VAE_ENCODER_PREFIXES, LAPSampler, WaypointSampler, build_metadata, noise_shape,
-                     quiet_torchscript, save_artifact)
+                     quiet_torchscript, save_artifact, training_weights)
 from .lap import LatentPlanner
 from .vae import TrajectoryVAE
 from .waypoint_planner import WaypointPlanner
+
+
+def _sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def is_lap(artifact) -> bool:
@@ -103,8 +106,7 @@ def derive_artifact(artifact, out_path: Path, steps: int | None = None, order: i
     new = build_metadata(meta.get("planner", "lap"), module, config, meta.get("data_fingerprint", ""),
                          meta.get("validation", {}), meta.get("training", {}))
     new["note"] = note or f"re-scripted from {Path(artifact.path).name} (same weights; {what}). {meta.get('note', '')}"
-    digest = hashlib.sha256(Path(artifact.path).read_bytes()).hexdigest()
-    new["derived_from"] = {"file": Path(artifact.path).name, "sha256": digest}
+    new["derived_from"] = {"file": Path(artifact.path).name, "sha256": _sha256(artifact.path)}
     return save_artifact(module, out_path, new, training if training is not None else read_training_weights(artifact.path))
 
 
@@ -129,7 +131,7 @@ def read_training_weights(path: str | Path) -> bytes | None:
 def _checkpoint(stage: str, config: dict, state: dict, artifact, stage_meta: str, note: str) -> dict:
     meta = artifact.metadata
     trained = meta.get("training", {}).get(stage_meta, {})
-    digest = hashlib.sha256(Path(artifact.path).read_bytes()).hexdigest()
+    digest = _sha256(artifact.path)
     return {"stage": stage, "config": config, "model": state, "step": int(trained.get("steps", 0)),
             "metrics": meta.get("validation", {}).get(stage_meta, {}),
             "history": [{"step": int(trained.get("steps", 0)), "unpacked_from": Path(artifact.path).name,
@@ -197,12 +199,24 @@ def unpack(lap_artifact, dp_artifact, out_dir: Path) -> dict:
     if dp_artifact is not None:
         dp_cfg = config_from_dict(dp_artifact.metadata["config"])
         teacher = WaypointPlanner(dp_cfg.teacher)
-        teacher.load_state_dict(_prefixed(dp_artifact.module.state_dict(), "planner."), strict=False)
-        t_state = teacher.state_dict()
-        missing = set(t_state) - set(_prefixed(dp_artifact.module.state_dict(), "planner."))
+        weights = _prefixed(dp_artifact.module.state_dict(), "planner.")
+        missing = set(teacher.state_dict()) - set(weights)
         if missing:
             raise RuntimeError(f"{dp_artifact.path}: teacher tensors {sorted(missing)[:4]} are missing")
+        teacher.load_state_dict({k: v for k, v in weights.items() if k in teacher.state_dict()})
+        t_state = teacher.state_dict()
         report["teacher"] = f"the waypoint baseline of {Path(dp_artifact.path).name}"
         torch.save(_checkpoint("teacher", config_to_dict(dp_cfg), t_state, dp_artifact, "teacher", report["teacher"]),
                    out_dir / "teacher.pt")
     return report
+
+
+def encoder_weights(artifact, vae: TrajectoryVAE) -> bytes:
+    """TRAINING_FILE bytes holding `vae`'s encoder for a LAP artifact; refused when `vae` was fitted
+    to another decoder than the artifact's (its latents would mean something else)."""
+    decoder = _prefixed(artifact.module.state_dict(), "vae.")
+    for key, value in vae.state_dict().items():
+        if not key.startswith(VAE_ENCODER_PREFIXES) and key in decoder and not torch.equal(value, decoder[key]):
+            raise ValueError(f"its VAE's {key} is not {artifact.path}'s decoder; fit the encoder to this artifact "
+                             "(lap-model unpack, train-vae --vae-encoder-only)")
+    return training_weights(vae, None)
