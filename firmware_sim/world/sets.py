@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 
 from .generator import GENERATOR_VERSION, SCENARIO_TYPES, generate
-from .scenario import Scenario, load_scenario, save_scenario
+from .scenario import Scenario, load_scenario, save_scenario, scenario_from_dict, scenario_to_dict
 
 SEED_BASE = {"train": 0, "val": 1_000_000, "test": 2_000_000, "ci50": 3_000_000, "smoke": 4_000_000}
 
@@ -56,7 +56,10 @@ def scenario_for(spec: tuple[str, int, float], cache: Path | None) -> Scenario:
         f = cache / f"{t}-{seed}-{int(dur * 10)}.json.gz"
         if f.exists():
             return load_scenario(f)
-    scn = generate(t, seed, duration=dur)
+    # The file format rounds positions to mm and headings to 1e-4 rad; a closed loop amplifies that
+    # into different scores (a LAP run on test30 moved by 0.03 CLS). So a set's scenario is always
+    # the round-tripped one: a cold cache, a warm cache and no cache give the same bits.
+    scn = scenario_from_dict(scenario_to_dict(generate(t, seed, duration=dur)))
     if cache is not None:
         try:
             cache.mkdir(parents=True, exist_ok=True)
