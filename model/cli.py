@@ -223,8 +223,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dp", default=str(REPO / "model" / "artifacts" / "dp.pt"),
                    help="waypoint-baseline artifact: the alignment teacher ('' for none)")
     p.add_argument("--out", required=True, help="checkpoint directory to write")
+    p = sub.add_parser("validate", help="re-measure DIR/lap.pt's validation metrics with the VAE now in DIR "
+                                        "(after a decoder refinement), before export")
+    p.add_argument("--ckpt", required=True, help="directory with lap.pt, vae.pt (and teacher.pt)")
+    p.add_argument("--val-data", required=True, help="validation shards")
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
     sub.add_parser("results", help="model/RESULTS.md from a real closed-loop run (lap-model results --help)")
     args = ap.parse_args(argv)
+
+    if args.cmd == "validate":
+        import torch
+
+        from .train import revalidate
+
+        torch.set_num_threads(args.threads)
+        try:
+            metrics = revalidate(Path(args.ckpt), Path(args.val_data))
+        except (ValueError, FileNotFoundError) as exc:
+            raise SystemExit(f"lap-model validate: {exc}") from exc
+        print(json.dumps({k: round(float(v), 4) for k, v in metrics.items()}))
+        print(f"wrote the metrics into {Path(args.ckpt) / 'lap.pt'}")
+        return 0
 
     if args.cmd == "unpack":
         from lap_vehicle.planner_artifact import load_planner

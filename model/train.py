@@ -8,6 +8,7 @@ Checkpoints: <out>/<stage>.ckpt (resumable: model, EMA, optimiser, step, RNG, co
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import math
 import os
@@ -275,6 +276,37 @@ def trajectory_stats(loader_iter, n_batches: int, frame: str = "ego", per_step: 
         return x.mean(0).tolist(), x.std(0).clamp(min=1e-3).tolist()
     floor = torch.tensor(PER_STEP_STD_FLOOR)
     return x.mean(0).tolist(), torch.maximum(x.std(0), floor).tolist()
+
+
+def revalidate(ckpt_dir: str | Path, val_dir: str | Path, device: str = "cpu") -> dict:
+    """Re-measure a finished LAP stage (ckpt_dir/lap.pt) against the VAE and teacher now beside it,
+    and store the metrics in lap.pt.
+
+    A decoder refined with `train-vae --vae-decoder-only` keeps LAP's latent space, so the LAP
+    network needs no retraining; but its plans decode differently, and the metrics it was
+    validated with (the sampled plans' ego ADE, which gates the driving HIL tests) describe the
+    old decoder. Export writes lap.pt's metrics into the artifact, so they must be re-measured
+    first. Same batches and seeds as training's validation: with an unchanged VAE the stored
+    metrics come back exactly."""
+    ckpt_dir = Path(ckpt_dir)
+    lap, cfg, ck = load_stage(ckpt_dir, "lap", device)
+    vae, vae_cfg, _ = load_stage(ckpt_dir, "vae", device)
+    if config_to_dict(vae_cfg)["vae"] != ck["config"]["vae"]:
+        raise ValueError(f"{ckpt_dir}/vae.pt has another VAE config (frame, normalisation or size) than the one "
+                         f"{ckpt_dir}/lap.pt was trained with: its latents are not LAP's; refine a decoder with "
+                         "train-vae --init-from <LAP's VAE> --vae-decoder-only")
+    teacher = load_stage(ckpt_dir, "teacher", device)[0] if (ckpt_dir / "teacher.pt").exists() else None
+    aux = LatentTargets(vae, teacher, cfg.lap.latent_std, device)
+    val_batches = ShardLoader(val_dir, cfg.train.batch_size, "all").fixed_batches(cfg.train.val_batches)
+    if not val_batches:
+        raise ValueError(f"{val_dir}: no validation samples")
+    metrics = validate("lap", lap, val_batches, device, aux, sample=True)
+    vae_sha = hashlib.sha256((ckpt_dir / "vae.pt").read_bytes()).hexdigest()
+    ck["metrics"] = metrics
+    ck["history"] = list(ck.get("history", [])) + [
+        {"step": ck["step"], "revalidated": {"vae_sha256": vae_sha, "val_data": str(val_dir)}, "wall_s": 0.0, **metrics}]
+    atomic_save(ck, ckpt_dir / "lap.pt")
+    return metrics
 
 
 @torch.no_grad()

@@ -248,3 +248,29 @@ def test_vae_encoder_only_fits_an_encoder_to_a_frozen_decoder(shards, tmp_path):
     assert main(["train-vae", *args, "--out", str(other), "--steps", "2"]) == 0  # its own decoder
     with pytest.raises(SystemExit, match="not .*decoder"):
         main(["export", "--from-artifact", str(bare), "--training-from", str(other), "--artifacts", str(tmp_path / "x")])
+
+
+def test_validate_re_measures_lap_with_the_vae_beside_it(shards, tmp_path):
+    out = tmp_path / "ck"
+    args = ["--config", "tiny", "--data", str(shards), "--val-data", str(shards), "--out", str(out), "--no-progress"]
+    for stage in ("train-vae", "train-teacher", "train"):
+        assert main([stage, *args]) == 0
+    trained = torch.load(out / "lap.pt", weights_only=False)["metrics"]
+    assert "sample_ego_ade_m" in trained
+    # the same VAE: the metrics training stored come back exactly
+    assert main(["validate", "--ckpt", str(out), "--val-data", str(shards)]) == 0
+    again = torch.load(out / "lap.pt", weights_only=False)
+    assert again["metrics"] == trained and again["history"][-1]["revalidated"]["val_data"] == str(shards)
+    # a changed decoder (as a refinement leaves it): the sampled plans' metrics move, and lap.pt says so
+    vae = torch.load(out / "vae.pt", weights_only=False)
+    vae["model"]["out.weight"] = vae["model"]["out.weight"] * 1.5
+    torch.save(vae, out / "vae.pt")
+    assert main(["validate", "--ckpt", str(out), "--val-data", str(shards)]) == 0
+    moved = torch.load(out / "lap.pt", weights_only=False)
+    assert moved["metrics"]["sample_ego_ade_m"] != trained["sample_ego_ade_m"]
+    assert moved["history"][-1]["revalidated"]["vae_sha256"] != again["history"][-1]["revalidated"]["vae_sha256"]
+    # a VAE in another frame is another latent space: refused, naming the fix
+    vae["config"]["vae"]["frame"] = {"agent": "ego", "ego": "agent"}[vae["config"]["vae"]["frame"]]
+    torch.save(vae, out / "vae.pt")
+    with pytest.raises(SystemExit, match="another VAE config.*--vae-decoder-only"):
+        main(["validate", "--ckpt", str(out), "--val-data", str(shards)])
