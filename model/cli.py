@@ -70,6 +70,9 @@ def _export_args(p: argparse.ArgumentParser) -> None:
                    help="agent slots LAP decodes to waypoints (1 = the ego, what the runtime drives; 0 = all 1+M)")
     p.add_argument("--lap-temperature", type=float, default=None,
                    help="LAP's initial noise scale at sampling (default: the config's, 1.0)")
+    p.add_argument("--lap-cfg-scale", type=float, default=None,
+                   help="LAP's classifier-free guidance weight omega (default: the config's, 1.0 = the route-"
+                        "conditioned branch only; omega != 1 also runs the unconditional branch, twice the DiT)")
     p.add_argument("--dp-steps", type=int, default=10)
     p.add_argument("--dp-name", default="dp")
     p.add_argument("--only", choices=("lap", "dp"), default=None)
@@ -122,7 +125,8 @@ def _train(stage: str, args) -> dict:
 
 def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2, lap_order: int = 1,
            lap_name: str = "lap", dp_steps: int = 10, dp_name: str = "dp", only: str | None = None,
-           note: str = "", lap_decode: int = 1, lap_temperature: float | None = None) -> list[Path]:
+           note: str = "", lap_decode: int = 1, lap_temperature: float | None = None,
+           lap_cfg_scale: float | None = None) -> list[Path]:
     from .dpm_solver import DPMSolver
     from .export import LAPSampler, WaypointSampler, build_metadata, save_artifact, training_weights
     from .train import load_stage
@@ -142,6 +146,8 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
         config = copy.deepcopy(lap_ck["config"])
         if lap_temperature is not None:
             config["lap"]["temperature"] = lap_cfg.lap.temperature = float(lap_temperature)
+        if lap_cfg_scale is not None:
+            config["lap"]["cfg_scale"] = lap_cfg.lap.cfg_scale = float(lap_cfg_scale)
         mod = LAPSampler(lap, vae, solver, proposals, lap_cfg.lap.cfg_scale, lap_cfg.lap.temperature, lap_decode)
         meta = build_metadata("lap", mod, config, lap_ck["data_fingerprint"],
                               {"vae": vae_ck.get("metrics", {}), "lap": lap_ck.get("metrics", {})}, trained(vae_ck, lap_ck))
@@ -183,12 +189,15 @@ def export_from_artifact(src: Path, art_dir: Path, args, argv: list[str]) -> Pat
             training = encoder_weights(artifact, vae)
         except ValueError as exc:
             raise SystemExit(f"--training-from {args.training_from}: {exc}") from exc
-    if out.resolve() == src.resolve():  # re-export in place: read it all before it is overwritten
-        out_tmp = out.with_name(out.name + ".new")
-        derive_artifact(artifact, out_tmp, steps, order, proposals, args.note, args.lap_temperature, training)
-        out_tmp.replace(out)
-    else:
-        derive_artifact(artifact, out, steps, order, proposals, args.note, args.lap_temperature, training)
+    # re-export in place: read it all before it is overwritten
+    target = out.with_name(out.name + ".new") if out.resolve() == src.resolve() else out
+    try:
+        derive_artifact(artifact, target, steps, order, proposals, args.note, args.lap_temperature, training,
+                        args.lap_cfg_scale)
+    except ValueError as exc:
+        raise SystemExit(f"lap-model export --from-artifact {src}: {exc}") from exc
+    if target != out:
+        target.replace(out)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) from {src}")
     return out
 
@@ -260,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "export":
         ck = Path(args.ckpt) if args.ckpt else DEFAULT_OUT / args.config
         export(ck, Path(args.art_out), args.proposals, args.lap_steps, args.lap_order, args.lap_name, args.dp_steps,
-               args.dp_name, args.only, args.note, args.lap_decode, args.lap_temperature)
+               args.dp_name, args.only, args.note, args.lap_decode, args.lap_temperature, args.lap_cfg_scale)
         return 0
     stage = {"train-vae": "vae", "train-teacher": "teacher", "train": "lap"}.get(args.cmd)
     if stage:
@@ -271,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     if int(os.environ.get("RANK", "0")) == 0:
         export(Path(args.ckpt) if args.ckpt else _out(args), Path(args.art_out), args.proposals, args.lap_steps,
                args.lap_order, args.lap_name, args.dp_steps, args.dp_name, args.only, args.note, args.lap_decode,
-               args.lap_temperature)
+               args.lap_temperature, args.lap_cfg_scale)
     return 0
 
 

@@ -82,10 +82,11 @@ def load_weights(module: torch.nn.Module, artifact) -> torch.nn.Module:
 
 def derive_artifact(artifact, out_path: Path, steps: int | None = None, order: int | None = None,
                     proposals: int | None = None, note: str = "", temperature: float | None = None,
-                    training: bytes | None = None) -> Path:
+                    training: bytes | None = None, cfg_scale: float | None = None) -> Path:
     """Script the artifact's weights with the current sampler code (and, for LAP, another solver,
-    K or temperature) and save it with the artifact's metadata (validation and training history
-    kept; the config records a changed temperature, so a rebuild of the result keeps it)."""
+    K, temperature or guidance weight) and save it with the artifact's metadata (validation and
+    training history kept; the config records a changed temperature or guidance weight, so a
+    rebuild of the result keeps it)."""
     meta = artifact.metadata
     sampler = meta["sampler"]
     proposals = proposals or artifact.num_proposals
@@ -94,11 +95,16 @@ def derive_artifact(artifact, out_path: Path, steps: int | None = None, order: i
         steps, order = steps or int(sampler["steps"]), order or int(sampler["order"])
         if temperature is not None:
             config["lap"]["temperature"] = float(temperature)
+        if cfg_scale is not None:
+            config["lap"]["cfg_scale"] = float(cfg_scale)
         module = rebuild_lap(artifact, steps, order, proposals, config)
-        what = f"DPM-Solver order {order}, {steps} step(s), K = {proposals}, temperature {module.temperature:g}"
+        what = (f"DPM-Solver order {order}, {steps} step(s), K = {proposals}, temperature {module.temperature:g}, "
+                f"guidance {module.cfg_scale:g}")
     else:
         if temperature is not None:
             raise ValueError("--lap-temperature is LAP's; the baseline's noise scale is its config's noise_scale")
+        if cfg_scale is not None:
+            raise ValueError("--lap-cfg-scale is LAP's; the waypoint baseline has no guidance")
         if order not in (None, 2):
             raise ValueError("the waypoint baseline samples with DPM-Solver++(2M) only (order 2)")
         module = rebuild_dp(artifact, steps, proposals)

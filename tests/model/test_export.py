@@ -176,3 +176,14 @@ def test_export_from_artifact_needs_no_checkpoint(artifacts, tmp_path):
     assert variant.metadata["validation"] == {"loss": 1.0}
     assert variant.metadata["derived_from"]["file"] == "lap_o1s2.pt"
     assert variant.module.temperature == 0.5 and variant.metadata["config"]["lap"]["temperature"] == 0.5
+    # classifier-free guidance: omega = 1 is the conditional branch alone; another omega moves the plans
+    base = load_planner(artifacts["lap_o1s2"])
+    assert base.module.cfg_scale == 1.0
+    assert main(["export", "--from-artifact", str(artifacts["lap_o1s2"]), "--lap-cfg-scale", "3",
+                 "--lap-name", "lap-cfg3", "--artifacts", str(tmp_path)]) == 0
+    guided = load_planner(tmp_path / "lap-cfg3.pt")
+    assert guided.module.cfg_scale == 3.0 and guided.metadata["config"]["lap"]["cfg_scale"] == 3.0
+    lap_noise = torch.randn([1, *base.metadata["noise"]["shape"][1:]])
+    assert not np.allclose(guided.plan(scene, lap_noise)["trajectories"], base.plan(scene, lap_noise)["trajectories"])
+    with pytest.raises(SystemExit):
+        main(["export", "--from-artifact", str(artifacts["dp"]), "--lap-cfg-scale", "2", "--artifacts", str(tmp_path)])
