@@ -152,7 +152,10 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
         meta = build_metadata("lap", mod, config, lap_ck["data_fingerprint"],
                               {"vae": vae_ck.get("metrics", {}), "lap": lap_ck.get("metrics", {})}, trained(vae_ck, lap_ck))
         meta["note"] = note
-        written.append(save_artifact(mod, art_dir / f"{lap_name}.pt", meta, training_weights(vae, lap)))
+        # an alignment head unpacked fresh (its artifact carried none) is random: not worth shipping
+        head_trained = not any(h.get("alignment_head") == "fresh" for h in lap_ck.get("history", []))
+        written.append(save_artifact(mod, art_dir / f"{lap_name}.pt", meta,
+                                     training_weights(vae, lap if head_trained else None)))
     if only in (None, "dp"):
         dp, dp_cfg, dp_ck = load_stage(ckpt_dir, "teacher")
         solver = DPMSolver(dp_steps, 2, multistep=True)

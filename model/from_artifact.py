@@ -134,14 +134,14 @@ def read_training_weights(path: str | Path) -> bytes | None:
     return bytes(files[TRAINING_FILE]) or None
 
 
-def _checkpoint(stage: str, config: dict, state: dict, artifact, stage_meta: str, note: str) -> dict:
+def _checkpoint(stage: str, config: dict, state: dict, artifact, stage_meta: str, note: str, **facts) -> dict:
     meta = artifact.metadata
     trained = meta.get("training", {}).get(stage_meta, {})
     digest = _sha256(artifact.path)
     return {"stage": stage, "config": config, "model": state, "step": int(trained.get("steps", 0)),
             "metrics": meta.get("validation", {}).get(stage_meta, {}),
             "history": [{"step": int(trained.get("steps", 0)), "unpacked_from": Path(artifact.path).name,
-                         "sha256": digest, "note": note}],
+                         "sha256": digest, "note": note, **facts}],
             "data_fingerprint": meta.get("data_fingerprint", ""), "wall_s": float(trained.get("wall_s", 0.0))}
 
 
@@ -199,8 +199,8 @@ def unpack(lap_artifact, dp_artifact, out_dir: Path) -> dict:
     if not {k for k in lap_keys if not k.startswith("proj.")} <= set(planner):
         raise RuntimeError(f"{lap_artifact.path}: the LAP network in it does not match its config")
     lap.load_state_dict(lap_state)
-    torch.save(_checkpoint("lap", config_to_dict(cfg), lap.state_dict(), lap_artifact, "lap", report["lap"]),
-               out_dir / "lap.pt")
+    torch.save(_checkpoint("lap", config_to_dict(cfg), lap.state_dict(), lap_artifact, "lap", report["lap"],
+                           alignment_head="artifact" if proj else "fresh"), out_dir / "lap.pt")
 
     if dp_artifact is not None:
         dp_cfg = config_from_dict(dp_artifact.metadata["config"])

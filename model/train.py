@@ -301,10 +301,14 @@ def revalidate(ckpt_dir: str | Path, val_dir: str | Path, device: str = "cpu") -
     if not val_batches:
         raise ValueError(f"{val_dir}: no validation samples")
     metrics = validate("lap", lap, val_batches, device, aux, sample=True)
-    vae_sha = hashlib.sha256((ckpt_dir / "vae.pt").read_bytes()).hexdigest()
+    record = {"vae_sha256": hashlib.sha256((ckpt_dir / "vae.pt").read_bytes()).hexdigest(), "val_data": str(val_dir)}
+    if any(h.get("alignment_head") == "fresh" for h in ck.get("history", [])):
+        # unpacked from an artifact without its training-only alignment head: the alignment
+        # term (and the loss that sums it) would measure a random projection, not the planner
+        record["not_measured"] = {"align": "alignment head untrained (unpacked without one)", "loss": "includes align"}
+        metrics = {k: v for k, v in metrics.items() if k not in record["not_measured"]}
     ck["metrics"] = metrics
-    ck["history"] = list(ck.get("history", [])) + [
-        {"step": ck["step"], "revalidated": {"vae_sha256": vae_sha, "val_data": str(val_dir)}, "wall_s": 0.0, **metrics}]
+    ck["history"] = list(ck.get("history", [])) + [{"step": ck["step"], "revalidated": record, "wall_s": 0.0, **metrics}]
     atomic_save(ck, ckpt_dir / "lap.pt")
     return metrics
 

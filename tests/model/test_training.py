@@ -171,6 +171,7 @@ def test_training_goes_on_from_the_shipped_artifacts(shards, tmp_path):
     args = ["--config", "tiny", "--data", str(shards), "--no-progress"]
     assert main(["train-all", *args, "--out", str(out), "--artifacts", str(art)]) == 0
     assert main(["unpack", "--lap", str(art / "lap.pt"), "--dp", str(art / "dp.pt"), "--out", str(unpacked)]) == 0
+    assert torch.load(unpacked / "lap.pt", weights_only=False)["history"][0]["alignment_head"] == "artifact"
     for stage in ("vae", "lap", "teacher"):
         original = torch.load(out / f"{stage}.pt", weights_only=False)["model"]
         restored = torch.load(unpacked / f"{stage}.pt", weights_only=False)["model"]
@@ -269,6 +270,22 @@ def test_validate_re_measures_lap_with_the_vae_beside_it(shards, tmp_path):
     moved = torch.load(out / "lap.pt", weights_only=False)
     assert moved["metrics"]["sample_ego_ade_m"] != trained["sample_ego_ade_m"]
     assert moved["history"][-1]["revalidated"]["vae_sha256"] != again["history"][-1]["revalidated"]["vae_sha256"]
+    # unpacked from an artifact without its alignment head: the alignment term is not measured
+    moved["history"][0]["alignment_head"] = "fresh"
+    torch.save(moved, out / "lap.pt")
+    assert main(["validate", "--ckpt", str(out), "--val-data", str(shards)]) == 0
+    fresh = torch.load(out / "lap.pt", weights_only=False)
+    assert "align" not in fresh["metrics"] and "loss" not in fresh["metrics"]
+    assert fresh["metrics"]["sample_ego_ade_m"] == moved["metrics"]["sample_ego_ade_m"]
+    assert set(fresh["history"][-1]["revalidated"]["not_measured"]) == {"align", "loss"}
+    # ... and an export ships the encoder but not that random head
+    assert main(["export", "--ckpt", str(out), "--only", "lap", "--artifacts", str(tmp_path / "art")]) == 0
+    import io
+
+    from model.from_artifact import read_training_weights
+
+    shipped = torch.load(io.BytesIO(read_training_weights(tmp_path / "art" / "lap.pt")), weights_only=True)
+    assert set(shipped) == {"vae_encoder"}
     # a VAE in another frame is another latent space: refused, naming the fix
     vae["config"]["vae"]["frame"] = {"agent": "ego", "ego": "agent"}[vae["config"]["vae"]["frame"]]
     torch.save(vae, out / "vae.pt")
