@@ -121,8 +121,13 @@ class Node:
 
     def close_bus(self) -> None:
         if self.notifier is not None:
+            # Each step in the log: a flood node was once killed at the bench's stop timeout
+            # somewhere in here (CI, 2026-12-16); the next time, its log says where.
+            self.mark("notifier_stop")
             self.notifier.stop()
+            self.mark("bus_shutdown")
             self.bus.shutdown()
+            self.mark("bus_closed")
             self.notifier = self.bus = None
 
     def idle(self) -> None:
