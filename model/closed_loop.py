@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from firmware_sim.world import planners
 from firmware_sim.world.sim import Observation, Plan, build_snapshot
 from lap_vehicle.features import LaneCache, build_features
 from lap_vehicle.planner_artifact import ArtifactError, load_planner, read_metadata
@@ -114,7 +115,7 @@ def factory(name: str):
     """Zero-argument factory for `firmware_sim.world.planners.register`."""
 
     def make() -> ArtifactPlanner:
-        return ArtifactPlanner(resolve(name))
+        return ArtifactPlanner(resolve(name), seed=planners.noise_seed())  # lap-sim eval --noise-seed
 
     make.__doc__ = f"closed-loop planner from the {name} artifact"
     return make

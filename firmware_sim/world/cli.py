@@ -47,7 +47,8 @@ def cmd_eval(a) -> int:
         n[0] += 1
         print(f"[{n[0]}] {r['id']:<34} score {r['score']:.3f}  ({r['wall_s']:.1f} s)", file=sys.stderr, flush=True)
 
-    rep = evaluate(a.set, a.planner, reactive=a.reactive, jobs=a.jobs, progress=None if a.quiet else prog)
+    rep = evaluate(a.set, a.planner, reactive=a.reactive, jobs=a.jobs, progress=None if a.quiet else prog,
+                   noise_seed=a.noise_seed)
     rep["wall_s"] = time.perf_counter() - t0
     print(table(rep))
     if a.json:
@@ -125,6 +126,9 @@ def main(argv=None) -> int:
     e.add_argument("--json", help="write the report here")
     e.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
     e.add_argument("--quiet", action="store_true")
+    e.add_argument("--noise-seed", type=int, default=None,
+                   help="learned planners: seed of each run's sampler noise (default 0, or LAP_EVAL_NOISE_SEED); "
+                        "several seeds give the spread of a score, not only its value")
     e.set_defaults(fn=cmd_eval)
 
     g = sub.add_parser("gen-set", help="write a named scenario set to a directory")

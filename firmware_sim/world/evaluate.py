@@ -18,9 +18,9 @@ FIELDS = ("score", "collision", "drivable", "direction", "making_progress", "pro
 
 
 def _work(args):
-    item, planner_name, reactive, cache = args
+    item, planner_name, reactive, cache, noise_seed = args
     scn = load_item(item, cache)
-    planner = planners.make(planner_name)
+    planner = planners.make(planner_name, noise_seed)
     t0 = time.perf_counter()
     res = run_scenario(scn, planner, reactive=reactive)
     out = dict(res.score)
@@ -28,10 +28,13 @@ def _work(args):
     return out
 
 
-def evaluate(set_name: str, planner_name: str, reactive: bool = False, jobs: int = 1, cache: Path | None = None, progress=None) -> dict:
+def evaluate(set_name: str, planner_name: str, reactive: bool = False, jobs: int = 1, cache: Path | None = None, progress=None,
+             noise_seed: int | None = None) -> dict:
+    """noise_seed: a learned planner's sampler seed in every run (None: LAP_EVAL_NOISE_SEED, else 0)."""
     items = list_set(set_name)
     cache = cache if cache is not None else default_cache()
-    args = [(it, planner_name, reactive, cache) for it in items]
+    noise_seed = planners.noise_seed() if noise_seed is None else int(noise_seed)
+    args = [(it, planner_name, reactive, cache, noise_seed) for it in items]
     results = []
     if jobs > 1 and len(args) > 1:
         ctx = mp.get_context("fork")
@@ -52,6 +55,7 @@ def evaluate(set_name: str, planner_name: str, reactive: bool = False, jobs: int
         "metric": "CLS-R" if reactive else "CLS-NR",
         "planner": planner_name,
         "set": str(set_name),
+        "noise_seed": noise_seed,
         "num_scenarios": len(results),
         "at_fault_collision_rate": float(np.mean([r["collision"] < 1 for r in results])) if results else 0.0,
         "scenarios": results,

@@ -12,6 +12,7 @@ Other packages can also expose planners through the entry-point group ``lap_sim.
 from __future__ import annotations
 
 import importlib
+import os
 from typing import Callable
 
 _REGISTRY: dict[str, Callable | str] = {}
@@ -59,8 +60,28 @@ def factory(name: str) -> Callable:
     return f
 
 
-def make(name: str):
-    return factory(name)()
+# A stochastic planner (the learned ones) seeds its sampler noise from this variable at
+# construction (default 0); `lap-sim eval --noise-seed N` sets it around each run.
+NOISE_SEED_ENV = "LAP_EVAL_NOISE_SEED"
+
+
+def noise_seed() -> int:
+    return int(os.environ.get(NOISE_SEED_ENV, "0"))
+
+
+def make(name: str, noise_seed: int | None = None):
+    """A fresh planner; `noise_seed` (stochastic planners only) for this construction."""
+    if noise_seed is None:
+        return factory(name)()
+    old = os.environ.get(NOISE_SEED_ENV)
+    os.environ[NOISE_SEED_ENV] = str(int(noise_seed))
+    try:
+        return factory(name)()
+    finally:
+        if old is None:
+            del os.environ[NOISE_SEED_ENV]
+        else:
+            os.environ[NOISE_SEED_ENV] = old
 
 
 def _expert():

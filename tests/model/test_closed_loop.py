@@ -1,10 +1,12 @@
 """The shipped artifacts as closed-loop planners (`lap-sim eval --planner lap|lap-o1s2|dp`) and the
 RESULTS.md generator's bookkeeping."""
 import math
+import os
 import shutil
 
 import numpy as np
 import pytest
+import torch
 
 from firmware_sim.world import planners
 from firmware_sim.world.evaluate import evaluate
@@ -63,8 +65,19 @@ def test_same_seed_same_closed_loop_run(tmp_path):
     save_scenario(scn, tmp_path / "one.json.gz")
     a = evaluate(str(tmp_path), "lap")
     b = evaluate(str(tmp_path), "lap")
-    assert a["num_scenarios"] == 1 and 0.0 <= a["cls"] <= 1.0
+    assert a["num_scenarios"] == 1 and 0.0 <= a["cls"] <= 1.0 and a["noise_seed"] == 0
     assert a["scenarios"][0]["score"] == b["scenarios"][0]["score"]
+
+
+def test_the_noise_seed_reaches_the_learned_planner_and_only_for_that_run(monkeypatch):
+    monkeypatch.delenv(planners.NOISE_SEED_ENV, raising=False)
+    default, seeded = planners.make("lap"), planners.make("lap", noise_seed=3)
+    assert planners.NOISE_SEED_ENV not in os.environ  # set around the construction only
+    shape = [1, *read_metadata(closed_loop.resolve("lap"))["noise"]["shape"][1:]]
+    assert torch.equal(default._noise(), torch.randn(shape, generator=torch.Generator().manual_seed(0)))
+    assert torch.equal(seeded._noise(), torch.randn(shape, generator=torch.Generator().manual_seed(3)))
+    monkeypatch.setenv(planners.NOISE_SEED_ENV, "5")  # lap-sim eval's workers inherit it
+    assert torch.equal(planners.make("lap")._noise(), torch.randn(shape, generator=torch.Generator().manual_seed(5)))
 
 
 def test_targets_compare_the_measured_values():
