@@ -129,7 +129,7 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
            lap_cfg_scale: float | None = None) -> list[Path]:
     from .dpm_solver import DPMSolver
     from .export import LAPSampler, WaypointSampler, build_metadata, save_artifact, training_weights
-    from .train import load_stage
+    from .train import alignment_head_trained, load_stage
 
     ckpt_dir = Path(ckpt_dir)
     vae, _, vae_ck = load_stage(ckpt_dir, "vae")
@@ -152,10 +152,9 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
         meta = build_metadata("lap", mod, config, lap_ck["data_fingerprint"],
                               {"vae": vae_ck.get("metrics", {}), "lap": lap_ck.get("metrics", {})}, trained(vae_ck, lap_ck))
         meta["note"] = note
-        # an alignment head unpacked fresh (its artifact carried none) is random: not worth shipping
-        head_trained = not any(h.get("alignment_head") == "fresh" for h in lap_ck.get("history", []))
+        # a random alignment head (unpacked from an artifact without one) is not worth shipping
         written.append(save_artifact(mod, art_dir / f"{lap_name}.pt", meta,
-                                     training_weights(vae, lap if head_trained else None)))
+                                     training_weights(vae, lap if alignment_head_trained(lap_ck) else None)))
     if only in (None, "dp"):
         dp, dp_cfg, dp_ck = load_stage(ckpt_dir, "teacher")
         solver = DPMSolver(dp_steps, 2, multistep=True)

@@ -278,6 +278,12 @@ def trajectory_stats(loader_iter, n_batches: int, frame: str = "ego", per_step: 
     return x.mean(0).tolist(), torch.maximum(x.std(0), floor).tolist()
 
 
+def alignment_head_trained(ck: dict) -> bool:
+    """False for a LAP checkpoint unpacked from an artifact that carried no alignment head
+    (model/from_artifact.py unpack): its head is random until training runs."""
+    return not any(h.get("alignment_head") == "fresh" for h in ck.get("history", []))
+
+
 def revalidate(ckpt_dir: str | Path, val_dir: str | Path, device: str = "cpu") -> dict:
     """Re-measure a finished LAP stage (ckpt_dir/lap.pt) against the VAE and teacher now beside it,
     and store the metrics in lap.pt.
@@ -302,9 +308,8 @@ def revalidate(ckpt_dir: str | Path, val_dir: str | Path, device: str = "cpu") -
         raise ValueError(f"{val_dir}: no validation samples")
     metrics = validate("lap", lap, val_batches, device, aux, sample=True)
     record = {"vae_sha256": hashlib.sha256((ckpt_dir / "vae.pt").read_bytes()).hexdigest(), "val_data": str(val_dir)}
-    if any(h.get("alignment_head") == "fresh" for h in ck.get("history", [])):
-        # unpacked from an artifact without its training-only alignment head: the alignment
-        # term (and the loss that sums it) would measure a random projection, not the planner
+    if not alignment_head_trained(ck):
+        # the alignment term (and the loss that sums it) would measure a random projection
         record["not_measured"] = {"align": "alignment head untrained (unpacked without one)", "loss": "includes align"}
         metrics = {k: v for k, v in metrics.items() if k not in record["not_measured"]}
     ck["metrics"] = metrics

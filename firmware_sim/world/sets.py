@@ -56,9 +56,9 @@ def scenario_for(spec: tuple[str, int, float], cache: Path | None) -> Scenario:
         f = cache / f"{t}-{seed}-{int(dur * 10)}.json.gz"
         if f.exists():
             return load_scenario(f)
-    # The file format rounds positions to mm and headings to 1e-4 rad; a closed loop amplifies that
-    # into different scores (a LAP run on test30 moved by 0.03 CLS). So a set's scenario is always
-    # the round-tripped one: a cold cache, a warm cache and no cache give the same bits.
+    # The file format rounds positions to mm and headings to 1e-4 rad, and a closed loop turns that
+    # into different scores (on val60 the expert's moved in 14 of 60 scenarios). So a set's scenario
+    # is always the round-tripped one: a cold cache, a warm cache and no cache give the same bits.
     scn = scenario_from_dict(scenario_to_dict(generate(t, seed, duration=dur)))
     if cache is not None:
         try:
