@@ -116,7 +116,8 @@ def _components(config: dict, clock, bus, plan, map_context):
                    misses_to_safe_stop=loop_cfg["misses_to_safe_stop"],
                    auto_engage=loop_cfg["auto_engage"] and bool(map_context.lanes),
                    safe_stop_decel=loop_cfg["safe_stop_decel"], safe_stop_jerk=loop_cfg["safe_stop_jerk"],
-                   refine=loop_cfg["refine"], refine_reserve_s=loop_cfg["refine_reserve_ms"] / 1e3),
+                   refine=loop_cfg["refine"], refine_reserve_s=loop_cfg["refine_reserve_ms"] / 1e3,
+                   stitch=loop_cfg["stitch"]),
         tracker=MultiObjectTracker(TrackerConfig(**tracker_cfg)),
         smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])))
     return inputs, stream, watchdog, loop
@@ -136,7 +137,9 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
             "setpoints": {"commands_sent": stream.sent_commands, "status_sent": stream.sent_status,
                           "send_errors": stream.send_errors, "thread_priority": stream.realtime},
             "model_errors": loop.model_errors, "final_state": loop.state,
-            "refine": {"enabled": loop.config.refine, "skipped_late_cycles": loop.refine_skipped}, **more}
+            "refine": {"enabled": loop.config.refine, "skipped_late_cycles": loop.refine_skipped},
+            "stitch": {"enabled": loop.config.stitch, "stitched_plans": loop.stitched,
+                       "from_measured_state": loop.stitch_fallbacks}, **more}
 
 
 def _start(args):

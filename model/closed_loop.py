@@ -32,7 +32,7 @@ from firmware_sim.world import planners
 from firmware_sim.world.sim import Observation, Plan, build_snapshot
 from lap_vehicle.features import LaneCache, build_features
 from lap_vehicle.planner_artifact import ArtifactError, load_planner, read_metadata
-from lap_vehicle.runtime.refine import refine
+from lap_vehicle.runtime.refine import RoutePath, refine
 from lap_vehicle.runtime.selection import DrivableIndex, select_proposal
 
 ARTIFACT_DIR = Path(__file__).resolve().parent / "artifacts"
@@ -87,6 +87,7 @@ class ArtifactPlanner:
         self.artifact = load_planner(path)
         self.generator = torch.Generator().manual_seed(seed)
         self._drivable: tuple[int, DrivableIndex] | None = None
+        self._route: RoutePath | None = None  # the scenario's route lanes, for the refinement
         self._lanes = LaneCache()  # the scenario's lanes, cut once per run
 
     def _noise(self) -> torch.Tensor | None:
@@ -105,6 +106,7 @@ class ArtifactPlanner:
                                   right_boundary=ln.right_boundary, speed_limit=ln.speed_limit)
                      for ln in obs.scenario.map.lanes]
             self._drivable = (key, DrivableIndex(lanes, [a.polygon for a in obs.scenario.map.areas]))
+            self._route = RoutePath(lanes, list(obs.scenario.route))
         return self._drivable[1]
 
     def __call__(self, obs: Observation) -> Plan:
@@ -114,9 +116,10 @@ class ArtifactPlanner:
         poses = [np.concatenate([p[:, :2], np.arctan2(p[:, 3], p[:, 2])[:, None]], axis=1) for p in ego_plans]
         in_map = [ego_to_map(p, obs.ego_x, obs.ego_y, obs.ego_hd) for p in poses]
         if self.refined:
-            choice = refine(ego_plans, snapshot.agents, self.drivable(obs), (obs.ego_x, obs.ego_y), obs.ego_hd,
+            drivable = self.drivable(obs)
+            choice = refine(ego_plans, snapshot.agents, drivable, (obs.ego_x, obs.ego_y), obs.ego_hd,
                             obs.ego_v, obs.ego_a, previous=self._last_refined,
-                            static_objects=snapshot.static_objects)
+                            static_objects=snapshot.static_objects, route=self._route)
             self._last_refined = choice
             chosen = ego_to_map(choice.trajectory, obs.ego_x, obs.ego_y, obs.ego_hd)
             return Plan(trajectory=chosen, proposals=in_map, info={"refine": choice.describe()})

@@ -63,6 +63,8 @@ def parser() -> argparse.ArgumentParser:
     start.add_argument("--y", type=_finite, default=0.0, help="[m] map frame (default 0)")
     start.add_argument("--heading", type=_finite, default=0.0, help="[rad] counter-clockwise from +x (default 0)")
     start.add_argument("--speed", type=_nonneg, default=0.0, help="[m/s] held in STANDBY (default 0)")
+    start.add_argument("--curvature", type=_finite, default=0.0,
+                       help="[1/m] path curvature, left positive, held in STANDBY (default 0; |k| <= 0.2)")
     faults = p.add_argument_group("TX fault injection (hardware-in-the-loop tests)")
     faults.add_argument("--fault-drop", type=_share, metavar="SHARE", help="drop this share of TX frames")
     faults.add_argument("--fault-corrupt-crc", type=_share, metavar="SHARE", help="send this share with a bad CRC")
@@ -79,7 +81,7 @@ def parser() -> argparse.ArgumentParser:
 
 def to_argv(args: argparse.Namespace) -> list[str]:
     argv = ["--can", args.can, "--x", repr(args.x), "--y", repr(args.y), "--heading", repr(args.heading),
-            "--speed", repr(args.speed), "--seed", str(args.seed)]
+            "--speed", repr(args.speed), "--curvature", repr(args.curvature), "--seed", str(args.seed)]
     for flag, value in (("--fault-drop", args.fault_drop), ("--fault-corrupt-crc", args.fault_corrupt_crc),
                         ("--fault-delay-ms", args.fault_delay_ms), ("--fault-start", args.fault_start),
                         ("--duration", args.duration)):

@@ -127,9 +127,11 @@ class Bench:
         return self
 
     def start_ecu(self, *args: str, x: float = 0.0, y: float = 0.0, heading: float = 0.0,
-                  speed: float = 0.0, name: str = "lap-ecu", wait: bool = True, control: bool = False) -> Child:
+                  speed: float = 0.0, curvature: float = 0.0, name: str = "lap-ecu", wait: bool = True,
+                  control: bool = False) -> Child:
         argv = [sys.executable, "-m", "firmware_sim.ecu.cli", "--can", self.spec,
-                "--x", f"{x:.3f}", "--y", f"{y:.3f}", "--heading", f"{heading:.5f}", "--speed", f"{speed:.3f}", *args]
+                "--x", f"{x:.3f}", "--y", f"{y:.3f}", "--heading", f"{heading:.5f}", "--speed", f"{speed:.3f}",
+                "--curvature", f"{curvature:.6f}", *args]
         child = self.group.start(name, argv, control=control)
         if control:  # lock-step: it sends nothing before its first step; wait for its banner
             self._wait_log(child, re.compile(r"lap-ecu: lock-step on "), ECU_START_TIMEOUT_S)

@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import signal
 import sys
 import threading
@@ -131,11 +132,35 @@ def start_stack(bench: Bench, scn, scenario_file: Path, run_dir: Path, model: Pa
     if stop is not None and stop.is_set():
         return (vehicle, world, None) if lockstep else (vehicle, world)  # interrupted while loading: nothing moves
     e = scn.ego
+    curvature = start_curvature(scn)
     if lockstep:
-        ecu = bench.start_ecu("--lockstep", x=e.x, y=e.y, heading=e.heading, speed=e.speed, control=True)
+        ecu = bench.start_ecu("--lockstep", x=e.x, y=e.y, heading=e.heading, speed=e.speed,
+                              curvature=curvature, control=True)
         return vehicle, world, ecu
-    bench.start_ecu(x=e.x, y=e.y, heading=e.heading, speed=e.speed)
+    bench.start_ecu(x=e.x, y=e.y, heading=e.heading, speed=e.speed, curvature=curvature)
     return vehicle, world
+
+
+MAX_START_CURVATURE = 0.2  # [1/m] the ECU's bound on its initial curvature (limits.c)
+
+
+def start_curvature(scn) -> float:
+    """[1/m] the curvature the ego drives at the scenario's start: its logged heading change per
+    metre over the steps around `start_step`, 0 without a log or while standing.
+
+    The ECU holds it in STANDBY, as it holds the start speed. Held at 0, the ego left a curve
+    straight while the planner engaged (0.3-0.4 s at 9 m/s on curvy_road: 0.07 rad off the lane's
+    heading before the first command), and the run began with a lane error no driver would have.
+    """
+    ex, k = scn.expert, scn.start_step
+    if ex is None or k < 1 or k + 1 >= len(ex.valid) or not (ex.valid[k - 1] and ex.valid[k + 1]):
+        return 0.0
+    travelled = math.hypot(ex.x[k + 1] - ex.x[k], ex.y[k + 1] - ex.y[k]) + \
+        math.hypot(ex.x[k] - ex.x[k - 1], ex.y[k] - ex.y[k - 1])
+    if travelled < 0.2:  # [m] over 0.2 s: standing or creeping, the heading change is noise
+        return 0.0
+    turn = math.remainder(float(ex.heading[k + 1] - ex.heading[k - 1]), math.tau)
+    return max(-MAX_START_CURVATURE, min(MAX_START_CURVATURE, turn / travelled))
 
 
 class Rig:

@@ -25,7 +25,7 @@ import numpy as np
 from ..features import LaneCache, build_features
 from ..features.snapshot import EgoState, LanePolyline, SceneSnapshot, StaticObject
 from .inputs import REQUIRED_INPUTS, InputCache
-from .refine import RefinedChoice, refine
+from .refine import RefinedChoice, RoutePath, refine
 from .selection import DrivableIndex, select_proposal
 from .setpoints import (MODE_DRIVE, MODE_OFF, MODE_SAFE_STOP, STATE_ACTIVE, STATE_DEGRADED,
                         STATE_SAFE_STOP, STATE_STANDBY, PlannerStatus, SetpointStream)
@@ -64,6 +64,17 @@ class LoopConfig:
     # 22 ms, plus smoothing's, about 9 ms, on the 2-core bench); later in the cycle the best
     # proposal is only picked (counted as refine_skipped), so refining never costs a deadline.
     refine_reserve_s: float = 0.030
+    # Trajectory stitching: a plan starts from the previous plan's commanded acceleration and
+    # curvature at the cycle start, not from the measured ones, which lag the command by the
+    # actuators' delay and time constant (0.24 s longitudinal, 0.13 s steering on the rig). From
+    # the measured state every plan re-started behind the command, each ramped only one jerk-
+    # or rate-limited 0.1 s ahead of it, and on the rig the commanded curvature stayed at a
+    # quarter of a curve's (curvy_road, 2026-12-17). Where the measured state is further than
+    # these from the command (an ECU limiter, a take-over), it is the start, as Apollo's
+    # planner falls back to the measured state when the vehicle left the trajectory.
+    stitch: bool = True
+    stitch_max_accel_error: float = 1.5  # [m/s^2]
+    stitch_max_curvature_error: float = 0.02  # [1/m]
     # Engagement needs an object list this fresh; once engaged, a silent sensor is tolerated up
     # to the input cache's (longer) object-list timeout while the tracks coast.
     engage_max_object_age_s: float = 0.15
@@ -100,10 +111,13 @@ class PlanningLoop:
         # one map per loop: its lanes are cut and resampled once, not every cycle
         self.features = features or functools.partial(build_features, lane_cache=LaneCache())
         self.drivable = DrivableIndex(map_context.lanes, map_context.drivable_areas)
+        self.route = RoutePath(map_context.lanes, map_context.route_lane_ids)  # refinement's lane path
         if self.config.refine:
             self.drivable.prepare()  # at start-up, not in the first planning cycle's budget
         self.last_refined: RefinedChoice | None = None  # last cycle's refinement (config.refine)
         self.refine_skipped = 0  # cycles that only picked a proposal: too little budget left to refine
+        self.stitched = 0  # plans started from the commanded state (config.stitch)
+        self.stitch_fallbacks = 0  # plans started from the measured state: it was too far from the command
         self.index = 0
         self.state = STATE_STANDBY
         self.trajectory: SmoothedTrajectory | None = None
@@ -121,6 +135,22 @@ class PlanningLoop:
             return None
         v = state.values
         return VehicleNow(v["SPEED"], v["ACCEL"], v["CURVATURE"])
+
+    def _plan_start(self, now: float, vehicle: VehicleNow) -> VehicleNow:
+        """Where this cycle's plan starts: the commanded state (stitched) or the measured one."""
+        previous = self.trajectory
+        ecu = self.inputs.latest("ECU_STATUS")
+        following = ecu is not None and int(ecu.values["STATE"]) == ECU_ENGAGED
+        if not (self.config.stitch and previous is not None and self.engaged and following
+                and self.state in (STATE_ACTIVE, STATE_DEGRADED)):
+            return vehicle
+        commanded = previous.state_at(now, vehicle.speed)
+        if abs(commanded.accel - vehicle.accel) > self.config.stitch_max_accel_error \
+                or abs(commanded.curvature - vehicle.curvature) > self.config.stitch_max_curvature_error:
+            self.stitch_fallbacks += 1
+            return vehicle
+        self.stitched += 1
+        return commanded
 
     def _snapshot(self, now: float, vehicle: VehicleNow) -> SceneSnapshot:
         pose = self.inputs.latest("EGO_POSE").values
@@ -145,7 +175,7 @@ class PlanningLoop:
         if self.config.refine and in_time:
             choice = refine(proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading,
                             vehicle.speed, vehicle.accel, previous=self.last_refined,
-                            static_objects=snapshot.static_objects)
+                            static_objects=snapshot.static_objects, route=self.route)
             self.last_refined = choice
             return choice.candidates[choice.index]
         choice = select_proposal(proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading)
@@ -239,11 +269,12 @@ class PlanningLoop:
         smoothed, status = None, SmoothStatus.INVALID_PLAN
         if valid_output:
             t = clock.now()
-            chosen = self._choose(proposals, snapshot, vehicle, start)
+            plan_start = self._plan_start(start, vehicle)
+            chosen = self._choose(proposals, snapshot, plan_start, start)
             stages["selection"] = clock.now() - t
             t = clock.now()
             plan = np.concatenate([np.zeros((1, 2)), chosen], axis=0)
-            status, smoothed = self.smoother.smooth(plan, PLAN_DT, vehicle)
+            status, smoothed = self.smoother.smooth(plan, PLAN_DT, plan_start)
             stages["smoothing"] = clock.now() - t
         else:
             self.model_errors += 1

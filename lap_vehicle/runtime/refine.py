@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .selection import (DT, EGO_LENGTH, EGO_WIDTH, DrivableIndex, agent_checks, comfortable, ego_to_map,
-                        finite_positions, least_bad, path_segments)
+from .selection import (DT, EGO_LENGTH, EGO_WIDTH, DrivableIndex, _to_ego, agent_checks, comfortable, ego_to_map,
+                        finite_positions, forecast, least_bad, path_segments)
 from ..features.snapshot import AGENT_VEHICLE, AgentHistory, StaticObject
 
 SCORE_HORIZON_S = 4.0  # [s] scored, as PDM-Closed
@@ -39,7 +39,25 @@ FOLLOW_ACCEL = (-4.0, 1.5)  # [m/s^2] its acceleration bounds (nuPlan comfort: -
 SAME_SPEED_BONUS = 0.03  # score added to the speed profile chosen last cycle: no flip-flop between
 #                          accelerating and braking on a marginal TTC (the expert's lane bonus is 0.03 too)
 FOLLOW_TAU = 0.5  # [s] time constant with which it closes on its target speed
+# A braking profile's target falls from an anchor that is kept while the profile stays chosen:
+# the speed when it was first chosen, and the time since. Anchored afresh at the current speed
+# every 0.1 s, the first-order follower asked for only DT / FOLLOW_TAU = 0.2 of the profile's
+# deceleration in its first step, so re-planned every cycle "brake3.5" braked at 0.7 m/s^2 (the
+# rig's stop_behind_traffic and curvy_road, 2026-12-17, where the first 0.1 s of each plan is
+# what the ECU is sent). Kept, the target runs ahead of the vehicle and the deceleration builds
+# to the profile's. A brake chosen for one cycle only stays as gentle as before: aimed ahead from
+# the start, every brief brake asked for its full rate, and the simulator's tracker, which fits
+# the first second of each plan, turned the flips between profiles into longitudinal jerk that
+# failed the comfort check in 24 of val60's 60 runs.
 SPEEDS = ("model", "limit") + tuple(f"brake{a:g}" for a in BRAKES)
+PROFILE_FLOOR = np.array([FOLLOW_ACCEL[0]] * 2 + [-a for a in BRAKES])  # [m/s^2] per SPEEDS: no harder
+# [m] bumper gap kept to whatever stands or moves ahead in the ego's path while the ego moves
+# (IDM's minimum gap s0). Without it the progress term drew the ego up to a queue that crept
+# forward: it stopped 2 m behind, then crept to 0.15 m (the rig's stop_behind_traffic, 12 s).
+STANDSTILL_GAP = 2.0
+CREEP_SPEED = 0.3  # [m/s] slower than this a candidate stands: it keeps whatever gap it has
+LANE_BLEND_S = 1.5  # [s] of travel (at least 10 m) over which the lane path closes the ego's offset to the centreline
+LANE_PROPOSAL = -1  # RefinedChoice.proposal of the candidates that follow the route's lanes (RoutePath)
 
 
 @dataclass(frozen=True)
@@ -47,10 +65,13 @@ class RefinedChoice:
     index: int  # into `candidates`
     candidates: np.ndarray  # [N, T, 2] ego frame
     headings: np.ndarray  # [N, T] rad, ego frame
-    proposal: np.ndarray  # [N] which model proposal each candidate came from
+    proposal: np.ndarray  # [N] which model proposal each candidate came from (LANE_PROPOSAL: the route's lane)
     kept_on_road: np.ndarray  # [N] bool: the path was moved back inside the lanes
     speed: tuple  # [N] speed profile name (SPEEDS)
     scores: np.ndarray  # [N]
+    # {braking profile: (speed [m/s], age [s])} the braking targets fell from this cycle; the
+    # chosen one's is carried on to the next cycle (FOLLOW_TAU's comment)
+    brake_anchors: dict = None
 
     @property
     def trajectory(self) -> np.ndarray:
@@ -61,6 +82,73 @@ class RefinedChoice:
         i = self.index
         return {"proposal": int(self.proposal[i]), "kept_on_road": bool(self.kept_on_road[i]),
                 "speed": self.speed[i], "score": float(self.scores[i])}
+
+
+class RoutePath:
+    """The route's lane centrelines as one polyline (map frame), for the lane-following path.
+
+    PDM-Closed's proposals follow the route's centreline (NOTES.md), and the paper's refinement is
+    PDM-based: next to the model's paths, the refinement offers the lane itself, so a proposal
+    that leaves a curve is not the only way through it (the rig's curvy_road, 2026-12-17: every
+    proposal left the road within 2 s and the refinement could only brake to a stop).
+    """
+
+    MAX_OFFSET = 3.0  # [m] further from the route than this, the ego is not on it: no lane path
+
+    def __init__(self, lanes, route_ids):
+        by_id = {ln.id: ln for ln in lanes}
+        pieces = []
+        for lane_id in route_ids:
+            lane = by_id.get(lane_id)
+            if lane is None:
+                continue
+            c = np.asarray(lane.centerline, float)
+            if pieces and np.hypot(*(c[0] - pieces[-1][-1])) < 0.5:
+                c = c[1:]  # consecutive lanes share their joint
+            pieces.append(c)
+        xy = np.concatenate(pieces) if pieces else np.zeros((0, 2))
+        if len(xy) > 1:
+            keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-3])
+            xy = xy[keep]
+        self.xy = xy
+        self.empty = len(xy) < 2
+        if not self.empty:
+            self.cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+
+    def ahead(self, ego_xy, ego_heading: float, ego_speed: float, steps: int) -> np.ndarray | None:
+        """[steps, 2] ego-frame points along the route from the ego, starting at its lateral offset
+        and blending onto the centreline; None off the route or facing against it."""
+        if self.empty:
+            return None
+        a, b = self.xy[:-1], self.xy[1:]
+        d = b - a
+        length2 = np.maximum((d * d).sum(1), 1e-12)
+        t = np.clip(((np.asarray(ego_xy, float) - a) * d).sum(1) / length2, 0.0, 1.0)
+        nearest = a + t[:, None] * d
+        dist = np.linalg.norm(nearest - np.asarray(ego_xy, float), axis=1)
+        # Only segments pointing the ego's way (a route can pass close to itself).
+        facing = np.cos(np.arctan2(d[:, 1], d[:, 0]) - ego_heading) > 0.0
+        dist = np.where(facing, dist, np.inf)
+        i = int(np.argmin(dist))
+        if not np.isfinite(dist[i]) or dist[i] > self.MAX_OFFSET:
+            return None
+        s0 = self.cum[i] + t[i] * np.sqrt(length2[i])
+        normal = np.array([-d[i, 1], d[i, 0]]) / np.sqrt(length2[i])
+        offset = float((np.asarray(ego_xy, float) - nearest[i]) @ normal)  # [m] left of the route positive
+        # Far enough for the fastest profile (limit speed + 1.5 m/s^2 for 8 s), at least 20 m.
+        reach = min(max(8.0 * ego_speed + 48.0, 20.0), self.cum[-1] - s0)
+        if reach < 1.0:
+            return None
+        s = s0 + reach * np.arange(1, steps + 1) / steps
+        x, y = np.interp(s, self.cum, self.xy[:, 0]), np.interp(s, self.cum, self.xy[:, 1])
+        # The offset fades out over LANE_BLEND_S of travel (at least 10 m), as a smoothstep.
+        blend = max(10.0, LANE_BLEND_S * ego_speed)
+        u = np.clip((s - s0) / blend, 0.0, 1.0)
+        fade = 1.0 - u * u * (3.0 - 2.0 * u)
+        tangent = np.stack([np.gradient(x), np.gradient(y)], 1)
+        tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+        points = np.stack([x, y], 1) + (offset * fade)[:, None] * np.stack([-tangent[:, 1], tangent[:, 0]], 1)
+        return _to_ego(points, ego_xy, ego_heading)
 
 
 def keep_on_road(xy: np.ndarray, drivable: DrivableIndex, ego_xy, ego_heading: float) -> np.ndarray:
@@ -101,16 +189,20 @@ def retime(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray) -> tuple[np.n
             np.interp(arc, cum, hd))
 
 
-def follow(targets: np.ndarray, ego_speed: float, ego_accel: float) -> np.ndarray:
+def follow(targets: np.ndarray, ego_speed: float, ego_accel: float, floor: np.ndarray | None = None) -> np.ndarray:
     """[P, T] speeds [m/s] that track each of `targets` [P, T] from the current speed and
     acceleration within FOLLOW_JERK and FOLLOW_ACCEL: what the vehicle can actually do, so a plan
-    never asks the tracker for a jump (a learned plan's first step is often off the current speed)."""
+    never asks the tracker for a jump (a learned plan's first step is often off the current speed).
+    `floor` [P] m/s^2: a lower bound on the acceleration above FOLLOW_ACCEL's (a braking profile
+    brakes no harder than its own rate)."""
     out = np.empty_like(targets)
-    v = np.full(len(targets), float(ego_speed))
-    a = np.full(len(targets), float(np.clip(ego_accel, *FOLLOW_ACCEL)))
-    low, high = FOLLOW_ACCEL
+    count, horizon = targets.shape
+    v = np.full(count, float(ego_speed))
+    low = np.full(count, FOLLOW_ACCEL[0]) if floor is None else np.maximum(np.asarray(floor, float), FOLLOW_ACCEL[0])
+    high = FOLLOW_ACCEL[1]
+    a = np.full(count, float(np.clip(ego_accel, *FOLLOW_ACCEL)))  # a start below `floor` ramps up to it
     step = FOLLOW_JERK * DT
-    for i in range(targets.shape[1]):  # a loop over time, vectorised over the profiles
+    for i in range(horizon):  # a loop over time, vectorised over the profiles
         wanted = np.minimum(np.maximum((targets[:, i] - v) / FOLLOW_TAU, low), high)
         a = np.minimum(np.maximum(wanted, a - step), a + step)
         v = np.maximum(v + a * DT, 0.0)
@@ -119,15 +211,20 @@ def follow(targets: np.ndarray, ego_speed: float, ego_accel: float) -> np.ndarra
     return out
 
 
-def speed_targets(xy: np.ndarray, limit: np.ndarray, ego_speed: float) -> np.ndarray:
-    """[len(SPEEDS), T] target speeds [m/s] along one path: the model's own, capped at the limit,
-    and the braking profiles (never faster than the model)."""
-    seg, _ = path_segments(xy[None])
-    model = np.linalg.norm(seg[0], axis=-1) / DT
+def speed_targets(xy: np.ndarray, limit: np.ndarray, ego_speed: float, anchors: dict | None = None,
+                  model: np.ndarray | None = None) -> np.ndarray:
+    """[len(SPEEDS), T] target speeds [m/s] along one path: the model's own (`model`, or the
+    path's own spacing), capped at the limit, and the braking profiles (never faster than the
+    model). `anchors`: {profile name: (speed [m/s], age [s])} where a braking profile's target
+    falls from (default: the current speed, now)."""
+    if model is None:
+        seg, _ = path_segments(xy[None])
+        model = np.linalg.norm(seg[0], axis=-1) / DT
     t = DT * np.arange(1, len(model) + 1)
     targets = [model, np.minimum(model, limit)]
-    for decel in BRAKES:
-        targets.append(np.minimum(model, np.maximum(0.0, ego_speed - decel * t)))
+    for name, decel in zip(SPEEDS[2:], BRAKES):
+        speed, age = (anchors or {}).get(name, (ego_speed, 0.0))
+        targets.append(np.minimum(model, np.maximum(0.0, speed - decel * (age + t))))
     return np.stack(targets)
 
 
@@ -144,10 +241,12 @@ def plan_headings(proposals: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 
 def candidates(proposals: np.ndarray, drivable: DrivableIndex | None, ego_xy, ego_heading: float,
-               ego_speed: float, ego_accel: float = 0.0):
-    """Every variant of every proposal: positions [N, T, 2], headings [N, T], proposal index [N],
+               ego_speed: float, ego_accel: float = 0.0, anchors: dict | None = None,
+               route: RoutePath | None = None):
+    """Every variant of every proposal, and of the route's lane (`route`, at the proposals' median
+    speed): positions [N, T, 2], headings [N, T], proposal index [N] (LANE_PROPOSAL for the lane),
     kept on road [N] and speed names [N]."""
-    xy, _ = finite_positions(proposals)
+    xy, finite = finite_positions(proposals)
     k, steps, _ = xy.shape
     heading = plan_headings(proposals, xy)
     paths = [(xy, heading, np.zeros(k, bool))]
@@ -169,8 +268,8 @@ def candidates(proposals: np.ndarray, drivable: DrivableIndex | None, ego_xy, eg
             limit = np.full((k, steps), np.inf)
         # The model's own timing is not a candidate: its first steps are often off the current
         # speed, and the tracker would close that gap at full acceleration.
-        speeds = follow(np.concatenate([speed_targets(geometry[i], limit[i], ego_speed) for i in range(k)]),
-                        ego_speed, ego_accel).reshape(k, len(SPEEDS), steps)
+        speeds = follow(np.concatenate([speed_targets(geometry[i], limit[i], ego_speed, anchors) for i in range(k)]),
+                        ego_speed, ego_accel, floor=np.tile(PROFILE_FLOOR, k)).reshape(k, len(SPEEDS), steps)
         for i in range(k):
             variants = [retime(geometry[i], geometry_heading[i], speed) for speed in speeds[i]]
             for name, (pos, hd) in zip(SPEEDS, variants):
@@ -179,6 +278,23 @@ def candidates(proposals: np.ndarray, drivable: DrivableIndex | None, ego_xy, eg
                 source.append(i)
                 on_road.append(bool(moved_flag[i]))
                 names.append(name)
+    lane = route.ahead(ego_xy, ego_heading, ego_speed, steps) if route is not None and finite.any() else None
+    if lane is not None:
+        model = np.median((np.linalg.norm(path_segments(xy)[0], axis=-1) / DT)[finite], axis=0)
+        if drivable is not None and not drivable.empty:
+            _, _, limit = drivable.lateral_outside(ego_to_map(lane, ego_xy, ego_heading))
+        else:
+            limit = np.full(steps, np.inf)
+        lane_heading = held_headings(*path_segments(lane[None]))[0]
+        speeds = follow(speed_targets(lane, limit, ego_speed, anchors, model=model), ego_speed, ego_accel,
+                        floor=PROFILE_FLOOR)
+        for name, speed in zip(SPEEDS, speeds):
+            pos, hd = retime(lane, lane_heading, speed)
+            out.append(pos)
+            out_heading.append(hd)
+            source.append(LANE_PROPOSAL)
+            on_road.append(False)
+            names.append(name)
     return np.stack(out), np.stack(out_heading), np.array(source), np.array(on_road), tuple(names)
 
 
@@ -225,15 +341,46 @@ def within_reach(agents: list[AgentHistory], ego_xy, reach: float, horizon_s: fl
     return keep
 
 
+def closes_in(xy, heading, speed, agents: list[AgentHistory], ego_xy, ego_heading: float,
+              lanes: DrivableIndex | None = None) -> np.ndarray:
+    """[K] whether a candidate, while moving (`speed` [K, H] > CREEP_SPEED), brings its front
+    bumper within STANDSTILL_GAP of an agent ahead (constant velocity, its own box widened by half
+    the ego's width, so only what is in the ego's path counts)."""
+    k, steps, _ = xy.shape
+    times = DT * np.arange(1, steps + 1)
+    reach = EGO_LENGTH / 2 + STANDSTILL_GAP
+    probe = xy + reach * np.stack([np.cos(heading), np.sin(heading)], -1)  # [K, H, 2] gap's far end
+    moving = speed > CREEP_SPEED
+    close = np.zeros(k, dtype=bool)
+    for agent in agents:
+        if not agent.valid[-1]:
+            continue
+        centre, _, _ = forecast(agent, ego_xy, ego_heading, times, lanes)  # [H, 2]
+        angle = agent.heading[-1] - ego_heading
+        axis = np.array([np.cos(angle), np.sin(angle)])
+        d = probe - centre[None]
+        along = np.abs(d @ axis) <= agent.length / 2
+        across = np.abs(d @ np.array([-axis[1], axis[0]])) <= agent.width / 2 + EGO_WIDTH / 2
+        close |= (along & across & moving).any(axis=1)
+    return close
+
+
 def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: DrivableIndex | None, ego_xy,
            ego_heading: float, ego_speed: float, ego_accel: float = 0.0,
-           previous: RefinedChoice | None = None, static_objects: list[StaticObject] = ()) -> RefinedChoice:
+           previous: RefinedChoice | None = None, static_objects: list[StaticObject] = (),
+           route: RoutePath | None = None) -> RefinedChoice:
     """The best variant of the model's proposals ([K, T, >=2], ego frame, 10 Hz) by the metric's terms;
     `previous`: last cycle's choice, whose speed profile gets SAME_SPEED_BONUS; `static_objects`
-    are obstacles like the agents (the metric counts hitting one)."""
+    are obstacles like the agents (the metric counts hitting one); `route`: the route's lanes, whose
+    centreline is one more path (RoutePath)."""
     finite = np.all(np.isfinite(np.asarray(proposals, float)[..., :2]), axis=(1, 2))
+    anchors = {name: (float(ego_speed), 0.0) for name in SPEEDS[2:]}
+    if previous is not None and previous.brake_anchors and previous.speed[previous.index] in previous.brake_anchors:
+        kept = previous.speed[previous.index]
+        speed, age = previous.brake_anchors[kept]
+        anchors[kept] = (speed, age + DT)  # one planning cycle later
     cands, heading, source, on_road, names = candidates(proposals, drivable, ego_xy, ego_heading, ego_speed,
-                                                         ego_accel)
+                                                         ego_accel, anchors, route)
     n, steps, _ = cands.shape
     horizon = min(steps, int(round(SCORE_HORIZON_S / DT)))
     seg, _ = path_segments(cands)
@@ -242,8 +389,9 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     # horizon, and only what can come within reach of some candidate in it.
     near = cands[:, :horizon], seg[:, :horizon], heading[:, :horizon]
     reach = np.linalg.norm(seg[:, :horizon], axis=-1).sum(axis=1).max() + 15.0  # [m]
+    lanes = drivable if drivable is not None and not drivable.empty else None
     collision, first_hit, ttc_bad = agent_checks(*near, within_reach(agents, ego_xy, reach, SCORE_HORIZON_S),
-                                                 ego_xy, ego_heading, SCORE_HORIZON_S)
+                                                 ego_xy, ego_heading, SCORE_HORIZON_S, lanes=lanes)
     hit_static, first_static, ttc_static = agent_checks(
         *near, within_reach(standing(static_objects), ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading,
         SCORE_HORIZON_S, boxes=True)
@@ -262,9 +410,18 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     progress = arc / max(arc.max(), 1e-3)
     speed_ok = np.clip(1.0 - overspeed / (2.23 * SCORE_HORIZON_S), 0.0, 1.0)  # the metric's normalisation
     comfort = comfortable(seg, heading, ego_speed, ego_accel)
-    valid = finite[source]
-    scores = (~collision) * (~offroad) * valid * (5 * progress + 5 * (~ttc_bad) + 4 * speed_ok + 2 * comfort) / 16
+    valid = np.where(source == LANE_PROPOSAL, True, finite[np.maximum(source, 0)])
+    # The standstill gap vetoes like a collision, while some candidate keeps it; where none can
+    # (a cut-in closer than the gap), it is left to the collision and TTC terms.
+    too_close = closes_in(cands[:, :horizon], heading[:, :horizon], speed,
+                          within_reach(agents, ego_xy, reach, SCORE_HORIZON_S)
+                          + within_reach(standing(static_objects), ego_xy, reach, SCORE_HORIZON_S),
+                          ego_xy, ego_heading, lanes)
+    allowed = (~collision) & (~offroad) & valid
+    if (allowed & ~too_close).any():
+        allowed &= ~too_close
+    scores = allowed * (5 * progress + 5 * (~ttc_bad) + 4 * speed_ok + 2 * comfort) / 16
     if previous is not None:
         scores = scores + (scores > 0) * SAME_SPEED_BONUS * (np.array(names) == previous.speed[previous.index])
     index = int(np.argmax(scores)) if scores.max() > 0.0 else least_bad(arc, first_hit, worst_outside, collision, valid)
-    return RefinedChoice(index, cands, heading, source, on_road, names, scores)
+    return RefinedChoice(index, cands, heading, source, on_road, names, scores, anchors)

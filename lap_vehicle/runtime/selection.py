@@ -63,9 +63,49 @@ class DrivableIndex:
             self.tree = cKDTree(np.concatenate(points))
             self._lanes = lanes
             self._centre_points = points  # per lane, the tree's points in the same order
+            self._point_lane = np.concatenate([np.full(len(p), i) for i, p in enumerate(points)])
+            self._point_index = np.concatenate([np.arange(len(p)) for p in points])
             self._sides: tuple[np.ndarray, ...] | None = None
             self._areas = [np.asarray(a, float) for a in areas]  # extra drivable polygons [m]
             self._raster: tuple[np.ndarray, np.ndarray] | None = None
+
+    LANE_MATCH_M = 2.0  # [m] an agent further from every lane centre than this is not on a lane
+    LANE_MATCH_COS = 0.8  # its heading within 37 degrees of the lane's direction
+
+    def along_lane(self, position_map: np.ndarray, heading: float, speed: float, times: np.ndarray) -> np.ndarray | None:
+        """[T, 2] map-frame positions of an agent that keeps its speed [m/s] along the lane it is on
+        (its lateral offset kept; straight on past the lane's end), at `times` [s]; None when it is
+        on no lane. Constant velocity runs an agent on a curve off it: an oncoming car on a 60 m
+        curve at 12.7 m/s was forecast across the ego's lane within 4 s (the rig's curvy_road),
+        and every candidate through the curve at speed "collided" with it."""
+        if self.empty:
+            return None
+        dist, idx = self.tree.query(np.asarray(position_map, float), k=min(8, self.tree.n))
+        direction = np.array([np.cos(heading), np.sin(heading)])
+        for d, i in zip(np.atleast_1d(dist), np.atleast_1d(idx)):
+            if d > self.LANE_MATCH_M:
+                break
+            lane, j = self._point_lane[i], self._point_index[i]
+            pts = self._centre_points[lane]
+            if len(pts) < 2:
+                continue
+            k = min(j, len(pts) - 2)
+            tangent = pts[k + 1] - pts[k]
+            tangent = tangent / max(np.linalg.norm(tangent), 1e-9)
+            if tangent @ direction < self.LANE_MATCH_COS:
+                continue
+            offset = (np.asarray(position_map, float) - pts[j]) @ np.array([-tangent[1], tangent[0]])
+            cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            end = pts[-1] - pts[-2]
+            end = end / max(np.linalg.norm(end), 1e-9)
+            s = cum[j] + speed * np.asarray(times, float)
+            inside = np.minimum(s, cum[-1])
+            centre = np.stack([np.interp(inside, cum, pts[:, 0]), np.interp(inside, cum, pts[:, 1])], 1)
+            centre += (s - inside)[:, None] * end  # past the end: straight on
+            normals = _left_normals(pts)
+            normal = np.stack([np.interp(inside, cum, normals[:, 0]), np.interp(inside, cum, normals[:, 1])], 1)
+            return centre + offset * normal
+        return None
 
     def _drivable_raster(self) -> tuple[np.ndarray, np.ndarray]:
         """(origin [2] m, [rows=y, cols=x] distance [m] outside the drivable area, 0 on it).
@@ -194,13 +234,34 @@ def path_segments(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return seg, np.arctan2(seg[..., 1], seg[..., 0])
 
 
+def forecast(agent: AgentHistory, ego_xy, ego_heading: float, times: np.ndarray,
+             lanes: "DrivableIndex | None" = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """An agent's future positions [T, 2] in the ego frame, its velocity now [2] (ego frame) and,
+    when it was forecast along its lane (`lanes` places it on one and it moves:
+    DrivableIndex.along_lane), its unit direction of travel [T, 2] along that path; else the
+    forecast is at constant velocity and the direction None."""
+    pos = _to_ego(agent.xy[-1], ego_xy, ego_heading)
+    vel = _to_ego(agent.xy[-1] + agent.velocity[-1], ego_xy, ego_heading) - pos
+    speed = float(np.linalg.norm(agent.velocity[-1]))
+    if lanes is not None and speed > 1.0:
+        course = float(np.arctan2(agent.velocity[-1][1], agent.velocity[-1][0]))
+        path = lanes.along_lane(np.asarray(agent.xy[-1], float), course, speed, times)
+        if path is not None:
+            future = _to_ego(path, ego_xy, ego_heading)
+            direction = np.gradient(np.concatenate([pos[None], future]), axis=0)[1:]
+            direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
+            return future, vel, direction
+    return pos + times[:, None] * vel, vel, None
+
+
 def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_heading: float,
-                 collision_horizon_s: float, boxes: bool = False):
+                 collision_horizon_s: float, boxes: bool = False, lanes: "DrivableIndex | None" = None):
     """Per plan: collision within the horizon, time of the first one [s], and a TTC violation.
 
-    Agents are predicted at constant velocity; three discs cover the ego box. Each agent is a
-    disc too (0.8 of its half diagonal), or with `boxes` its own oriented box: a disc is a long
-    car's length wide, so it blocks the lane beside a parked one."""
+    Agents are predicted at constant velocity, or along their lanes with `lanes` (`forecast`);
+    three discs cover the ego box. Each agent is a disc too (0.8 of its half diagonal), or with
+    `boxes` its own oriented box: a disc is a long car's length wide, so it blocks the lane beside
+    a parked one."""
     k, steps, _ = xy.shape
     offsets = np.array([-EGO_LENGTH / 3, 0.0, EGO_LENGTH / 3])
     discs = xy[:, :, None, :] + offsets[None, None, :, None] * np.stack(
@@ -214,23 +275,27 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
     for agent in agents:
         if not agent.valid[-1]:
             continue
-        pos = _to_ego(agent.xy[-1], ego_xy, ego_heading)
-        vel = _to_ego(agent.xy[-1] + agent.velocity[-1], ego_xy, ego_heading) - pos
-        future = pos + times[:, None] * vel  # [T, 2]
-        if boxes:
-            axis = np.array([np.cos(agent.heading[-1] - ego_heading), np.sin(agent.heading[-1] - ego_heading)])
+        future, vel, direction = forecast(agent, ego_xy, ego_heading, times, lanes)  # [T, 2], [2], [T, 2]
+        if boxes or direction is not None:
+            # Its own box: a static object where it stands, or an agent along its lane (the lane
+            # is the forecast's margin; the disc's was for constant velocity's guess, and it asked
+            # 3.2 m between centres of an oncoming car and the ego, a lane is 3.5 m).
+            if direction is None:
+                direction = np.tile([np.cos(agent.heading[-1] - ego_heading), np.sin(agent.heading[-1] - ego_heading)],
+                                    (steps, 1))
 
-            def gap(points, centres):  # [m] from each point to the agent's box, minus the ego disc
+            def gap(points, centres, axis):  # [m] from each point to the agent's box, minus the ego disc
                 d = points - centres
-                u = np.abs(d @ axis) - agent.length / 2
-                v = np.abs(d @ np.array([-axis[1], axis[0]])) - agent.width / 2
+                u = np.abs((d * axis).sum(-1)) - agent.length / 2
+                v = np.abs(d[..., 0] * -axis[..., 1] + d[..., 1] * axis[..., 0]) - agent.width / 2
                 return np.hypot(np.maximum(u, 0.0), np.maximum(v, 0.0)) - ego_radius
         else:
             radius = ego_radius + 0.5 * np.hypot(agent.length, agent.width) * 0.8
+            direction = np.zeros((steps, 2))
 
-            def gap(points, centres):
+            def gap(points, centres, axis):
                 return np.linalg.norm(points - centres, axis=-1) - radius
-        dist = gap(discs, future[None, :, None, :]).min(axis=2)  # [K, T]
+        dist = gap(discs, future[None, :, None, :], direction[None, :, None, :]).min(axis=2)  # [K, T]
         hit = dist[:, :horizon] < 0.0
         hits = hit.any(axis=1)
         collision |= hits
@@ -238,7 +303,7 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
         # Time to collision: keep moving at the current plan velocity for 0.95 s.
         ahead = xy + 0.95 * seg / DT
         future_ttc = future + 0.95 * vel
-        ttc_bad |= (gap(ahead, future_ttc[None])[:, :horizon] < 0.0).any(axis=1)
+        ttc_bad |= (gap(ahead, future_ttc[None], direction[None])[:, :horizon] < 0.0).any(axis=1)
     return collision, first_hit, ttc_bad
 
 

@@ -29,7 +29,7 @@ HB_ID = frames.db().get_message_by_name("PLANNER_STATUS").frame_id
 
 class Config(ctypes.Structure):
     _fields_ = [(n, ctypes.c_double) for n in
-                ("x", "y", "heading", "speed", "tx_drop_share", "tx_corrupt_share", "tx_delay_s", "fault_start_s")] + \
+                ("x", "y", "heading", "speed", "curvature", "tx_drop_share", "tx_corrupt_share", "tx_delay_s", "fault_start_s")] + \
                [(n, ctypes.c_uint32) for n in ("tx_freeze_counter", "tx_silent", "seed", "reserved")]
 
 

@@ -21,12 +21,13 @@ def test_bad_specs(spec):
 
 
 def test_arguments_are_handed_to_the_binary():
-    args = cli.parser().parse_args(["--can", "vcan0", "--x", "1.5", "--speed", "3", "--fault-drop", "0.25",
-                                    "--fault-freeze-counter", "--fault-start", "2", "--lockstep"])
+    args = cli.parser().parse_args(["--can", "vcan0", "--x", "1.5", "--speed", "3", "--curvature", "-0.01",
+                                    "--fault-drop", "0.25", "--fault-freeze-counter", "--fault-start", "2", "--lockstep"])
     argv = cli.to_argv(args)
     assert argv[:2] == ["--can", "vcan0"]
     pairs = dict(zip(argv[::2], argv[1::2]))
     assert pairs["--x"] == "1.5" and pairs["--speed"] == "3.0" and pairs["--fault-drop"] == "0.25"
+    assert pairs["--curvature"] == "-0.01"
     assert "--fault-freeze-counter" in argv and "--lockstep" in argv and "--fault-silent" not in argv
 
 

@@ -1,6 +1,8 @@
 """Every state transition of the ECU, and the ones that must not happen."""
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from firmware_sim.ecu import frames
@@ -20,7 +22,8 @@ def test_init_to_standby_on_first_cycle(ecu):
 
 
 @pytest.mark.parametrize("config", [dict(speed=-1.0), dict(speed=float("nan")), dict(x=1e5),
-                                    dict(tx_drop_share=1.5), dict(tx_delay_s=2.0)])
+                                    dict(tx_drop_share=1.5), dict(tx_delay_s=2.0), dict(curvature=0.5),
+                                    dict(curvature=float("inf"))])
 def test_bad_start_configuration_is_a_latched_fault(config):
     ecu = Ecu(**config)
     planner = PlannerSim(ecu)
@@ -28,6 +31,19 @@ def test_bad_start_configuration_is_a_latched_fault(config):
     assert ecu.state == STATE["FAULT"]
     assert status(ecu)["STATE"] == STATE["FAULT"]
     assert ecu.take_tx("VEHICLE_STATE")[-1].decode()["FAULT"] == 1
+
+
+def test_standby_holds_the_start_speed_and_curvature():
+    """A scenario can start the ego in a curve: in STANDBY the ECU drives on at the start speed
+    along the start curvature (a 50 m circle at 0.02 1/m), as a driver holding the wheel would."""
+    ecu = Ecu(speed=10.0, curvature=0.02)
+    ecu.run_ms(1000)
+    s = ecu.snapshot()
+    assert ecu.state == STATE["STANDBY"]
+    assert s.curvature == pytest.approx(0.02, abs=1e-9) and s.speed == pytest.approx(10.0, abs=1e-6)
+    assert s.heading == pytest.approx(10.0 * 1.0 * 0.02, abs=0.01)  # [rad] 10 m of arc at 1/50 m
+    assert s.x == pytest.approx(50.0 * math.sin(0.2), abs=0.2) and s.y == pytest.approx(50.0 * (1 - math.cos(0.2)), abs=0.05)
+    assert ecu.take_tx("VEHICLE_STATE")[-1].decode()["CURVATURE"] == pytest.approx(0.02, abs=1e-4)
 
 
 def test_standby_to_engaged_with_valid_fresh_stream(ecu, planner):

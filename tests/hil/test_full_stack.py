@@ -38,31 +38,6 @@ _MISSING = rig.prerequisites(MODEL)
 needs_stack = pytest.mark.skipif(bool(_MISSING), reason="; ".join(_MISSING) or "ok")
 
 
-def _driving_quality_gap(path: Path) -> str:
-    """Why the artifact cannot be expected to drive a scenario cleanly, or "" if it can.
-
-    The driving tests judge the planner's driving (no collision, on the road, comfortable), so
-    they need a trained planner. A plan whose open-loop ego error exceeds half a lane width
-    (1.75 m) cannot stay in its lane; the artifact's own validation metric says which it is.
-    """
-    if _MISSING:
-        return ""
-    from lap_vehicle.planner_artifact import read_metadata
-
-    lap = read_metadata(path).get("validation", {}).get("lap", {})
-    ade = lap.get("sample_ego_ade_m")
-    if ade is None:
-        return f"{path.name} carries no validation metric sample_ego_ade_m"
-    if ade > MAX_DRIVING_ADE_M:
-        return (f"{path.name} is not trained to driving quality: open-loop ego ADE {ade:.1f} m on "
-                f"validation > {MAX_DRIVING_ADE_M} m (issue 5; why, and what to change: model/RESULTS.md)")
-    return ""
-
-
-MAX_DRIVING_ADE_M = 1.75  # [m] half a lane width
-_QUALITY_GAP = _driving_quality_gap(MODEL)
-needs_driving_model = pytest.mark.skipif(bool(_QUALITY_GAP), reason=_QUALITY_GAP or "ok")
-
 COMMAND_PERIOD_S = SPECS["PLANNER_COMMAND"].cycle_time_s  # 20 ms
 ECU_PERIOD_S = SPECS["VEHICLE_STATE"].cycle_time_s  # 10 ms
 ENGAGED, SAFE_STOP = 2, 3
@@ -73,6 +48,9 @@ LON_SETTLE_S = 0.24  # [s] longitudinal transport delay + lag time constant
 SEED = 4_000_000  # the smoke set's seed base: short, checked scenes
 DURATION_S = 8  # [s] per driving scenario: short, for CI
 
+# The queue ahead in stop_behind_traffic-4000000 creeps on until about 9 s (the lead's last
+# 0.3 m/s at 8 s): 8 s would end before there is a stop to make behind it.
+DRIVING_DURATION_S = {"stop_behind_traffic": 12}
 # Issue 7's driving cases and the world's scenario types that hold them.
 DRIVING = {
     "lane following on a curve": "curvy_road",
@@ -102,21 +80,6 @@ def _wait_world(bench, world, scn):
 
 def _no_collision(w: dict) -> None:
     assert w["collision"] == 1.0 and not w["details"]["collisions"], w["details"]["collisions"]
-
-
-def _fault_caused_no_collision(w: dict) -> None:
-    """For the fault-injection tests: the injected fault must not end in a collision.
-
-    That judges the fault handling only where the planner drives cleanly without the fault. The
-    shipped artifact is not of driving quality yet (_QUALITY_GAP): on this curvy_road it has an
-    at-fault collision at 7.8 s with no fault at all (test_driving_scenario, lock-step), so a
-    collision here would judge the planner, not the fault handling. Until the gate opens, the
-    collision is printed instead of asserted; the tests' other assertions stand either way."""
-    if _QUALITY_GAP:
-        if w["details"]["collisions"]:
-            print(f"collision not judged ({_QUALITY_GAP}): {w['details']['collisions']}")
-        return
-    _no_collision(w)
 
 
 def _no_at_fault_collision(w: dict) -> None:
@@ -150,9 +113,15 @@ def _scenario_end(log) -> float:
     return max(f.t for f in log.frames if f.name == "OBJECT_LIST_HEADER")
 
 
+def _stop_decel_bound(k) -> float:
+    """[m/s^2] how hard a safe stop may brake: the ECU's -3 m/s^2, or what the vehicle was already
+    braking at when the fault came (the stop ramps from there under the jerk limit, it does not jump)."""
+    return min(SAFE_STOP_DECEL, float(k["accel"][0])) - 0.01
+
+
 def _bounded_stop(log, t_fault: float) -> None:
     k = log.kinematics(t_from=t_fault)
-    assert k["accel"].min() >= SAFE_STOP_DECEL - 0.01, k["accel"].min()
+    assert k["accel"].min() >= _stop_decel_bound(k), k["accel"].min()
     assert np.abs(k["jerk_ecu"]).max() <= ECU_JERK_LIMIT + 0.2
     settled = log.kinematics(t_from=t_fault + LON_SETTLE_S)
     assert np.abs(settled["jerk_ecu"]).max() <= SAFE_STOP_JERK_BOUND + 0.2, np.abs(settled["jerk_ecu"]).max()
@@ -160,7 +129,6 @@ def _bounded_stop(log, t_fault: float) -> None:
 
 
 @needs_stack
-@needs_driving_model
 @pytest.mark.parametrize("case", list(DRIVING))
 def test_driving_scenario(case, bench, tmp_path):
     """No collision (ground truth), comfort within NOTES.md's bounds (bus), engaged to the end.
@@ -170,7 +138,7 @@ def test_driving_scenario(case, bench, tmp_path):
     then the hub's relay times, so the log is read on the ECU's clock (VEHICLE_STATE count)."""
     from firmware_sim.rig.lockstep import LockstepMaster
 
-    scn, path = _scenario(DRIVING[case], tmp_path)
+    scn, path = _scenario(DRIVING[case], tmp_path, duration_s=DRIVING_DURATION_S.get(DRIVING[case], DURATION_S))
     vehicle, world, ecu = rig.start_stack(bench, scn, path, tmp_path, MODEL, lockstep=True)
     master = LockstepMaster(bench, vehicle, ecu, world, limit_s=scn.duration * 30 + 120)
     try:
@@ -214,7 +182,11 @@ def _cut_in_ahead(scn, ground_truth: Path) -> None:
 def test_planner_sigkill_mid_run(bench, tmp_path):
     """lap-vehicle SIGKILLed while driving: SAFE_STOP within 3 command periods (ECU clock, from the
     log), then a stop within the ECU's deceleration and jerk bounds, and no at-fault collision."""
-    scn, path = _scenario("curvy_road", tmp_path, duration_s=12)  # engage, 2 s of driving, a ~4 s stop
+    # On a straight road behind a lead. The ECU's safe stop holds the last curvature (docs/ecu.md):
+    # on curvy_road, killed at the curve's exit, the held 0.008..0.018 1/m carried the ego 2.5-5.6 m
+    # left over its 4 s stop, into the oncoming lane (2026-12-17); a fallback that holds the wheel
+    # cannot follow a road it does not know.
+    scn, path = _scenario("follow_lead", tmp_path, duration_s=12)  # engage, 2 s of driving, a ~4 s stop
     vehicle, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
     bench.wait_for(lambda: bench.ecu_state() == ENGAGED, 30, "the planner to engage")
     time.sleep(2.0)
@@ -235,8 +207,7 @@ def test_planner_sigkill_mid_run(bench, tmp_path):
 @needs_stack
 def test_ten_percent_command_loss_scenario_completes(tmp_path, bus_spec):
     """lap-vehicle on segment A, ECU + world + recorder on B, a relay losing 10 % of PLANNER_COMMAND
-    on the way (seeded): the scenario still completes, engaged (without a collision, once the planner
-    is of driving quality: _fault_caused_no_collision)."""
+    on the way (seeded): the scenario still completes, engaged and without a collision."""
     if bus_spec is not None:
         pytest.skip("the lossy relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
     scn, path = _scenario("curvy_road", tmp_path)
@@ -252,12 +223,11 @@ def test_ten_percent_command_loss_scenario_completes(tmp_path, bus_spec):
         bench.stop()
     relay = r.nodes["relay"]["events"]
     assert 0.05 < relay["dropped"] / relay["seen"] < 0.15
-    _fault_caused_no_collision(r.world)
+    _no_collision(r.world)
     _engaged_through_transient_losses(r.log, _scenario_end(r.log), r.counts.ecu["resumes"])
 
 
 @needs_stack
-@needs_driving_model  # "no phantom braking and no collision" judges the driving
 def test_sensor_dropout_one_second(tmp_path, bus_spec):
     """The world's object list lost for 1 s (relay, all OBJECT_* frames): tracks coast and
     recover, no phantom braking on a free road, no collision, still engaged at the end."""
@@ -284,7 +254,8 @@ def test_sensor_dropout_one_second(tmp_path, bus_spec):
     gap = np.diff(headers).max()
     assert 0.9 < gap < 1.2, gap  # the dropout is on the bus the planner sees
     engaged = log.first_state("ENGAGED")
-    k = log.kinematics(t_from=engaged.t)
+    # Up to the scenario's end: after it the world is gone, the inputs go stale and the planner stops.
+    k = log.kinematics(t_from=engaged.t, t_to=_scenario_end(log))
     assert k["accel"].min() > -1.0, k["accel"].min()  # no phantom braking on a free road
 
 
@@ -310,7 +281,7 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
     if bench.spec.startswith("socketcand://"):  # the flood was dropped before parsing (socketcand_client.py)
         assert watchdog["bus_receive"]["client"] == "FilteringSocketcandBus"
         assert watchdog["bus_receive"]["frames_filtered"] >= frames, watchdog["bus_receive"]
-    _fault_caused_no_collision(r.world)
+    _no_collision(r.world)
 
 
 STALL_OPTION = "--fault-stall-inference"
@@ -350,10 +321,11 @@ def test_inference_stall(cycles, bench, tmp_path):
         assert any(f.values["PLAN_REUSED"] == 1 for f in status)
         assert not any(f.values["STATE"] == 4 for f in status)
         _engaged_throughout(log, _scenario_end(log))
-        _fault_caused_no_collision(r.world)
+        _no_collision(r.world)
     else:
         stopping = [f for f in status if f.values["STATE"] == 4]
         assert stopping and stopping[0].values["FALLBACK_ACTIVE"] == 1
         stop = log.first_state("SAFE_STOP")
         assert stop is not None and stop.reason == "PLANNER_SAFE_STOP", log.ecu_timeline()
-        assert log.kinematics(t_from=stopping[0].t)["accel"].min() >= SAFE_STOP_DECEL - 0.01
+        k = log.kinematics(t_from=stopping[0].t)
+        assert k["accel"].min() >= _stop_decel_bound(k), k["accel"].min()

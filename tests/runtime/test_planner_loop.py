@@ -316,3 +316,69 @@ def test_a_late_cycle_only_picks_and_counts_it():
     record, _ = rig.cycle()
     assert record.outcome == "planned" and not record.missed
     assert rig.loop.refine_skipped == 1 and rig.loop.last_refined is refined  # not refined this cycle
+
+
+def _braking_plan(features):
+    """The model's plan: brake at 3 m/s^2 from the current speed (10 m/s) to a stop."""
+    t = 0.1 * np.arange(1, 81)
+    v0 = float(features["ego_current_state"][4])
+    s = np.where(t < v0 / 3.0, v0 * t - 1.5 * t ** 2, v0 ** 2 / 6.0)
+    return np.stack([s, 0 * t, np.ones_like(t), 0 * t], -1)[None].repeat(2, 0)
+
+
+def _lagged_vehicle(rig, lag_s=0.24):
+    """VEHICLE_STATE's speed and acceleration from the commands, through a first-order lag of the
+    acceleration (the rig's plant: 0.2 s time constant + 0.04 s delay), updated once a cycle."""
+    state = {"speed": SPEED, "accel": 0.0}
+    feed = rig.feed
+
+    def feed_lagged():
+        rig.feed_vehicle = False
+        feed()
+        rig.inputs.on_message_received(rig.encoder.message("VEHICLE_STATE", {
+            "ENGAGED": 1, "STANDSTILL": 0, "FAULT": 0, "SPEED": state["speed"], "ACCEL": state["accel"],
+            "CURVATURE": 0.0}))
+
+    def cycle():
+        rig.feed()
+        record = rig.loop.step()
+        rig.clock.advance(0.05)  # the stream samples the plan mid-cycle, as its 50 Hz ticks do
+        command = Decoder().decode_message(rig.stream.tick())
+        rig.clock.sleep_until(record.start + 0.1)
+        rig.x += state["speed"] * 0.1
+        state["accel"] += (command.values["TARGET_ACCEL"] - state["accel"]) * 0.1 / lag_s
+        state["speed"] = max(state["speed"] + state["accel"] * 0.1, 0.0)
+        return record, command
+
+    rig.feed, rig.cycle = feed_lagged, cycle
+    return state
+
+
+@pytest.mark.parametrize("stitch", [True, False])
+def test_a_stitched_plan_brakes_as_planned_through_a_lagging_actuator(stitch):
+    """Found on the rig (curvy_road, stop_behind_traffic): a plan started from the measured
+    acceleration, which lags the command, asked for one jerk-limited step beyond it, and braking
+    stayed near its first value. Started from the commanded state, the command follows the plan."""
+    rig = Rig(config=LoopConfig(stitch=stitch, refine=False))  # the model's plan as drawn, smoothed
+    rig.loop.planner = _braking_plan
+    _lagged_vehicle(rig)
+    accels = [rig.cycle()[1].values["TARGET_ACCEL"] for _ in range(12)]
+    if stitch:
+        assert min(accels) < -2.5, accels  # the plan's 3 m/s^2, reached at the jerk limit
+        assert rig.loop.stitched >= 10 and rig.loop.stitch_fallbacks == 0
+    else:
+        assert min(accels) > -2.0, accels  # the defect this guards against
+        assert rig.loop.stitched == 0
+
+
+def test_a_vehicle_far_from_the_command_is_planned_from_where_it_is():
+    """Stitching trusts the command only while the vehicle follows it: measured 2 m/s^2 away
+    (say, an ECU limiter), the plan starts from the measured state and the fallback is counted."""
+    rig = Rig()
+    rig.loop.planner = _braking_plan
+    state = _lagged_vehicle(rig)
+    rig.cycle()
+    rig.cycle()
+    state["accel"] = rig.stream.last_command[0] + 2.0
+    rig.cycle()
+    assert rig.loop.stitch_fallbacks == 1

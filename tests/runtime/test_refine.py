@@ -171,3 +171,103 @@ def test_only_agents_within_reach_are_checked():
                             valid=np.ones(21, bool))  # 200 m away, but closing at 40 m/s
     kept = R.within_reach([near, far, oncoming], (0.0, 0.0), reach=55.0, horizon_s=4.0)
     assert [a.xy[-1, 0] for a in kept] == [30.0, 200.0]
+
+
+def _arc_lane(radius=60.0, lane_id=1, half=1.75):
+    """A left curve of `radius` [m] from the origin, heading +x."""
+    phi = np.linspace(-0.3, 2.0, 200)
+    centre = np.stack([radius * np.sin(phi), radius * (1 - np.cos(phi))], 1)
+    normal = np.stack([-np.sin(phi), np.cos(phi)], 1)
+    return LanePolyline(lane_id, centre, centre + half * normal, centre - half * normal)
+
+
+def test_when_every_proposal_leaves_a_curve_the_lane_path_keeps_the_speed():
+    # The rig's curvy_road (2026-12-17): the model's paths ran straight off a curve, and without
+    # a path of its own the refinement could only brake to a stop on a free road.
+    lane = _arc_lane()
+    index, route = DrivableIndex([lane]), R.RoutePath([lane], [1])
+    straight = np.stack([_with_heading(np.stack([9 * T, 0 * T], -1))] * 3)
+    choice = R.refine(straight, [], index, (0.0, 0.0), 0.0, ego_speed=9.0, route=route)
+    assert choice.proposal[choice.index] == R.LANE_PROPOSAL and choice.speed[choice.index] == "model"
+    assert _corner_outside(choice, index) < 0.0  # inside the lane all along
+    without = R.refine(straight, [], index, (0.0, 0.0), 0.0, ego_speed=9.0)
+    assert without.speed[without.index].startswith("brake")  # the old way out
+
+
+def test_the_lane_path_starts_at_the_ego_and_closes_its_offset_smoothly():
+    lane = _lane()
+    route = R.RoutePath([lane], [1])
+    path = route.ahead((0.0, 0.8), 0.0, 10.0, 80)  # 0.8 m left of the centreline
+    assert np.hypot(*path[0]) < 2.0 and abs(path[0, 1]) < 0.05  # the first point: one spacing ahead of the ego
+    assert abs(path[-1, 1] + 0.8) < 1e-6  # on the centreline (ego frame: 0.8 m to its right)
+    assert np.all(np.diff(path[:, 1]) <= 1e-9)  # monotonic, no overshoot
+    assert route.ahead((0.0, 5.0), 0.0, 10.0, 80) is None  # off the route
+    assert route.ahead((0.0, 0.0), np.pi, 10.0, 80) is None  # facing against it
+    assert R.RoutePath([lane], [7]).ahead((0.0, 0.0), 0.0, 10.0, 80) is None  # route not on the map
+
+
+def test_a_kept_braking_profile_builds_to_its_rate_and_a_new_one_starts_gently():
+    # Re-planned every cycle from the current speed, "brake3.5" asked for 0.7 m/s^2 for ever (the
+    # rig's stop_behind_traffic): its anchor now carries over while it stays chosen.
+    index = DrivableIndex([_lane()])
+    cruise = np.stack([_with_heading(np.stack([10 * T, 0 * T], -1))] * 3)
+    car = [_stopped_car(45.0)]
+    speed, accel, previous, first = 10.0, 0.0, None, []
+    for _ in range(15):
+        choice = R.refine(cruise, car, index, (0.0, 0.0), 0.0, ego_speed=speed, ego_accel=accel, previous=previous)
+        assert choice.speed[choice.index].startswith("brake")
+        plan = np.concatenate([[speed], np.linalg.norm(np.diff(np.concatenate([[[0, 0]], choice.candidates[choice.index]]), axis=0), axis=1) / DT])
+        accel = (plan[1] - plan[0]) / DT  # the vehicle follows the plan's first step
+        speed, previous = plan[1], choice
+        first.append(accel)
+    name = choice.speed[choice.index]
+    assert min(first) <= -0.95 * float(name[5:]) and min(first) >= R.PROFILE_FLOOR[R.SPEEDS.index(name)] - 1e-9
+    assert first[0] > -0.8  # the first cycle's brake is as gentle as ever
+
+
+def test_the_ego_keeps_a_standstill_gap_to_a_queue_that_creeps():
+    index = DrivableIndex([_lane()])
+    lead = AgentHistory(id=1, kind=0, length=4.5, width=1.9, xy=np.tile([6.9, 0.0], (21, 1)),
+                        heading=np.zeros(21), velocity=np.tile([0.3, 0.0], (21, 1)), valid=np.ones(21, bool))
+    creep = np.stack([_with_heading(np.stack([1.0 * T, 0 * T], -1))] * 3)  # the model creeps on at 1 m/s
+    choice = R.refine(creep, [lead], index, (0.0, 0.0), 0.0, ego_speed=0.0)
+    ego_front = choice.candidates[choice.index][:40, 0] + R.EGO_LENGTH / 2
+    lead_rear = 6.9 + 0.3 * T[:40] - 4.5 / 2
+    assert (lead_rear - ego_front).min() >= R.STANDSTILL_GAP - 0.05  # [m] the gap is kept
+    far = AgentHistory(id=1, kind=0, length=4.5, width=1.9, xy=np.tile([30.0, 0.0], (21, 1)),
+                       heading=np.zeros(21), velocity=np.tile([0.3, 0.0], (21, 1)), valid=np.ones(21, bool))
+    free = R.refine(creep, [far], index, (0.0, 0.0), 0.0, ego_speed=0.0)
+    assert free.candidates[free.index][39, 0] > 3.0  # with room ahead it moves up
+
+
+def test_an_agent_on_a_curve_is_forecast_along_its_lane():
+    lane = _arc_lane(radius=60.0)
+    index = DrivableIndex([lane])
+    times = DT * np.arange(1, 41)
+    path = index.along_lane(np.array([0.0, 0.3]), 0.0, 12.0, times)  # 0.3 m left of the centre
+    radius = np.hypot(path[:, 0], path[:, 1] - 60.0)
+    np.testing.assert_allclose(radius, 60.0 - 0.3, atol=0.05)  # on its lane, offset kept
+    np.testing.assert_allclose(np.linalg.norm(np.diff(path, axis=0), axis=1), 1.2, atol=0.02)  # at its speed
+    assert index.along_lane(np.array([0.0, 5.0]), 0.0, 12.0, times) is None  # off every lane
+    assert index.along_lane(np.array([0.0, 0.0]), np.pi, 12.0, times) is None  # against the lane
+
+
+def test_an_oncoming_car_in_its_own_lane_through_a_curve_is_no_collision():
+    # The rig's curvy_road: at constant velocity the oncoming car was forecast across the ego's
+    # lane, so every candidate through the curve at speed "collided" and the ego braked to a stop.
+    ours = _arc_lane(radius=60.0, lane_id=1)
+    phi = np.linspace(2.0, -0.3, 200)  # the lane beside ours, the other way
+    centre = np.stack([56.5 * np.sin(phi), 60.0 - 56.5 * np.cos(phi)], 1)
+    theirs = LanePolyline(2, centre, centre, centre)
+    index, route = DrivableIndex([ours, theirs]), R.RoutePath([ours], [1])
+    at = 0.6  # [rad] along the curve, 36 m ahead
+    pos = np.array([56.5 * np.sin(at), 60.0 - 56.5 * np.cos(at)])
+    course = at + np.pi
+    oncoming = AgentHistory(id=5, kind=0, length=4.5, width=1.9, xy=np.tile(pos, (21, 1)),
+                            heading=np.full(21, course), velocity=np.tile(12.7 * np.array([np.cos(course), np.sin(course)]), (21, 1)),
+                            valid=np.ones(21, bool))
+    straight = np.stack([_with_heading(np.stack([9 * T, 0 * T], -1))] * 3)
+    choice = R.refine(straight, [oncoming], index, (0.0, 0.0), 0.0, ego_speed=9.0, route=route)
+    lane_at_speed = (choice.proposal == R.LANE_PROPOSAL) & (np.array(choice.speed) == "model")
+    assert choice.scores[lane_at_speed].min() > 0.5  # not vetoed: no forecast collision
+    assert choice.proposal[choice.index] == R.LANE_PROPOSAL

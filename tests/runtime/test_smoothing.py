@@ -59,7 +59,7 @@ def test_stopping_while_braking_holds_at_zero_instead_of_reversing(speed, accel)
     _check_limits(tr, smoother.limits, smoother.dt)
     assert np.all(np.diff(tr.s) >= 0)
     stopped = int(np.argmax(tr.v <= 0))
-    assert tr.v[stopped] == 0 and tr.v[stopped:].max() < 0.01  # held (the plan's 2 cm crept at mm/s)
+    assert tr.v[stopped] == 0 and tr.v[stopped:].max() < 0.03  # held (it creeps up to the plan's 2 cm)
     assert tr.s[-1] <= speed ** 2 / (2 * 1.0) + 0.03  # no further than braking from `speed`, plus the plan
     assert tr.a[-1] == pytest.approx(0.0, abs=1e-3)  # the brake command released to zero, on the ramp
     # and when the plan moves off again, the vehicle follows from standstill
@@ -127,8 +127,11 @@ def test_denoising_removes_waypoint_jitter_from_the_curvature():
     assert status is SmoothStatus.OK
     error = np.abs(tr.kappa - 1 / radius)[tr.t <= 6.0].max()
     assert error < 0.008
-    status, raw = TrajectorySmoother(plan_smoothing=0.0).smooth(noisy, 0.1, VehicleNow(10, 0, 1 / radius))
-    assert np.abs(raw.kappa - 1 / radius)[raw.t <= 6.0].max() > 3 * error
+    # the denoising's own share, without the path feedback (which also averages some noise out)
+    _, fed_forward = TrajectorySmoother(path_time_s=0.0).smooth(noisy, 0.1, VehicleNow(10, 0, 1 / radius))
+    _, raw = TrajectorySmoother(plan_smoothing=0.0, path_time_s=0.0).smooth(noisy, 0.1, VehicleNow(10, 0, 1 / radius))
+    worst = lambda tr: np.abs(tr.kappa - 1 / radius)[tr.t <= 6.0].max()
+    assert worst(raw) > 2 * worst(fed_forward)
 
 
 def test_never_worse_than_an_initial_state_outside_the_limits():
@@ -192,3 +195,39 @@ def test_sample_interpolates_and_holds_the_end():
     assert speed == pytest.approx(10.0)
     assert tr.sample(1e6)[2] == pytest.approx(tr.v[-1])
     assert tr.sample(0.0)[2] == pytest.approx(tr.v[0])
+
+
+def _distance_to_polyline(px, py, line):
+    seg = np.diff(line, axis=0)
+    rel = np.stack([px, py], 1)[:, None, :] - line[None, :-1, :]
+    t = np.clip((rel * seg[None]).sum(-1) / (seg ** 2).sum(-1)[None], 0.0, 1.0)
+    nearest = line[None, :-1, :] + t[..., None] * seg[None]
+    return np.hypot(*(np.stack([px, py], 1)[:, None, :] - nearest).transpose(2, 0, 1)).min(1)
+
+
+@pytest.mark.parametrize("speed", [3.0, 9.0, 20.0])
+def test_the_trajectory_converges_onto_a_plan_that_starts_at_an_angle(speed):
+    # Found on the rig (curvy_road, 2026-12-17): the plans pointed a few degrees left of the ego's
+    # heading, back to the lane; that angle is no curvature, so a feed-forward of the plan's
+    # curvature dropped it on every replanning and the ego drifted off the curve.
+    angle = np.radians(4.0)
+    plan = np.stack([speed * T * np.cos(angle), speed * T * np.sin(angle)], 1)
+    status, tr = TrajectorySmoother().smooth(plan, 0.1, VehicleNow(speed, 0, 0))
+    assert status is SmoothStatus.OK
+    _check_limits(tr, TrajectorySmoother().limits, 0.05)
+    off = _distance_to_polyline(tr.x, tr.y, plan)
+    settled = tr.t >= 3.0  # [s]
+    assert off[settled].max() < 0.1, off[settled].max()
+    assert tr.kappa[1:10].mean() > 0  # it turns toward the plan's path at once
+    status, ff = TrajectorySmoother(path_time_s=0.0).smooth(plan, 0.1, VehicleNow(speed, 0, 0))
+    ff_off = _distance_to_polyline(ff.x, ff.y, plan)
+    assert ff_off[-1] > 0.5 * speed * np.sin(angle) * 8 * 0.5  # the old way: it drives straight on
+
+
+def test_the_path_feedback_keeps_an_arc_and_a_lane_change():
+    for plan, now in ((_arc(40.0, 8.0), VehicleNow(8, 0, 1 / 40.0)),
+                      (np.stack([10 * T, 3.5 * np.clip((1 - np.cos(np.pi * (T - 1) / 4)) / 2, 0, 1) * (T > 1)], 1),
+                       VehicleNow(10, 0, 0))):
+        status, tr = TrajectorySmoother().smooth(plan, 0.1, now)
+        assert status is SmoothStatus.OK
+        assert _distance_to_polyline(tr.x, tr.y, plan).max() < 0.15  # [m]

@@ -126,9 +126,11 @@ static bool faults_active(const ecu_t *e, uint64_t now_us)
 static bool config_valid(const ecu_config_t *c)
 {
     const ecu_limits_t *L = &ECU_LIMITS;
-    bool ok = isfinite(c->x) && isfinite(c->y) && isfinite(c->heading) && isfinite(c->speed);
+    bool ok = isfinite(c->x) && isfinite(c->y) && isfinite(c->heading) && isfinite(c->speed) &&
+              isfinite(c->curvature);
     ok = ok && (fabs(c->x) <= L->init_position_max) && (fabs(c->y) <= L->init_position_max);
     ok = ok && (c->speed >= 0.0) && (c->speed <= L->init_speed_max);
+    ok = ok && (fabs(c->curvature) <= L->init_curvature_max);
     ok = ok && (c->tx_drop_share >= 0.0) && (c->tx_drop_share <= 1.0);
     ok = ok && (c->tx_corrupt_share >= 0.0) && (c->tx_corrupt_share <= 1.0);
     ok = ok && (c->tx_delay_s >= 0.0) && (c->tx_delay_s <= L->tx_delay_max_s);
@@ -183,12 +185,14 @@ void ecu_init(ecu_t *e, const ecu_config_t *cfg, const hal_t *hal)
     e->cmd.accel = 0.0;
     e->cmd.curvature = 0.0;
     e->accel_request = 0.0;
-    e->curvature_request = 0.0;
+    /* A scenario can start the vehicle in a curve: its steering then holds that curvature in
+     * STANDBY, as it holds the speed, until the planner engages. */
+    e->curvature_request = e->config_ok ? cfg->curvature : 0.0;
     const double dt = (double)e->period_us / US_PER_S;
     if (e->config_ok) {
-        plant_init(&e->plant, dt, cfg->x, cfg->y, cfg->heading, cfg->speed);
+        plant_init(&e->plant, dt, cfg->x, cfg->y, cfg->heading, cfg->speed, cfg->curvature);
     } else {
-        plant_init(&e->plant, dt, 0.0, 0.0, 0.0, 0.0);
+        plant_init(&e->plant, dt, 0.0, 0.0, 0.0, 0.0, 0.0);
     }
     e->n = zero;
     for (uint32_t i = 0u; i < ECU_TX_MESSAGES; i++) {

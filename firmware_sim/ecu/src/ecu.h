@@ -24,6 +24,7 @@ typedef struct {
     double y;                /* [m] */
     double heading;          /* [rad] */
     double speed;            /* [m/s] initial speed (held in STANDBY, like a driver would) */
+    double curvature;        /* [1/m] initial path curvature (held in STANDBY, like the speed) */
     double tx_drop_share;    /* [0..1] share of TX frames dropped */
     double tx_corrupt_share; /* [0..1] share of TX frames sent with a wrong CRC */
     double tx_delay_s;       /* [s] extra latency added to every TX frame */

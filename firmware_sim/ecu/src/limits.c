@@ -45,6 +45,7 @@ const ecu_limits_t ECU_LIMITS = {
     .resume_window_s = 0.3,
     .resume_max = 3u,
     .init_speed_max = 60.0,
+    .init_curvature_max = 0.2, /* a 5 m radius: the planner's own curvature bound */
     .init_position_max = 5242.0,
     .tx_delay_max_s = 0.5,
 };

@@ -38,6 +38,7 @@ typedef struct {
     uint8_t resume_max;            /* resumes allowed per engagement; then the stop is latched */
     /* Initial-condition plausibility (a bad start-up configuration is a FAULT). */
     double init_speed_max;      /* [m/s] */
+    double init_curvature_max;  /* [1/m] |initial curvature| */
     double init_position_max;   /* [m] |x|, |y| that the EGO_POSE fields can carry */
     double tx_delay_max_s;      /* [s] largest injectable TX delay the delay line can hold */
 } ecu_limits_t;

@@ -73,7 +73,7 @@ typedef struct {
 
 static void usage(FILE *out)
 {
-    fputs("usage: lap-ecu --can SPEC [--x M] [--y M] [--heading RAD] [--speed M/S]\n"
+    fputs("usage: lap-ecu --can SPEC [--x M] [--y M] [--heading RAD] [--speed M/S] [--curvature 1/M]\n"
           "               [--fault-drop SHARE] [--fault-corrupt-crc SHARE] [--fault-freeze-counter]\n"
           "               [--fault-delay-ms MS] [--fault-silent] [--fault-start S] [--seed N]\n"
           "               [--lockstep] [--duration S]\n"
@@ -127,6 +127,8 @@ static int parse_args(int argc, char **argv, args_t *a)
                 ok = parse_double(f, v, &a->cfg.heading);
             } else if (strcmp(f, "--speed") == 0) {
                 ok = parse_double(f, v, &a->cfg.speed);
+            } else if (strcmp(f, "--curvature") == 0) {
+                ok = parse_double(f, v, &a->cfg.curvature);
             } else if (strcmp(f, "--fault-drop") == 0) {
                 ok = parse_double(f, v, &a->cfg.tx_drop_share);
             } else if (strcmp(f, "--fault-corrupt-crc") == 0) {
@@ -241,9 +243,9 @@ int main(int argc, char **argv)
         hal = &clocked;
     }
     ecu_init(&g_ecu, &a.cfg, hal);
-    fprintf(stderr, "lap-ecu: %s on %s (%s), start x=%.2f y=%.2f heading=%.3f speed=%.2f\n",
+    fprintf(stderr, "lap-ecu: %s on %s (%s), start x=%.2f y=%.2f heading=%.3f speed=%.2f curvature=%.4f\n",
             a.lockstep ? "lock-step" : "real-time", a.can, backend->name, a.cfg.x, a.cfg.y, a.cfg.heading,
-            a.cfg.speed);
+            a.cfg.speed, a.cfg.curvature);
     const int rc = a.lockstep ? run_lockstep() : run_realtime(hal, a.duration_s);
     ecu_counters_t n;
     ecu_snapshot_t s;

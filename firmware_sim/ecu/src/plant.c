@@ -35,7 +35,7 @@ static uint32_t delay_slots(double delay, double dt)
     return (uint32_t)slots;
 }
 
-void plant_init(plant_t *p, double dt, double x, double y, double heading, double speed)
+void plant_init(plant_t *p, double dt, double x, double y, double heading, double speed, double curvature)
 {
     const double h = dt / (double)PLANT_PARAMS.substeps;
     p->x = x;
@@ -44,7 +44,7 @@ void plant_init(plant_t *p, double dt, double x, double y, double heading, doubl
     p->speed = (speed > 0.0) ? speed : 0.0;
     p->accel_act = 0.0;
     p->accel = 0.0;
-    p->curvature = 0.0;
+    p->curvature = curvature;
     p->dt = dt;
     /* Exact discretisation of a first-order lag over one substep. */
     p->alpha_accel = 1.0 - exp(-h / PLANT_PARAMS.tau_accel);
@@ -54,7 +54,7 @@ void plant_init(plant_t *p, double dt, double x, double y, double heading, doubl
     p->head = 0u;
     for (uint32_t i = 0u; i < PLANT_DELAY_SLOTS; i++) {
         p->accel_line[i] = 0.0;
-        p->curvature_line[i] = 0.0;
+        p->curvature_line[i] = curvature; /* steady in the curve: the delay line holds it too */
     }
 }
 

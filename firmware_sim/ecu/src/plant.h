@@ -36,7 +36,7 @@ typedef struct {
     double curvature_line[PLANT_DELAY_SLOTS]; /* delayed requests [1/m] */
 } plant_t;
 
-void plant_init(plant_t *p, double dt, double x, double y, double heading, double speed);
+void plant_init(plant_t *p, double dt, double x, double y, double heading, double speed, double curvature);
 /* Advance one control period with the given requests. */
 void plant_step(plant_t *p, double accel_request, double curvature_request);
 double plant_yaw_rate(const plant_t *p);   /* [rad/s] */
