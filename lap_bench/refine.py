@@ -55,19 +55,20 @@ def run(args) -> dict:
     from lap_vehicle.runtime.selection import select_proposal
 
     recorded, builds = cycles(args.set, args.steps)
-    select_s, refine_s = [], []
+    select_s, refine_s, candidates = [], [], 0
     for _ in range(args.repeats):
         for (proposals, agents, drivable, ego_xy, heading, speed, accel), kwargs in recorded:
             t = time.perf_counter()
             select_proposal(proposals, agents, drivable, ego_xy, heading)
             select_s.append(time.perf_counter() - t)
             t = time.perf_counter()
-            refine(proposals, agents, drivable, ego_xy, heading, speed, accel, **kwargs)
+            choice = refine(proposals, agents, drivable, ego_xy, heading, speed, accel, **kwargs)
             refine_s.append(time.perf_counter() - t)
+            candidates = len(choice.scores)
     proposals = recorded[0][0][0] if recorded else np.zeros((0, 0, 0))
     return {"set": args.set, "cycles": len(recorded), "repeats": args.repeats, "proposals": int(proposals.shape[0]),
             "agents_per_cycle": float(np.mean([len(a[1]) for a, _ in recorded])) if recorded else 0.0,
-            "select_ms": percentiles_ms(select_s), "refine_ms": percentiles_ms(refine_s),
+            "candidates": candidates, "select_ms": percentiles_ms(select_s), "refine_ms": percentiles_ms(refine_s),
             "raster_build_ms": percentiles_ms(builds)}
 
 
@@ -75,7 +76,7 @@ def table(res: dict) -> str:
     lines = [f"lap-bench refine ({res['set']}: {res['cycles']} planning cycles x {res['repeats']}, K = "
              f"{res['proposals']}, {res['agents_per_cycle']:.1f} agents per cycle)",
              f"{'proposal step':<34} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'max ms':>8}"]
-    for key, label in (("select_ms", "select_proposal (pick the best)"), ("refine_ms", "refine (24 candidates)"),
+    for key, label in (("select_ms", "select_proposal (pick the best)"), ("refine_ms", f"refine ({res.get('candidates', '?')} candidates)"),
                        ("raster_build_ms", "drivable raster, once per map")):
         r = res[key]
         lines.append(f"{label:<34} {r['p50']:>8.2f} {r['p90']:>8.2f} {r['p99']:>8.2f} {r['max']:>8.2f}")
