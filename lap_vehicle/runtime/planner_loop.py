@@ -60,10 +60,12 @@ class LoopConfig:
     # Refine the model's proposals against the map and the tracks (the paper's "w/ refine.",
     # runtime/refine.py) instead of only picking the best of them.
     refine: bool = True
-    # Refinement starts only while this much of the budget is left (its p99 under load, about
-    # 22 ms, plus smoothing's, about 9 ms, on the 2-core bench); later in the cycle the best
-    # proposal is only picked (counted as refine_skipped), so refining never costs a deadline.
-    refine_reserve_s: float = 0.030
+    # Refinement starts only while this much of the budget is left (its p99, 29.7 ms in
+    # `lap-bench refine` since the route's lane and the lane forecasts, plus smoothing's, about
+    # 9 ms, and a margin for load, on the 2-core bench; 30 ms before them, and then the flood HIL
+    # test had one overrun); later in the cycle the best proposal is only picked (counted as
+    # refine_skipped), so refining never costs a deadline.
+    refine_reserve_s: float = 0.045
     # Trajectory stitching: a plan starts from the previous plan's commanded acceleration and
     # curvature at the cycle start, not from the measured ones, which lag the command by the
     # actuators' delay and time constant (0.24 s longitudinal, 0.13 s steering on the rig). From
