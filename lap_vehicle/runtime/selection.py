@@ -65,6 +65,10 @@ class DrivableIndex:
             self._centre_points = points  # per lane, the tree's points in the same order
             self._point_lane = np.concatenate([np.full(len(p), i) for i, p in enumerate(points)])
             self._point_index = np.concatenate([np.arange(len(p)) for p in points])
+            # per lane, for along_lane (every cycle, per agent): arc length [m] and left normals
+            self._centre_cum = [np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+                                for q in points]
+            self._centre_normals = [_left_normals(q) for q in points]
             self._sides: tuple[np.ndarray, ...] | None = None
             self._areas = [np.asarray(a, float) for a in areas]  # extra drivable polygons [m]
             self._raster: tuple[np.ndarray, np.ndarray] | None = None
@@ -95,14 +99,14 @@ class DrivableIndex:
             if tangent @ direction < self.LANE_MATCH_COS:
                 continue
             offset = (np.asarray(position_map, float) - pts[j]) @ np.array([-tangent[1], tangent[0]])
-            cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            cum = self._centre_cum[lane]
             end = pts[-1] - pts[-2]
             end = end / max(np.linalg.norm(end), 1e-9)
             s = cum[j] + speed * np.asarray(times, float)
             inside = np.minimum(s, cum[-1])
             centre = np.stack([np.interp(inside, cum, pts[:, 0]), np.interp(inside, cum, pts[:, 1])], 1)
             centre += (s - inside)[:, None] * end  # past the end: straight on
-            normals = _left_normals(pts)
+            normals = self._centre_normals[lane]
             normal = np.stack([np.interp(inside, cum, normals[:, 0]), np.interp(inside, cum, normals[:, 1])], 1)
             return centre + offset * normal
         return None
