@@ -16,7 +16,8 @@ is ours, built on the map the runtime already has; it never invents a plan of it
   against the drivable area as the metric defines it (the lane polygons' union, a raster built
   once per map), not its centre; static objects count as obstacles like the tracks.
 
-Everything is vectorised over candidates: K = 3 proposals give 24 candidates, scored in a few ms.
+Everything is vectorised over candidates: K = 3 proposals give 28 candidates (the route lane's four
+included), scored in about 9 ms at the median (`lap-bench refine`, docs/performance.md).
 `lap-sim eval --planner lap-refine` scores it; `lap-vehicle --refine` drives with it.
 """
 from __future__ import annotations
@@ -26,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .selection import (DT, EGO_LENGTH, EGO_WIDTH, DrivableIndex, _to_ego, agent_checks, comfortable, ego_to_map,
-                        finite_positions, forecast, least_bad, path_segments)
+                        finite_positions, forecasts, least_bad, path_segments)
 from ..features.snapshot import AGENT_VEHICLE, AgentHistory, StaticObject
 
 SCORE_HORIZON_S = 4.0  # [s] scored, as PDM-Closed
@@ -161,10 +162,11 @@ def keep_on_road(xy: np.ndarray, drivable: DrivableIndex, ego_xy, ego_heading: f
     for _ in range(2):  # a second pass settles points whose nearest lane changed with the first
         moved = points + shift
         _, normal, _ = drivable.lateral_outside(moved)
-        for side in (1.0, -1.0):
-            edge = moved + side * reach * normal
-            out, _, _ = drivable.lateral_outside(edge)
-            shift -= side * np.maximum(out, 0.0)[:, None] * normal
+        # both edges in one query: each is offset from `moved`, not from the shifted points
+        out, _, _ = drivable.lateral_outside(np.concatenate([moved + reach * normal, moved - reach * normal]))
+        out = np.maximum(out, 0.0).reshape(2, -1)
+        shift -= out[0][:, None] * normal  # the left edge out: move right
+        shift += out[1][:, None] * normal  # the right edge out: move left
     shift = shift.reshape(k, steps, 2)
     # Smooth along time (a 0.7 s moving average) and ramp in from the ego's current position.
     width = 7
@@ -178,15 +180,16 @@ def keep_on_road(xy: np.ndarray, drivable: DrivableIndex, ego_xy, ego_heading: f
     return xy + np.stack([c * shift_ego[..., 0] + s * shift_ego[..., 1], -s * shift_ego[..., 0] + c * shift_ego[..., 1]], -1)
 
 
-def retime(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The path of `xy` [T, 2] (from the origin) driven at `speed` [T] m/s instead, held at its end:
-    positions [T, 2] and headings [T] [rad], both interpolated along the path."""
+def retime(xy: np.ndarray, heading: np.ndarray, speeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The path of `xy` [T, 2] (from the origin) driven at each of `speeds` [P, T] m/s instead,
+    held at its end: positions [P, T, 2] and headings [P, T] [rad], interpolated along the path."""
     path = np.concatenate([np.zeros((1, 2)), xy], 0)
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-    arc = np.minimum(np.cumsum(speed) * DT, cum[-1])
+    arc = np.minimum(np.cumsum(speeds, axis=-1) * DT, cum[-1]).ravel()
     hd = np.unwrap(np.concatenate([[0.0], heading]))
-    return (np.stack([np.interp(arc, cum, path[:, 0]), np.interp(arc, cum, path[:, 1])], -1),
-            np.interp(arc, cum, hd))
+    shape = np.shape(speeds)
+    return (np.stack([np.interp(arc, cum, path[:, 0]), np.interp(arc, cum, path[:, 1])], -1).reshape(*shape, 2),
+            np.interp(arc, cum, hd).reshape(shape))
 
 
 def follow(targets: np.ndarray, ego_speed: float, ego_accel: float, floor: np.ndarray | None = None) -> np.ndarray:
@@ -259,43 +262,43 @@ def candidates(proposals: np.ndarray, drivable: DrivableIndex | None, ego_xy, eg
         long_enough = np.minimum(np.linalg.norm(seg_old, axis=-1), np.linalg.norm(seg_new, axis=-1)) > 0.3
         turned[long_enough] = np.angle(np.exp(1j * (hd_new - hd_old)))[long_enough]
         paths.append((moved, heading + turned, np.ones(k, bool)))
-    out, out_heading, source, on_road, names = [], [], [], [], []
-    for geometry, geometry_heading, moved_flag in paths:
-        if drivable is not None and not drivable.empty:
-            _, _, limit = drivable.lateral_outside(ego_to_map(geometry, ego_xy, ego_heading).reshape(-1, 2))
-            limit = limit.reshape(k, steps)
-        else:
-            limit = np.full((k, steps), np.inf)
-        # The model's own timing is not a candidate: its first steps are often off the current
-        # speed, and the tracker would close that gap at full acceleration.
-        speeds = follow(np.concatenate([speed_targets(geometry[i], limit[i], ego_speed, anchors) for i in range(k)]),
-                        ego_speed, ego_accel, floor=np.tile(PROFILE_FLOOR, k)).reshape(k, len(SPEEDS), steps)
-        for i in range(k):
-            variants = [retime(geometry[i], geometry_heading[i], speed) for speed in speeds[i]]
-            for name, (pos, hd) in zip(SPEEDS, variants):
-                out.append(pos)
-                out_heading.append(hd)
-                source.append(i)
-                on_road.append(bool(moved_flag[i]))
-                names.append(name)
+    # Every path's speed limits in one query, and every path's speed profiles followed in one loop
+    # over time (`follow`, vectorised over profiles): the model's paths as drawn and kept on the
+    # road, then the route's lane.
     lane = route.ahead(ego_xy, ego_heading, ego_speed, steps) if route is not None and finite.any() else None
+    geometries = np.concatenate([g for g, _, _ in paths] + ([lane[None]] if lane is not None else []))  # [G, T, 2]
+    if drivable is not None and not drivable.empty:
+        _, _, limit = drivable.lateral_outside(ego_to_map(geometries, ego_xy, ego_heading).reshape(-1, 2))
+        limit = limit.reshape(len(geometries), steps)
+    else:
+        limit = np.full((len(geometries), steps), np.inf)
+    # The model's own timing is not a candidate: its first steps are often off the current
+    # speed, and the tracker would close that gap at full acceleration. The lane path drives at
+    # the proposals' median speed.
+    model_speed = [None] * (len(geometries) - (lane is not None))
     if lane is not None:
-        model = np.median((np.linalg.norm(path_segments(xy)[0], axis=-1) / DT)[finite], axis=0)
-        if drivable is not None and not drivable.empty:
-            _, _, limit = drivable.lateral_outside(ego_to_map(lane, ego_xy, ego_heading))
-        else:
-            limit = np.full(steps, np.inf)
-        lane_heading = held_headings(*path_segments(lane[None]))[0]
-        speeds = follow(speed_targets(lane, limit, ego_speed, anchors, model=model), ego_speed, ego_accel,
-                        floor=PROFILE_FLOOR)
-        for name, speed in zip(SPEEDS, speeds):
-            pos, hd = retime(lane, lane_heading, speed)
-            out.append(pos)
-            out_heading.append(hd)
-            source.append(LANE_PROPOSAL)
-            on_road.append(False)
-            names.append(name)
-    return np.stack(out), np.stack(out_heading), np.array(source), np.array(on_road), tuple(names)
+        model_speed.append(np.median((np.linalg.norm(path_segments(xy)[0], axis=-1) / DT)[finite], axis=0))
+    targets = np.concatenate([speed_targets(g, lim, ego_speed, anchors, model=m)
+                              for g, lim, m in zip(geometries, limit, model_speed)])
+    speeds = follow(targets, ego_speed, ego_accel, floor=np.tile(PROFILE_FLOOR, len(geometries)))
+    speeds = speeds.reshape(len(geometries), len(SPEEDS), steps)
+    headings = [h[i] for _, h, _ in paths for i in range(k)]
+    sources = [i for _ in paths for i in range(k)]
+    moved_flags = [bool(m[i]) for _, _, m in paths for i in range(k)]
+    if lane is not None:
+        headings.append(held_headings(*path_segments(lane[None]))[0])
+        sources.append(LANE_PROPOSAL)
+        moved_flags.append(False)
+    out, out_heading, source, on_road, names = [], [], [], [], []
+    for geometry, geometry_heading, geometry_speeds, src, moved_flag in zip(geometries, headings, speeds, sources,
+                                                                            moved_flags):
+        pos, hd = retime(geometry, geometry_heading, geometry_speeds)
+        out.append(pos)
+        out_heading.append(hd)
+        source += [src] * len(SPEEDS)
+        on_road += [moved_flag] * len(SPEEDS)
+        names += SPEEDS
+    return np.concatenate(out), np.concatenate(out_heading), np.array(source), np.array(on_road), tuple(names)
 
 
 def box_corners(xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
@@ -341,21 +344,17 @@ def within_reach(agents: list[AgentHistory], ego_xy, reach: float, horizon_s: fl
     return keep
 
 
-def closes_in(xy, heading, speed, agents: list[AgentHistory], ego_xy, ego_heading: float,
-              lanes: DrivableIndex | None = None) -> np.ndarray:
+def closes_in(xy, heading, speed, predicted: list[tuple], ego_heading: float) -> np.ndarray:
     """[K] whether a candidate, while moving (`speed` [K, H] > CREEP_SPEED), brings its front
-    bumper within STANDSTILL_GAP of an agent ahead (constant velocity, its own box widened by half
-    the ego's width, so only what is in the ego's path counts)."""
+    bumper within STANDSTILL_GAP of an agent ahead (`predicted`: the agents' `forecasts` over the
+    candidates' times; each agent's own box widened by half the ego's width, so only what is in
+    the ego's path counts)."""
     k, steps, _ = xy.shape
-    times = DT * np.arange(1, steps + 1)
     reach = EGO_LENGTH / 2 + STANDSTILL_GAP
     probe = xy + reach * np.stack([np.cos(heading), np.sin(heading)], -1)  # [K, H, 2] gap's far end
     moving = speed > CREEP_SPEED
     close = np.zeros(k, dtype=bool)
-    for agent in agents:
-        if not agent.valid[-1]:
-            continue
-        centre, _, _ = forecast(agent, ego_xy, ego_heading, times, lanes)  # [H, 2]
+    for agent, centre, _, _ in predicted:  # centre [H, 2]
         angle = agent.heading[-1] - ego_heading
         axis = np.array([np.cos(angle), np.sin(angle)])
         d = probe - centre[None]
@@ -390,11 +389,15 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     near = cands[:, :horizon], seg[:, :horizon], heading[:, :horizon]
     reach = np.linalg.norm(seg[:, :horizon], axis=-1).sum(axis=1).max() + 15.0  # [m]
     lanes = drivable if drivable is not None and not drivable.empty else None
-    collision, first_hit, ttc_bad = agent_checks(*near, within_reach(agents, ego_xy, reach, SCORE_HORIZON_S),
-                                                 ego_xy, ego_heading, SCORE_HORIZON_S, lanes=lanes)
-    hit_static, first_static, ttc_static = agent_checks(
-        *near, within_reach(standing(static_objects), ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading,
-        SCORE_HORIZON_S, boxes=True)
+    # Each agent and static object in reach forecast once, for the collision, TTC and gap checks.
+    times = DT * np.arange(1, horizon + 1)
+    moving_agents = forecasts(within_reach(agents, ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading, times, lanes)
+    statics = forecasts(within_reach(standing(static_objects), ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading,
+                        times)
+    collision, first_hit, ttc_bad = agent_checks(*near, [], ego_xy, ego_heading, SCORE_HORIZON_S,
+                                                 predicted=moving_agents)
+    hit_static, first_static, ttc_static = agent_checks(*near, [], ego_xy, ego_heading, SCORE_HORIZON_S, boxes=True,
+                                                        predicted=statics)
     collision, first_hit, ttc_bad = collision | hit_static, np.minimum(first_hit, first_static), ttc_bad | ttc_static
     worst_outside = np.zeros(n)
     overspeed = np.zeros(n)
@@ -413,10 +416,7 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     valid = np.where(source == LANE_PROPOSAL, True, finite[np.maximum(source, 0)])
     # The standstill gap vetoes like a collision, while some candidate keeps it; where none can
     # (a cut-in closer than the gap), it is left to the collision and TTC terms.
-    too_close = closes_in(cands[:, :horizon], heading[:, :horizon], speed,
-                          within_reach(agents, ego_xy, reach, SCORE_HORIZON_S)
-                          + within_reach(standing(static_objects), ego_xy, reach, SCORE_HORIZON_S),
-                          ego_xy, ego_heading, lanes)
+    too_close = closes_in(cands[:, :horizon], heading[:, :horizon], speed, moving_agents + statics, ego_heading)
     allowed = (~collision) & (~offroad) & valid
     if (allowed & ~too_close).any():
         allowed &= ~too_close

@@ -258,14 +258,23 @@ def forecast(agent: AgentHistory, ego_xy, ego_heading: float, times: np.ndarray,
     return pos + times[:, None] * vel, vel, None
 
 
+def forecasts(agents: list[AgentHistory], ego_xy, ego_heading: float, times: np.ndarray,
+              lanes: "DrivableIndex | None" = None) -> list[tuple]:
+    """(agent, future [T, 2], velocity [2], direction [T, 2] or None) per valid agent (`forecast`):
+    computed once per cycle and shared by every check that needs them."""
+    return [(agent, *forecast(agent, ego_xy, ego_heading, times, lanes)) for agent in agents if agent.valid[-1]]
+
+
 def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_heading: float,
-                 collision_horizon_s: float, boxes: bool = False, lanes: "DrivableIndex | None" = None):
+                 collision_horizon_s: float, boxes: bool = False, lanes: "DrivableIndex | None" = None,
+                 predicted: list[tuple] | None = None):
     """Per plan: collision within the horizon, time of the first one [s], and a TTC violation.
 
     Agents are predicted at constant velocity, or along their lanes with `lanes` (`forecast`);
-    three discs cover the ego box. Each agent is a disc too (0.8 of its half diagonal), or with
-    `boxes` its own oriented box: a disc is a long car's length wide, so it blocks the lane beside
-    a parked one."""
+    `predicted`: their `forecasts` over the plans' times, already made (then `agents` and `lanes`
+    are not used). Three discs cover the ego box. Each agent is a disc too (0.8 of its half
+    diagonal), or with `boxes` its own oriented box: a disc is a long car's length wide, so it
+    blocks the lane beside a parked one."""
     k, steps, _ = xy.shape
     offsets = np.array([-EGO_LENGTH / 3, 0.0, EGO_LENGTH / 3])
     discs = xy[:, :, None, :] + offsets[None, None, :, None] * np.stack(
@@ -276,39 +285,59 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
     collision = np.zeros(k, dtype=bool)
     first_hit = np.full(k, np.inf)  # [s] time of each proposal's first collision
     ttc_bad = np.zeros(k, dtype=bool)
-    for agent in agents:
-        if not agent.valid[-1]:
+    if predicted is None:
+        predicted = forecasts(agents, ego_xy, ego_heading, times, lanes)
+    # Vectorised over agents, in two groups: agents as their own boxes, and agents as discs.
+    as_box = [(a, f, v, d) for a, f, v, d in predicted if boxes or d is not None]
+    as_disc = [(a, f, v, d) for a, f, v, d in predicted if not (boxes or d is not None)]
+    ahead = xy + 0.95 * seg / DT  # TTC: each plan keeps moving at its current velocity for 0.95 s
+    for group, gap in ((as_box, _box_gap), (as_disc, _disc_gap)):
+        if not group:
             continue
-        future, vel, direction = forecast(agent, ego_xy, ego_heading, times, lanes)  # [T, 2], [2], [T, 2]
-        if boxes or direction is not None:
+        agents_of = [a for a, _, _, _ in group]
+        future = np.stack([f for _, f, _, _ in group])  # [A, T, 2]
+        future_ttc = future + 0.95 * np.stack([v for _, _, v, _ in group])[:, None, :]
+        if gap is _box_gap:
             # Its own box: a static object where it stands, or an agent along its lane (the lane
             # is the forecast's margin; the disc's was for constant velocity's guess, and it asked
             # 3.2 m between centres of an oncoming car and the ego, a lane is 3.5 m).
-            if direction is None:
-                direction = np.tile([np.cos(agent.heading[-1] - ego_heading), np.sin(agent.heading[-1] - ego_heading)],
-                                    (steps, 1))
-
-            def gap(points, centres, axis):  # [m] from each point to the agent's box, minus the ego disc
-                d = points - centres
-                u = np.abs((d * axis).sum(-1)) - agent.length / 2
-                v = np.abs(d[..., 0] * -axis[..., 1] + d[..., 1] * axis[..., 0]) - agent.width / 2
-                return np.hypot(np.maximum(u, 0.0), np.maximum(v, 0.0)) - ego_radius
+            axis = np.stack([d if d is not None else
+                             np.tile([np.cos(a.heading[-1] - ego_heading), np.sin(a.heading[-1] - ego_heading)],
+                                     (steps, 1)) for a, _, _, d in group])  # [A, T, 2]
+            size = (np.array([a.length / 2 for a in agents_of]), np.array([a.width / 2 for a in agents_of]))
+            radius = ego_radius
         else:
-            radius = ego_radius + 0.5 * np.hypot(agent.length, agent.width) * 0.8
-            direction = np.zeros((steps, 2))
-
-            def gap(points, centres, axis):
-                return np.linalg.norm(points - centres, axis=-1) - radius
-        dist = gap(discs, future[None, :, None, :], direction[None, :, None, :]).min(axis=2)  # [K, T]
-        hit = dist[:, :horizon] < 0.0
-        hits = hit.any(axis=1)
-        collision |= hits
-        first_hit = np.minimum(first_hit, np.where(hits, times[np.argmax(hit, axis=1)], np.inf))
-        # Time to collision: keep moving at the current plan velocity for 0.95 s.
-        ahead = xy + 0.95 * seg / DT
-        future_ttc = future + 0.95 * vel
-        ttc_bad |= (gap(ahead, future_ttc[None], direction[None])[:, :horizon] < 0.0).any(axis=1)
+            axis = None
+            size = None
+            radius = ego_radius + 0.5 * np.hypot([a.length for a in agents_of], [a.width for a in agents_of]) * 0.8
+        dist = gap(discs[None], future[:, None, :, None, :], None if axis is None else axis[:, None, :, None, :],
+                   size, radius, 4).min(axis=3)  # [A, K, T]
+        hit = dist[:, :, :horizon] < 0.0
+        hits = hit.any(axis=2)  # [A, K]
+        collision |= hits.any(axis=0)
+        first_hit = np.minimum(first_hit, np.where(hits, times[np.argmax(hit, axis=2)], np.inf).min(axis=0))
+        ttc = gap(ahead[None], future_ttc[:, None], None if axis is None else axis[:, None], size, radius, 3)
+        ttc_bad |= (ttc[:, :, :horizon] < 0.0).any(axis=(0, 2))
     return collision, first_hit, ttc_bad
+
+
+def _per_agent(values, ndim: int) -> np.ndarray:
+    """[A] per-agent values shaped to broadcast against [A, ...] arrays of `ndim` dimensions."""
+    return np.reshape(values, (-1,) + (1,) * (ndim - 1))
+
+
+def _box_gap(points, centres, axis, size, radius, ndim: int):
+    """[m] from each point to each agent's oriented box (half length, half width `size`), minus the
+    ego disc's `radius`; arrays [A, ...] with the agent first."""
+    d = points - centres
+    u = np.abs((d * axis).sum(-1)) - _per_agent(size[0], ndim)
+    v = np.abs(d[..., 0] * -axis[..., 1] + d[..., 1] * axis[..., 0]) - _per_agent(size[1], ndim)
+    return np.hypot(np.maximum(u, 0.0), np.maximum(v, 0.0)) - radius
+
+
+def _disc_gap(points, centres, axis, size, radius, ndim: int):
+    """[m] from each point to each agent's centre, minus the ego's and the agent's disc radii [A]."""
+    return np.linalg.norm(points - centres, axis=-1) - _per_agent(radius, ndim)
 
 
 def comfortable(seg, heading, ego_speed: float | None = None, ego_accel: float | None = None) -> np.ndarray:
