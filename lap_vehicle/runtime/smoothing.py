@@ -36,6 +36,7 @@ after any error so the next call cannot follow a stale internal trajectory.
 """
 from __future__ import annotations
 
+import bisect
 import enum
 import functools
 import math
@@ -259,6 +260,26 @@ class PathFollower:
         return lateral, math.atan2(math.sin(dh), math.cos(dh))
 
 
+class _Interp:
+    """np.interp(x, xp, fp) for one scalar x at a time, with the same arithmetic (a clamp at the
+    ends, the slope of the bracketing interval), on Python floats: the smoothing loop asks for one
+    value per step, and a call of np.interp on a scalar costs more than the interpolation."""
+
+    def __init__(self, xp: np.ndarray, fp: np.ndarray):
+        self.xp, self.fp = np.asarray(xp, float).tolist(), np.asarray(fp, float).tolist()
+
+    def __call__(self, x: float) -> float:
+        xp, fp = self.xp, self.fp
+        if x <= xp[0]:
+            return fp[0]
+        if x >= xp[-1]:
+            return fp[-1]
+        j = bisect.bisect_right(xp, x) - 1
+        if xp[j] == x:
+            return fp[j]
+        return (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j]) * (x - xp[j]) + fp[j]
+
+
 class TrajectorySmoother:
     def __init__(self, limits: SmootherLimits | None = None, dt: float = 0.05,
                  horizon_s: float = 8.0, speed_bandwidth: float = 1.0, plan_smoothing: float = PLAN_SMOOTHING,
@@ -336,29 +357,34 @@ class TrajectorySmoother:
         inp.target_velocity = [0.0, 0.0]
         inp.target_acceleration = [0.0, 0.0]
         n = self.steps + 1
-        t = np.arange(n) * self.dt
-        s, v, a = np.zeros(n), np.zeros(n), np.zeros(n)
-        kappa, kappa_rate = np.zeros(n), np.zeros(n)
+        dt = self.dt
+        t = np.arange(n) * dt
+        # What depends on time only is interpolated for every step at once: the plan's
+        # acceleration a step ahead, its speed and its arc length [m/s^2, m/s, m].
+        a_ahead = np.interp(t[:-1] + dt, t_accel, a_plan).tolist()
+        v_at = np.interp(t[:-1], t_speed, v_plan).tolist()
+        s_at = np.interp(t[:-1], t_plan, s_plan).tolist()
+        curvature_at = _Interp(kappa_s, kappa_plan)
+        # The loop runs on Python floats (a cycle's 160 steps; numpy scalars cost several times
+        # more per operation) and the arrays are built at the end.
+        s, v, a = [0.0] * n, [0.0] * n, [0.0] * n
+        kappa, kappa_rate = [0.0] * n, [0.0] * n
         s[0], v[0], a[0], kappa[0], kappa_rate[0] = 0.0, v0, a0, k0, kr0
         # The output poses are integrated step by step, so the path feedback sees where they are.
-        heading = np.empty(n)
-        x, y = np.empty(n), np.empty(n)
-        heading[0], x[0], y[0] = start_heading, plan_xy[0, 0], plan_xy[0, 1]
+        heading, x, y = [0.0] * n, [0.0] * n, [0.0] * n
+        heading[0], x[0], y[0] = float(start_heading), float(plan_xy[0, 0]), float(plan_xy[0, 1])
         path = PathFollower(plan_xy) if self.path_time_s > 0 else None
         follow = path is not None and path.usable
         gain_v, gain_s = 2.0 * self.speed_bandwidth, self.speed_bandwidth ** 2  # critically damped
+        lat_target = lim.lateral_margin * lim.max_lat_accel  # [m/s^2]
         for k in range(1, n):
-            tk = t[k - 1]
-            lat_target = lim.lateral_margin * lim.max_lat_accel  # [m/s^2]
             # Where curvature can still go while its rate is braked: |k| + rate^2 / (2 k_acc).
             kappa_reach = abs(kappa[k - 1]) + kappa_rate[k - 1] ** 2 / (2 * lim.max_curvature_accel)
             speed_cap = lim.max_speed
             if kappa_reach > 1e-6:
                 speed_cap = min(speed_cap, math.sqrt(lat_target / kappa_reach))
             # Longitudinal: the plan's acceleration plus feedback on its speed and position.
-            a_wanted = (float(np.interp(tk + self.dt, t_accel, a_plan))
-                        + gain_v * (float(np.interp(tk, t_speed, v_plan)) - v[k - 1])
-                        + gain_s * (float(np.interp(tk, t_plan, s_plan)) - s[k - 1]))
+            a_wanted = a_ahead[k - 1] + gain_v * (v_at[k - 1] - v[k - 1]) + gain_s * (s_at[k - 1] - s[k - 1])
             # Speed bound: keep a <= sqrt(2 jerk (cap - v)), so that releasing the acceleration at
             # the jerk limit ends at the cap; above the cap, close on it like on the plan's speed.
             room = speed_cap - v[k - 1]
@@ -369,11 +395,11 @@ class TrajectorySmoother:
             a_wanted = max(a_wanted, -math.sqrt(2.0 * STOP_RELEASE_JERK * max(v[k - 1], 0.0)))
             a_wanted = min(max(a_wanted, lim.min_accel), lim.max_accel)
             kappa_cap = lim.max_curvature
-            v_next = v[k - 1] + max(a[k - 1], 0.0) * self.dt  # [m/s] the highest speed next step
+            v_next = v[k - 1] + max(a[k - 1], 0.0) * dt  # [m/s] the highest speed next step
             if v_next > 0.1:
                 kappa_cap = min(kappa_cap, lat_target / v_next ** 2)
-            look_s = s[k - 1] + max(v[k - 1], 1.0) * self.dt * 2  # a little preview
-            kappa_target = float(np.interp(look_s, kappa_s, kappa_plan))
+            look_s = s[k - 1] + max(v[k - 1], 1.0) * dt * 2  # a little preview
+            kappa_target = curvature_at(look_s)
             if follow:
                 lateral, heading_error = path.error(x[k - 1], y[k - 1], heading[k - 1])
                 distance = max(self.min_path_distance_m, v[k - 1] * self.path_time_s)
@@ -395,19 +421,20 @@ class TrajectorySmoother:
                 a[k] = min(max(a[k], low), high)
                 inp.current_position = [a[k], kappa[k]]
                 inp.current_velocity = [0.0, kappa_rate[k]]
-            v[k] = v[k - 1] + 0.5 * (a[k - 1] + a[k]) * self.dt
+            v[k] = v[k - 1] + 0.5 * (a[k - 1] + a[k]) * dt
             if v[k] < 0.0:
                 # Standstill. Braking at a0 < 0 cannot reach v = 0 with a = 0 in less than
                 # a0^2 / (2 jerk) of speed (1.1 m/s from -3 m/s^2). A vehicle's brakes hold it at
                 # zero while the commanded deceleration is released at the jerk limit: speed held
                 # at zero, the acceleration command left on its jerk-limited ramp.
                 v[k] = 0.0
-            s[k] = s[k - 1] + 0.5 * (v[k - 1] + v[k]) * self.dt
+            s[k] = s[k - 1] + 0.5 * (v[k - 1] + v[k]) * dt
             ds = s[k] - s[k - 1]
             mid = heading[k - 1] + 0.5 * kappa[k - 1] * ds
             x[k] = x[k - 1] + ds * math.cos(mid)
             y[k] = y[k - 1] + ds * math.sin(mid)
             heading[k] = heading[k - 1] + 0.5 * (kappa[k - 1] + kappa[k]) * ds
+        s, v, a, kappa, kappa_rate, x, y, heading = (np.array(q) for q in (s, v, a, kappa, kappa_rate, x, y, heading))
         trajectory = SmoothedTrajectory(t, s, v, a, kappa, kappa_rate, x, y, heading)
         broken = self.violations(trajectory)
         if broken:

@@ -231,3 +231,17 @@ def test_the_path_feedback_keeps_an_arc_and_a_lane_change():
         status, tr = TrajectorySmoother().smooth(plan, 0.1, now)
         assert status is SmoothStatus.OK
         assert _distance_to_polyline(tr.x, tr.y, plan).max() < 0.15  # [m]
+
+
+def test_the_loops_scalar_interpolation_is_numpys():
+    """The smoothing loop's per-step interpolation (_Interp) gives np.interp's values, bit for bit:
+    inside, on the knots, at and beyond both ends, and on a repeated knot."""
+    from lap_vehicle.runtime.smoothing import _Interp
+    rng = np.random.default_rng(3)
+    xp = np.concatenate([[0.0], np.cumsum(rng.uniform(0.0, 2.0, 40))])
+    xp[10] = xp[11]  # a standing plan repeats its arc length
+    fp = rng.normal(0.0, 0.05, len(xp))
+    queries = np.concatenate([rng.uniform(-5.0, xp[-1] + 5.0, 500), xp, [xp[0], xp[-1]]])
+    interp = _Interp(xp, fp)
+    got = np.array([interp(float(q)) for q in queries])
+    assert np.array_equal(got, np.interp(queries, xp, fp))
