@@ -112,6 +112,7 @@ class MultiObjectTracker:
         self.time: float | None = None
         self.births = 0
         self.deletions = 0
+        self._motion_cache: tuple | None = None  # (dt [s], F, Q)
 
     # --- filter construction -----------------------------------------------------------------
     def _new_filter(self, det: Detection) -> KalmanFilter:
@@ -123,12 +124,20 @@ class MultiObjectTracker:
         kf.P = np.diag([cfg.position_noise ** 2] * 2 + [(2 * cfg.velocity_noise) ** 2] * 2)
         return kf
 
+    def _motion(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """(F, Q) of the constant-velocity model over `dt` [s]; every track of a cycle shares
+        them (filterpy only reads them), so they are built once per cycle, not once per track."""
+        if self._motion_cache is None or self._motion_cache[0] != dt:
+            q = self.config.accel_noise ** 2
+            F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
+            # Discrete white-noise acceleration, per axis [[dt^4/4, dt^3/2], [dt^3/2, dt^2]].
+            a, b, c = dt ** 4 / 4 * q, dt ** 3 / 2 * q, dt ** 2 * q
+            Q = np.array([[a, 0, b, 0], [0, a, 0, b], [b, 0, c, 0], [0, b, 0, c]])
+            self._motion_cache = (dt, F, Q)
+        return self._motion_cache[1], self._motion_cache[2]
+
     def _set_motion(self, kf: KalmanFilter, dt: float) -> None:
-        q = self.config.accel_noise ** 2
-        kf.F = np.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
-        # Discrete white-noise acceleration, per axis [[dt^4/4, dt^3/2], [dt^3/2, dt^2]].
-        a, b, c = dt ** 4 / 4 * q, dt ** 3 / 2 * q, dt ** 2 * q
-        kf.Q = np.array([[a, 0, b, 0], [0, a, 0, b], [b, 0, c, 0], [0, b, 0, c]])
+        kf.F, kf.Q = self._motion(dt)
 
     # --- one sensor cycle --------------------------------------------------------------------
     def step(self, t: float, detections: list[Detection]) -> None:
