@@ -5,7 +5,9 @@ Inputs are real: each scenario of the set is driven closed-loop by `lap-refine` 
 inputs to the proposal step are kept (the artifact's K proposals, the agents, the static objects,
 the ego state, the map's drivable index). Then, interleaved over those cycles, `select_proposal`
 (the learned planner alone) and `refine` (lap_vehicle/runtime/refine.py) are timed on the same
-inputs. The drivable-area raster is built once per map before anything is timed, as the runtime
+inputs, and then the step after them, `TrajectorySmoother.smooth` (ruckig, default limits) of the
+refined plan from the cycle's speed and acceleration (curvature 0: the simulator does not record
+the command's). The drivable-area raster is built once per map before anything is timed, as the runtime
 builds it on its first cycle; its build time is reported apart. Pure numpy, single thread.
 """
 from __future__ import annotations
@@ -52,10 +54,12 @@ def cycles(set_name: str, steps: int) -> tuple[list[tuple], list[float]]:
 
 def run(args) -> dict:
     from lap_vehicle.runtime.refine import refine
-    from lap_vehicle.runtime.selection import select_proposal
+    from lap_vehicle.runtime.selection import DT, select_proposal
+    from lap_vehicle.runtime.smoothing import TrajectorySmoother, VehicleNow
 
     recorded, builds = cycles(args.set, args.steps)
-    select_s, refine_s, candidates = [], [], 0
+    select_s, refine_s, smooth_s, candidates = [], [], [], 0
+    smoother = TrajectorySmoother()
     for _ in range(args.repeats):
         for (proposals, agents, drivable, ego_xy, heading, speed, accel), kwargs in recorded:
             t = time.perf_counter()
@@ -65,20 +69,28 @@ def run(args) -> dict:
             choice = refine(proposals, agents, drivable, ego_xy, heading, speed, accel, **kwargs)
             refine_s.append(time.perf_counter() - t)
             candidates = len(choice.scores)
+            plan = np.concatenate([np.zeros((1, 2)), choice.trajectory[:, :2]])
+            t = time.perf_counter()
+            smoother.smooth(plan, DT, VehicleNow(speed=float(speed), accel=float(accel), curvature=0.0))
+            smooth_s.append(time.perf_counter() - t)
     proposals = recorded[0][0][0] if recorded else np.zeros((0, 0, 0))
     return {"set": args.set, "cycles": len(recorded), "repeats": args.repeats, "proposals": int(proposals.shape[0]),
             "agents_per_cycle": float(np.mean([len(a[1]) for a, _ in recorded])) if recorded else 0.0,
             "candidates": candidates, "select_ms": percentiles_ms(select_s), "refine_ms": percentiles_ms(refine_s),
+            "smooth_ms": percentiles_ms(smooth_s),
             "raster_build_ms": percentiles_ms(builds)}
 
 
 def table(res: dict) -> str:
     lines = [f"lap-bench refine ({res['set']}: {res['cycles']} planning cycles x {res['repeats']}, K = "
              f"{res['proposals']}, {res['agents_per_cycle']:.1f} agents per cycle)",
-             f"{'proposal step':<34} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'max ms':>8}"]
+             f"{'step':<34} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'max ms':>8}"]
     for key, label in (("select_ms", "select_proposal (pick the best)"), ("refine_ms", f"refine ({res.get('candidates', '?')} candidates)"),
+                       ("smooth_ms", "smooth (the refined plan)"),
                        ("raster_build_ms", "drivable raster, once per map")):
-        r = res[key]
+        r = res.get(key)
+        if r is None:  # a file from before the figure existed
+            continue
         lines.append(f"{label:<34} {r['p50']:>8.2f} {r['p90']:>8.2f} {r['p99']:>8.2f} {r['max']:>8.2f}")
     return "\n".join(lines)
 

@@ -130,29 +130,46 @@ class _LaneGeometry:
         self.mid = self.center.mean(axis=1)
         self.radius = np.sqrt(np.einsum("pki,pki->pk", self.center - self.mid[:, None], self.center - self.mid[:, None]).max(axis=1))
 
-    def pieces_near(self, frame: _Frame) -> list[np.ndarray]:
-        """[LANE_POINTS, 8] arrays (ego frame): centre x, y, dx, dy, left offset x, y, right offset
-        x, y, for the pieces with a point within MAP_RADIUS of the ego."""
-        if self.center is None:
-            return []
+
+
+class _MapPieces:
+    """Every piece of a map's lanes stacked (map frame), so that one call of build_features finds
+    and transforms the pieces near the ego in a few array operations, not a few per lane.
+
+    `lane`: [P] index of each piece's lane in the list it was built from, pieces in lane order and
+    then in driving order (the order the features list them in). A missing boundary reads as the
+    centreline (its offset is 0).
+    """
+
+    def __init__(self, geometries: list[_LaneGeometry]):
+        kept = [(i, g) for i, g in enumerate(geometries) if g.center is not None]
+        self.empty = not kept
+        if self.empty:
+            return
+        self.lane = np.concatenate([np.full(len(g.center), i) for i, g in kept])
+        self.center = np.concatenate([g.center for _, g in kept])
+        self.left = np.concatenate([g.center if g.left is None else g.left for _, g in kept])
+        self.right = np.concatenate([g.center if g.right is None else g.right for _, g in kept])
+        self.has_left = np.concatenate([np.full(len(g.center), g.left is not None) for _, g in kept])
+        self.has_right = np.concatenate([np.full(len(g.center), g.right is not None) for _, g in kept])
+        self.mid = np.concatenate([g.mid for _, g in kept])
+        self.radius = np.concatenate([g.radius for _, g in kept])
+
+    def near(self, frame: _Frame) -> tuple[np.ndarray, np.ndarray]:
+        """(lane index [Q], pieces [Q, LANE_POINTS, 8] ego frame: centre x, y, dx, dy, left offset
+        x, y, right offset x, y) of the pieces with a point within MAP_RADIUS of the ego."""
+        if self.empty:
+            return np.zeros(0, int), np.zeros((0, LANE_POINTS, 8))
         gap = np.sqrt(np.einsum("pi,pi->p", self.mid - frame.origin, self.mid - frame.origin)) - self.radius
-        maybe = gap <= MAP_RADIUS + 1e-6  # conservative: the exact test follows
-        if not maybe.any():
-            return []
+        maybe = np.flatnonzero(gap <= MAP_RADIUS + 1e-6)  # conservative: the exact test follows
         pts = frame.points(self.center[maybe])
         near = (np.einsum("pki,pki->pk", pts, pts) <= MAP_RADIUS**2).any(axis=1)
-        if not near.any():
-            return []
-        pts = pts[near]
-        sel = np.flatnonzero(maybe)[near]
-
-        def _offsets(b: np.ndarray | None) -> np.ndarray:
-            return np.zeros_like(pts) if b is None else frame.points(b[sel]) - pts
-
+        pts, sel = pts[near], maybe[near]
         d = np.diff(pts, axis=1)
         d = np.concatenate([d, d[:, -1:]], axis=1)  # last point repeats the last segment direction
-        out = np.concatenate([pts, d, _offsets(self.left), _offsets(self.right)], axis=-1)
-        return list(out)
+        left = np.where(self.has_left[sel][:, None, None], frame.points(self.left[sel]) - pts, 0.0)
+        right = np.where(self.has_right[sel][:, None, None], frame.points(self.right[sel]) - pts, 0.0)
+        return self.lane[sel], np.concatenate([pts, d, left, right], axis=-1)
 
 
 class LaneCache:
@@ -161,11 +178,13 @@ class LaneCache:
     Keyed by lane id; an entry is reused only while the lane carries the very same centreline and
     boundary arrays (the objects, not equal copies: the snapshot may be rebuilt every cycle around
     one map, with a new traffic-light state), so a changed map is re-cut, never served stale.
-    Holds at most one entry per lane id.
+    Holds at most one entry per lane id, and the stack of the last call's lanes (_MapPieces),
+    reused while the call's lanes are the same geometries in the same order.
     """
 
     def __init__(self):
         self._by_id: dict = {}
+        self._stack: tuple[list, _MapPieces] | None = None
 
     def geometry(self, lane) -> _LaneGeometry:
         arrays = (lane.centerline, lane.left_boundary, lane.right_boundary)
@@ -175,10 +194,12 @@ class LaneCache:
             self._by_id[lane.id] = entry
         return entry[1]
 
-
-def _lane_pieces(lane, frame: _Frame, cache: LaneCache | None = None) -> list[np.ndarray]:
-    geometry = cache.geometry(lane) if cache is not None else _LaneGeometry(lane)
-    return geometry.pieces_near(frame)
+    def pieces(self, lanes) -> _MapPieces:
+        geometries = [self.geometry(lane) for lane in lanes]
+        if self._stack is None or len(self._stack[0]) != len(geometries) or any(
+                a is not b for a, b in zip(self._stack[0], geometries)):
+            self._stack = (geometries, _MapPieces(geometries))
+        return self._stack[1]
 
 
 _LIGHT_ONEHOT = np.eye(4, dtype=np.float64)
@@ -263,16 +284,18 @@ def build_features(snapshot: SceneSnapshot, lane_cache: LaneCache | None = None)
     out["static_objects_mask"] = static_mask
 
     # ---- lanes: pieces within range, nearest first
-    lane_items = []  # (distance^2, piece, light, speed_limit)
-    by_id = {}
-    pieces_of = {}  # lane id -> its pieces near the ego, for the route below
-    for lane in snapshot.lanes:
-        by_id[lane.id] = lane
-        pieces_of[lane.id] = _lane_pieces(lane, frame, lane_cache)
-        for piece in pieces_of[lane.id]:
-            d2 = float(np.min(np.einsum("ki,ki->k", piece[:, :2], piece[:, :2])))
-            lane_items.append((d2, piece, lane.traffic_light, lane.speed_limit))
-    lane_items.sort(key=lambda it: it[0])
+    map_lanes = list(snapshot.lanes)
+    stack = (lane_cache.pieces(map_lanes) if lane_cache is not None
+             else _MapPieces([_LaneGeometry(lane) for lane in map_lanes]))
+    piece_lane, pieces = stack.near(frame)  # [Q], [Q, LANE_POINTS, 8], in lane order
+    d2 = np.einsum("qki,qki->qk", pieces[..., :2], pieces[..., :2]).min(axis=1)
+    by_id = {lane.id: lane for lane in map_lanes}
+    pieces_of: dict = {lane.id: [] for lane in map_lanes}  # lane id -> its pieces near the ego (route)
+    for i, piece in zip(piece_lane.tolist(), pieces):
+        pieces_of[map_lanes[i].id].append(piece)
+    # nearest first; a stable sort keeps lane order, then driving order, among equal distances
+    lane_items = [(d2[q], pieces[q], map_lanes[piece_lane[q]].traffic_light, map_lanes[piece_lane[q]].speed_limit)
+                  for q in np.argsort(d2, kind="stable")]
     lanes, lanes_mask = _fill_lanes([(p, l) for _, p, l, _ in lane_items], NUM_LANES)
     speed = np.zeros((NUM_LANES, 1), dtype=np.float32)
     has_speed = np.zeros((NUM_LANES, 1), dtype=bool)

@@ -133,13 +133,15 @@ MAX_SNAP = 2000.0
 STOP_RELEASE_JERK = 2.0
 
 
-@functools.lru_cache(maxsize=8)
-def _whittaker(n: int, lam: float) -> np.ndarray:
-    """[n, n] operator of the smoother: argmin_z |z - y|^2 + lam |D3 z|^2, with z_0 = y_0."""
-    d3 = np.diff(np.eye(n), 3, axis=0)  # third differences, [n-3, n]
+@functools.lru_cache(maxsize=16)
+def _whittaker(n: int, lam: float, order: int = 3, held: int = 1) -> np.ndarray:
+    """[n, n] operator of the smoother: argmin_z |z - y|^2 + lam |D z|^2 with D the `order`-th
+    differences, the first `held` rows held (z_i = y_i there: the ego's own position, and for
+    the timing fit the two samples before it)."""
+    d = np.diff(np.eye(n), order, axis=0)  # [n - order, n]
     w = np.ones(n)
-    w[0] = 1e9  # the first row is the ego's own position: the fit goes through it
-    return np.linalg.solve(np.diag(w) + lam * d3.T @ d3, np.diag(w))
+    w[:held] = 1e9  # held rows: the fit goes through them
+    return np.linalg.solve(np.diag(w) + lam * d.T @ d, np.diag(w))
 
 
 def denoise_plan(xy: np.ndarray, plan_dt: float, smoothing: float = PLAN_SMOOTHING) -> np.ndarray:
@@ -154,16 +156,6 @@ def denoise_plan(xy: np.ndarray, plan_dt: float, smoothing: float = PLAN_SMOOTHI
         return xy
     lam = smoothing * (0.1 / plan_dt) ** 6  # third differences scale with dt^3
     return _whittaker(n, float(lam)) @ xy
-
-
-@functools.lru_cache(maxsize=8)
-def _anchored_whittaker(n: int, lam: float) -> np.ndarray:
-    """[n + 2, n + 2] operator of the same fit with its first three rows held: two samples
-    before the start (from the vehicle's speed and acceleration) and the start itself."""
-    d4 = np.diff(np.eye(n + 2), 4, axis=0)
-    w = np.ones(n + 2)
-    w[:3] = 1e9
-    return np.linalg.solve(np.diag(w) + lam * d4.T @ d4, np.diag(w))
 
 
 def fit_arc_length(s_raw: np.ndarray, plan_dt: float, speed: float, accel: float,
@@ -185,7 +177,8 @@ def fit_arc_length(s_raw: np.ndarray, plan_dt: float, speed: float, accel: float
     lam = TIMING_SMOOTHING_PER_SPEED_SMOOTHING * smoothing * (0.1 / plan_dt) ** 8
     before = np.array([-2.0 * speed * plan_dt + 2.0 * accel * plan_dt ** 2,
                        -speed * plan_dt + 0.5 * accel * plan_dt ** 2])
-    fitted = _anchored_whittaker(n, float(lam)) @ np.concatenate([before, s_raw - s_raw[0]])
+    # fourth differences (the jerk of an arc length), the two samples before and the start held
+    fitted = _whittaker(n + 2, float(lam), 4, 3) @ np.concatenate([before, s_raw - s_raw[0]])
     return s_raw[0] + fitted[2:]
 
 

@@ -181,13 +181,13 @@ def test_features_checks_equality_and_reports_both_builders(tmp_path):
     assert f"| with the LaneCache (runtime) | {res['cached_ms']['p50']:.2f} |" in readme.read_text()
 
 
-def test_refine_times_both_proposal_steps_on_the_same_recorded_cycles(tmp_path):
+def test_refine_times_both_proposal_steps_and_the_smoother_on_the_same_recorded_cycles(tmp_path):
     from lap_bench.cli import main
 
     out = tmp_path / "refine.json"
     assert main(["refine", "--set", "smoke", "--steps", "3", "--repeats", "1", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
     assert res["benchmark"] == "refine" and res["cycles"] == 30 and res["proposals"] >= 1
-    for key in ("select_ms", "refine_ms"):
+    for key in ("select_ms", "refine_ms", "smooth_ms"):
         assert res[key]["n"] == 30 and res[key]["p50"] > 0, key
     assert res["raster_build_ms"]["n"] == 10
