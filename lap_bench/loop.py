@@ -51,23 +51,28 @@ def scenarios(name: str, cycles: int) -> list:
     return [resolve_scenario(name, duration=max(15.0, cycles / 10.0 + 2.0))]
 
 
-def _config_file(run_dir: Path, budget_ms: float, refine: bool = True) -> Path:
+def _config_file(run_dir: Path, budget_ms: float, refine: bool = True, torch_threads: int | None = None) -> Path:
     path = run_dir / "lap-vehicle.toml"
-    path.write_text(f"# written by lap-bench loop\n[loop]\nbudget_ms = {float(budget_ms)}\n"
-                    f"refine = {'true' if refine else 'false'}\n")
+    text = (f"# written by lap-bench loop\n[loop]\nbudget_ms = {float(budget_ms)}\n"
+            f"refine = {'true' if refine else 'false'}\n")
+    if torch_threads is not None:  # otherwise the runtime's default (default_config.toml)
+        text += f"[runtime]\ntorch_threads = {int(torch_threads)}\n"
+    path.write_text(text)
     return path
 
 
 def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_factor: float,
-                 hub_rt_priority: int = 0, refine: bool = True) -> dict:
+                 hub_rt_priority: int = 0, refine: bool = True, torch_threads: int | None = None,
+                 planner_cpus: str = "auto") -> dict:
     """One scenario on a fresh bench, exactly as lap-rig runs it, with the given planning budget."""
     from argparse import Namespace
 
     from firmware_sim.rig.cli import Rig
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    rig = Rig(Namespace(can=None, model=model, timeout_factor=timeout_factor, hub_rt_priority=hub_rt_priority))
-    record = rig.run_scenario(scn, run_dir, vehicle_args=("--config", str(_config_file(run_dir, budget_ms, refine))))
+    rig = Rig(Namespace(can=None, model=model, timeout_factor=timeout_factor, hub_rt_priority=hub_rt_priority,
+                        planner_cpus=planner_cpus))
+    record = rig.run_scenario(scn, run_dir, vehicle_args=("--config", str(_config_file(run_dir, budget_ms, refine, torch_threads))))
     report = run_dir / "watchdog" / "report.json"
     record["watchdog"] = json.loads(report.read_text()) if report.is_file() else None
     record["bus"] = bus_figures(run_dir / "bus.log")
@@ -117,12 +122,18 @@ def _run_row(r: dict) -> dict:
 
 
 def run(args) -> dict:
-    from firmware_sim.rig.cli import prerequisites
+    import os
+
+    from firmware_sim.rig.cli import RigError, bench_cpus, prerequisites
 
     model = Path(args.model)
     missing = prerequisites(model)
     if missing:
         raise SystemExit("lap-bench loop: cannot start the rig:\n" + "\n".join(f"  - {m}" for m in missing))
+    try:
+        bench_cpus(args.planner_cpus, os.sched_getaffinity(0))
+    except RigError as exc:
+        raise SystemExit(f"lap-bench loop: {exc}") from None
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     out = Path(args.report_dir) if args.report_dir else REPO / "reports" / "lap-bench" / f"loop-{stamp}"
     scns = scenarios(args.scenario, args.cycles)
@@ -131,7 +142,8 @@ def run(args) -> dict:
         scn = scns[len(runs) % len(scns)]
         print(f"lap-bench loop: run {len(runs) + 1}: {scn.id} ({planning}/{args.cycles} planning cycles so far)", flush=True)
         rec = run_scenario(scn, out / f"{len(runs):03d}-{scn.id}", model, args.budget_ms, args.timeout_factor,
-                           args.hub_rt_priority, refine=not args.no_refine)
+                           args.hub_rt_priority, refine=not args.no_refine, torch_threads=args.torch_threads,
+                           planner_cpus=args.planner_cpus)
         wd = rec["watchdog"] or {}
         rec["planning_cycles"] = sum(n for k, n in wd.get("outcomes", {}).items() if k != "idle")
         planning += rec["planning_cycles"]
@@ -146,6 +158,8 @@ def run(args) -> dict:
     res = {
         "report_dir": str(out), "model": str(model), "budget_ms": args.budget_ms, "scenario": args.scenario,
         "refine": not args.no_refine,
+        "lap_vehicle_torch_threads": args.torch_threads or 1,  # 1: the runtime's default
+        "planner_cpus": args.planner_cpus, "cpus": runs[0].get("cpus") if runs else None,
         "refine_skipped_cycles": sum((w.get("refine") or {}).get("skipped_late_cycles", 0) for w in wds),
         "runs": len(runs), "cycles_requested": args.cycles, "hub_rt_priority": args.hub_rt_priority,
         "cycles": sum(w["cycles"] for w in wds), "planning_cycles": planning,
@@ -198,6 +212,10 @@ def add_args(p) -> None:
     p.add_argument("--model", default=str(REPO / "model" / "artifacts" / "lap.pt"), metavar="FILE")
     p.add_argument("--no-refine", action="store_true",
                    help="run lap-vehicle with [loop] refine = false (pick the best proposal only)")
+    p.add_argument("--planner-cpus", default="auto", metavar="auto|none|LIST",
+                   help="as lap-rig --planner-cpus (default auto: the planning thread on a CPU of its own)")
+    p.add_argument("--torch-threads", type=int, default=None, metavar="N",
+                   help="run lap-vehicle with [runtime] torch_threads = N (default: the runtime's default, 1)")
     p.add_argument("--report-dir", default=None, metavar="DIR", help="default reports/lap-bench/loop-<UTC time>")
     p.add_argument("--max-runs", type=int, default=200, help="stop after this many scenario runs in any case")
     p.add_argument("--timeout-factor", type=float, default=3.0, help="as lap-rig --timeout-factor")

@@ -55,6 +55,14 @@ def _latency(res: dict, path: Path) -> list[str]:
     return L + _targets(res) + [""]
 
 
+def _placement(res: dict) -> str:
+    cpus = res.get("cpus")
+    if isinstance(cpus, dict):
+        return (f"lap-vehicle's planning thread alone on CPU {','.join(map(str, cpus['planner']))} and everything "
+                f"else on {','.join(map(str, cpus['bench']))} (`--planner-cpus {res.get('planner_cpus', 'auto')}`)")
+    return "not pinned to CPUs" + (" (`--planner-cpus none`)" if cpus == "not pinned" else " (before `--planner-cpus`)")
+
+
 def _loop(res: dict, path: Path) -> list[str]:
     c, j = res["cycle_ms"], res["setpoint_jitter_ms"]
     return [f"#### The runtime on the rig (`lap-bench loop`)", "", _provenance(res, path, threads=False) + ".", "",
@@ -63,7 +71,8 @@ def _loop(res: dict, path: Path) -> list[str]:
             f"| {res['planning_cycles']} | {res['deadline_misses']} | {c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.1f} | "
             f"{j['p50']:.3f} | {j['p99']:.3f} | {j['max']:.3f} | {res['setpoint_late_ticks']} |", "",
             f"{res['runs']} run(s) of `{res['scenario']}`, budget {res['budget_ms']:.0f} ms; lap-vehicle with its "
-            f"default configuration (1 torch thread), the hub, the ECU and the world simulator all on these cores; "
+            f"default configuration ({res.get('lap_vehicle_torch_threads', 1)} torch thread), the hub, the ECU and "
+            f"the world simulator all on these cores, {_placement(res)}; "
             f"the hub {'under SCHED_FIFO ' + str(res['hub_rt_priority']) if res.get('hub_rt_priority') else 'at normal priority'}. "
             f"Rejected plans (on time, but not usable: {res.get('rejected_plans', 'not recorded')}) are not deadline misses.", ""] + _targets(res) + [""]
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import csv
 import gc
+import os
 import signal
 import sys
 import threading
@@ -34,7 +35,7 @@ from .runtime.planner_loop import LoopConfig, MapContext, PlanningLoop
 from .runtime.setpoints import SetpointStream
 from .runtime.smoothing import SmootherLimits, TrajectorySmoother
 from .runtime.timing import (CONTROL_PERIOD_S, PLANNING_PERIOD_S, DeadlineScheduler, FakeClock,
-                             MonotonicClock)
+                             MonotonicClock, apply_cpu_affinity, parse_cpu_list, split_cpus)
 from .runtime.tracking import MultiObjectTracker, TrackerConfig
 from .runtime.watchdog import LatencyWatchdog
 
@@ -44,6 +45,47 @@ DEFAULT_MODEL = REPO / "model" / "artifacts" / "lap.pt"
 
 class StartupError(RuntimeError):
     pass
+
+
+class ThreadPlacement:
+    """Which CPUs the runtime's threads run on (`--planner-cpus`, `[runtime] planner_cpus`).
+
+    The planning thread (tracking, features, inference, selection, smoothing) gets its CPUs
+    alone; the other threads (bus receive, the setpoint stream) get the rest. The other threads
+    are placed first, on the main thread before it starts any, so they inherit the mask; the main
+    thread moves to the planner's CPUs just before the loop. On the 2-core bench, inference ran
+    1.5-2x slower than alone while the rig's processes shared its core's caches and time slices
+    (docs/performance.md, "the planner on its own core").
+    """
+
+    def __init__(self, planner_cpus: frozenset[int]):
+        self.planner: frozenset[int] = frozenset()
+        self.others: frozenset[int] = frozenset()
+        self.planning_thread = self.other_threads = "any CPU (no pinning)"
+        if planner_cpus:
+            try:
+                self.planner, self.others = split_cpus(planner_cpus, os.sched_getaffinity(0),
+                                                       range(os.cpu_count() or 1))
+            except AttributeError:
+                raise StartupError("planner_cpus: CPU pinning needs Linux (os.sched_setaffinity)") from None
+            except ValueError as exc:
+                raise StartupError(f"--planner-cpus / [runtime] planner_cpus: {exc}") from None
+
+    def place_other_threads(self) -> None:
+        if self.planner:
+            self.other_threads = apply_cpu_affinity(self.others)
+            if self.others & self.planner:
+                self.other_threads += " (shared: no CPU left to isolate the planner on)"
+
+    def place_planning_thread(self) -> None:
+        if self.planner:
+            self.planning_thread = apply_cpu_affinity(self.planner)
+            if self.planning_thread.startswith("not granted"):  # e.g. outside this process's cpuset
+                print(f"lap-vehicle: warning: planning thread not pinned to CPU(s) {sorted(self.planner)}: "
+                      f"{self.planning_thread}", file=sys.stderr, flush=True)
+
+    def report(self) -> dict:
+        return {"planning_thread": self.planning_thread, "other_threads": self.other_threads}
 
 
 def _load_planner(path: Path, config: dict, seed: int):
@@ -143,8 +185,13 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
 
 
 def _start(args):
-    """Config, map, planner (loaded and warmed up) and bus: the same for both clock modes."""
+    """Config, map, planner (loaded and warmed up), bus and thread placement: the same for both
+    clock modes."""
     config = load_config(args.config)
+    cpus = args.planner_cpus if getattr(args, "planner_cpus", None) is not None \
+        else frozenset(config["runtime"]["planner_cpus"])
+    placement = ThreadPlacement(cpus)
+    placement.place_other_threads()  # before any thread starts: they inherit it
     map_context, ego_start = (load_map(args.map, args.route) if args.map else (MapContext(), {}))
     if not args.map:
         print("lap-vehicle: no --map given: planning is disabled and the runtime will not engage",
@@ -159,7 +206,7 @@ def _start(args):
     filters = None if (args.log_bus or args.lockstep) else acceptance_filters("PLANNER")
     bus = open_bus(args.can, can_filters=filters)
     _warm_up(plan, map_context, ego_start, config["runtime"]["warmup_inferences"])
-    return config, map_context, model_path, artifact, plan, bus
+    return config, map_context, model_path, artifact, plan, bus, placement
 
 
 class _Stopped(Exception):
@@ -171,7 +218,8 @@ def run_lockstep(args) -> int:
     if args.log_bus or args.fault_stall_inference:
         raise StartupError("--lockstep cannot be combined with --log-bus or --fault-stall-inference "
                            "(no Notifier thread to log from; a wall-clock stall is invisible on simulated time)")
-    config, map_context, model_path, artifact, plan, bus = _start(args)
+    config, map_context, model_path, artifact, plan, bus, placement = _start(args)
+    placement.place_planning_thread()  # one thread does all the work in lock-step
     clock = FakeClock(0.0)
     timer = WallTimer(plan)
     inputs, stream, watchdog, loop = _components(config, clock, bus, timer, map_context)
@@ -199,7 +247,8 @@ def run_lockstep(args) -> int:
                   file=sys.stderr, flush=True)
             state["next_console"] = now + 10.0
         if now >= state["next_report"]:
-            watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, **driver.report()))
+            watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, cpu_affinity=placement.report(),
+                                                            **driver.report()))
             state["next_report"] = now + report_every
         return args.duration is None or now < args.duration
 
@@ -216,7 +265,7 @@ def run_lockstep(args) -> int:
             signal.signal(signum, signal.SIG_IGN)  # the report is written whatever comes now
         stream.stop(disengage=True)  # no thread: one last frame withdraws the engage request
         bus.shutdown()
-        path = watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, ended_by=why,
+        path = watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, ended_by=why, cpu_affinity=placement.report(),
                                                                 **driver.report()))
         wall = driver.report()["wall_inference"]
         print(f"lap-vehicle: lock-step, {driver.ticks} ticks ({(driver.now_us or 0) / 1e6:.2f} s simulated), "
@@ -228,7 +277,7 @@ def run_lockstep(args) -> int:
 def run(args) -> int:
     if args.lockstep:
         return run_lockstep(args)
-    config, map_context, model_path, artifact, plan, bus = _start(args)
+    config, map_context, model_path, artifact, plan, bus, placement = _start(args)
     clock = MonotonicClock()
     stall = None
     if args.fault_stall_inference:
@@ -248,13 +297,14 @@ def run(args) -> int:
     report_dir = Path(args.report_dir)
     sys.setswitchinterval(config["runtime"]["gil_switch_interval_ms"] / 1e3)
     stream.start()
+    placement.place_planning_thread()  # the receive and setpoint threads stay where they started
     scheduler = DeadlineScheduler(PLANNING_PERIOD_S, clock)
     started = clock.now()
     next_report = started + config["runtime"]["report_every_s"]
     next_console = started
     print(f"lap-vehicle: planner {model_path.name} ({artifact.metadata.get('planner', '?')}, "
           f"K={artifact.num_proposals}) on {args.can}, budget {config['loop']['budget_ms']:.0f} ms, "
-          f"setpoint thread {stream.realtime}", flush=True)
+          f"setpoint thread {stream.realtime}, planning thread on {placement.planning_thread}", flush=True)
     try:
         while not stop.is_set():
             if args.duration is not None and clock.now() - started >= args.duration:
@@ -268,7 +318,8 @@ def run(args) -> int:
                 print(f"\r{watchdog.console_line()} state {loop.state}{note}   ", end="", flush=True)
                 next_console = now + 1.0
             if now >= next_report:
-                watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, bus_receive=_receive_counters(bus)))
+                watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, bus_receive=_receive_counters(bus),
+                                                                cpu_affinity=placement.report()))
                 next_report = now + config["runtime"]["report_every_s"]
     finally:
         stream.stop(disengage=True)
@@ -278,7 +329,8 @@ def run(args) -> int:
             notifier.stop()
         bus.shutdown()
         path = watchdog.write_report(report_dir, _report_extra(
-            loop, inputs, stream, skipped_deadlines=scheduler.skipped_total, bus_receive=_receive_counters(bus)))
+            loop, inputs, stream, skipped_deadlines=scheduler.skipped_total, bus_receive=_receive_counters(bus),
+            cpu_affinity=placement.report()))
         print(f"\nlap-vehicle: {len(watchdog.records)} cycles, {watchdog.deadline_misses} deadline "
               f"misses, {watchdog.rejected_plans} rejected plans; report in {path.parent}/report.html", flush=True)
     return 0
@@ -353,11 +405,21 @@ def _parser_run() -> argparse.ArgumentParser:
                    help="simulated time from a master: read 'tick T_US' lines on stdin, drain the bus, run "
                         "the 20 ms / 100 ms work due at T, answer 'done T_US'; 'quit' or EOF ends "
                         "(--duration then counts simulated seconds)")
+    p.add_argument("--planner-cpus", type=_cpu_list, default=None, metavar="LIST",
+                   help="CPUs for the planning thread alone, e.g. 3 or 2-3 ('none': no pinning); the "
+                        "runtime's other threads run on the remaining CPUs (overrides [runtime] planner_cpus)")
     p.add_argument("--fault-stall-inference", type=int, default=0, metavar="CYCLES",
                    help="fault injection (HIL tests): make CYCLES consecutive inferences overrun the budget")
     p.add_argument("--fault-stall-at", type=float, default=2.0, metavar="S",
                    help="start the stall S seconds after the runtime first engages (default 2)")
     return p
+
+
+def _cpu_list(text: str) -> frozenset[int]:
+    try:
+        return parse_cpu_list(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _common(p: argparse.ArgumentParser) -> None:

@@ -42,4 +42,8 @@ def load_config(path: str | Path | None = None) -> dict:
     if not 0 <= config["runtime"]["setpoint_rt_priority"] <= 99:
         raise ConfigError(f"{path}: [runtime] setpoint_rt_priority: must be 0 (normal priority) or a SCHED_FIFO "
                           f"priority 1..99, got {config['runtime']['setpoint_rt_priority']!r}")
+    cpus = config["runtime"]["planner_cpus"]
+    if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in cpus):
+        raise ConfigError(f"{path}: [runtime] planner_cpus: expected a list of CPU numbers >= 0 "
+                          f"(e.g. [3]), or [] for no pinning, got {cpus!r}")
     return config

@@ -1,7 +1,7 @@
 """`lap-rig`: the hardware-in-the-loop bench. Planner, ECU and world as separate processes on one bus.
 
     lap-rig [--scenario NAME|FILE|DIR|SET] [--can SPEC] [--report-dir DIR] [--realtime|--fast]
-            [--model FILE] [--timeout-factor F]
+            [--model FILE] [--timeout-factor F] [--planner-cpus auto|none|LIST]
 
 Per scenario it starts, each under the supervisor (own process group, log file):
     lap-vcan     the loopback hub, unless --can names a SocketCAN interface;
@@ -12,6 +12,12 @@ Per scenario it starts, each under the supervisor (own process group, log file):
                  truth, scores the run and exits at the scenario's end (or a collision);
 and records the whole bus with its own connection (bus.log, candump format). It then writes
 report.html (scores, an animation per run, latency plots, ECU state and limiter summary).
+
+CPUs: as a vehicle computer isolates its planner, the rig gives lap-vehicle's planning thread a
+CPU of its own (`--planner-cpus auto`, the highest-numbered CPU where there are two or more) and
+starts everything else on the rest: the hub, the ECU, the world, its own recorder and
+lap-vehicle's receive and setpoint threads. Sharing a core's time slices and caches with the
+world made inference 1.5-2x slower than alone on the 2-core bench (docs/performance.md).
 
 Every exit path, the scenario's end, a child's crash, Ctrl-C or SIGTERM, stops all children
 (SIGTERM, then SIGKILL for what is left) and still writes the report, with the crash in it.
@@ -36,6 +42,7 @@ import argparse
 import importlib.util
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -163,11 +170,36 @@ def start_curvature(scn) -> float:
     return max(-MAX_START_CURVATURE, min(MAX_START_CURVATURE, turn / travelled))
 
 
+def bench_cpus(spec: str, allowed) -> tuple[frozenset[int], frozenset[int]]:
+    """(CPUs for lap-vehicle's planning thread, CPUs for the rest of the bench) from --planner-cpus.
+
+    'auto' isolates one CPU for the planner (the highest-numbered, where there are two or more)
+    and runs everything else, hub, ECU, world, recorder and lap-vehicle's other threads, on the
+    rest; 'none' pins nothing (both sets empty). Raises RigError naming what is wrong.
+    """
+    from lap_vehicle.runtime.timing import auto_planner_cpus, parse_cpu_list, split_cpus
+
+    try:
+        planner = auto_planner_cpus(allowed) if spec.strip().lower() == "auto" else parse_cpu_list(spec)
+        if not planner:
+            return frozenset(), frozenset()
+        planner, others = split_cpus(planner, allowed)
+    except ValueError as exc:
+        raise RigError(f"--planner-cpus {spec!r}: {exc}") from None
+    if others & planner:
+        raise RigError(f"--planner-cpus {spec!r}: leaves no CPU for the rest of the bench "
+                       f"(available: {sorted(allowed)}): give fewer CPUs, or 'none'")
+    return planner, others
+
+
 class Rig:
     def __init__(self, args):
         self.args = args
         self.stop_requested = threading.Event()
         self.interrupted_by: str | None = None
+        spec = getattr(args, "planner_cpus", "auto")
+        self.planner_cpus, self.bench_cpus = bench_cpus(spec, os.sched_getaffinity(0)) \
+            if hasattr(os, "sched_getaffinity") else (frozenset(), frozenset())
 
     def request_stop(self, signum, _frame) -> None:
         self.interrupted_by = signal.Signals(signum).name
@@ -186,6 +218,15 @@ class Rig:
         bench = Bench(run_dir, a.can, hub_rt_priority=getattr(a, "hub_rt_priority", 0))
         t_start = time.monotonic()
         master = None
+        own_cpus = None
+        if self.planner_cpus:
+            # This thread starts every child and the recorder: they inherit the bench's CPUs, and
+            # lap-vehicle moves its planning thread alone onto the planner's.
+            vehicle_args = (*vehicle_args, "--planner-cpus", ",".join(map(str, sorted(self.planner_cpus))))
+            own_cpus = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, self.bench_cpus)
+        record["cpus"] = {"planner": sorted(self.planner_cpus), "bench": sorted(self.bench_cpus)} \
+            if self.planner_cpus else "not pinned"
         try:
             bench.start()
             record["bus"] = bench.spec
@@ -240,6 +281,8 @@ class Rig:
                                        "ecu": counts.ecu}
             record["wall_s"] = round(time.monotonic() - t_start, 2)
             (run_dir / "run.json").write_text(json.dumps(record, indent=2))
+            if own_cpus is not None:
+                os.sched_setaffinity(0, own_cpus)
         return record
 
 
@@ -265,6 +308,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--hub-rt-priority", type=int, default=HUB_RT_PRIORITY, metavar="N",
                    help=f"run the loopback hub under SCHED_FIFO N, 0 = normal scheduling (default {HUB_RT_PRIORITY}; "
                         "ignored with --can)")
+    p.add_argument("--planner-cpus", default="auto", metavar="auto|none|LIST",
+                   help="CPUs for lap-vehicle's planning thread alone; the hub, ECU, world, recorder and "
+                        "lap-vehicle's other threads run on the rest. 'auto' (default): the highest-numbered "
+                        "CPU where there are two or more; 'none': no pinning; or a list such as 3 or 2-3")
     return p
 
 
@@ -279,9 +326,13 @@ def main(argv: list[str] | None = None) -> int:
     except (RigError, OSError, ValueError) as exc:
         print(f"lap-rig: {exc}", file=sys.stderr)
         return 2
+    try:
+        rig = Rig(args)
+    except RigError as exc:
+        print(f"lap-rig: {exc}", file=sys.stderr)
+        return 2
     report_dir = Path(args.report_dir or REPO / "reports" / "lap-rig" / datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ"))
     report_dir.mkdir(parents=True, exist_ok=True)
-    rig = Rig(args)
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, rig.request_stop)
     records, run_dirs = [], []
@@ -302,7 +353,10 @@ def main(argv: list[str] | None = None) -> int:
     header = {"command": "lap-rig " + " ".join(argv if argv is not None else sys.argv[1:]), "finished": _utc(),
               "bus": args.can or "loopback hub (lap-vcan)", "model": str(args.model),
               "mode": "lock-step (--fast: simulated time, reproducible)" if args.fast else "real time",
-              "scenarios": len(records)}
+              "scenarios": len(records),
+              "cpus": (f"lap-vehicle's planning thread on CPU(s) {','.join(map(str, sorted(rig.planner_cpus)))}, "
+                       f"everything else on {','.join(map(str, sorted(rig.bench_cpus)))}") if rig.planner_cpus
+              else "not pinned"}
     path = write_report(report_dir, run_dirs, header)
     print(f"lap-rig: report in {path}", flush=True)
     if rig.stop_requested.is_set():

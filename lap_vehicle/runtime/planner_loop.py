@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -262,12 +263,17 @@ class PlanningLoop:
         feats = self.features(snapshot)
         stages["features"] = clock.now() - t
         t = clock.now()
+        cpu = time.thread_time()
         try:
             proposals = np.asarray(self.planner(feats), dtype=float)
             valid_output = proposals.ndim == 3 and proposals.shape[-1] >= 2 and np.all(np.isfinite(proposals))
         except Exception:  # noqa: BLE001 - a model failure is a status for the loop to act on
             proposals, valid_output = None, False
         stages["inference"] = clock.now() - t
+        # The planning thread's own CPU time in it, on any clock: wall minus this is the time it
+        # waited for a core (preempted), and this against `lap-bench latency` is what sharing
+        # the core's caches with other work cost.
+        stages["inference_cpu"] = time.thread_time() - cpu
         smoothed, status = None, SmoothStatus.INVALID_PLAN
         if valid_output:
             t = clock.now()

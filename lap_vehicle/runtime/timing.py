@@ -114,3 +114,62 @@ def apply_realtime_priority(priority: int) -> str:
     except (AttributeError, OSError) as exc:  # not Linux, or not permitted
         return f"not granted ({exc}); normal priority"
     return f"SCHED_FIFO {int(priority)}"
+
+
+def split_cpus(planner_cpus, current, possible=None) -> tuple[frozenset[int], frozenset[int]]:
+    """(CPUs for the planning thread, CPUs for everything else).
+
+    The planning thread gets `planner_cpus`, which must be among the machine's `possible` CPUs
+    (default: `current`); every other thread gets the `current` mask without them, so nothing
+    else of this process runs on the planner's cores (a vehicle computer isolates its planner the
+    same way, with a cpuset; a bench that started us on the other CPUs already, as lap-rig does,
+    passes its mask as `current`). With nothing left (one CPU), the rest is `current`: nothing can
+    be isolated then, and the caller says so. Raises ValueError naming what is wrong.
+    """
+    current = frozenset(int(c) for c in current)
+    possible = current if possible is None else frozenset(int(c) for c in possible)
+    planner = frozenset(int(c) for c in planner_cpus)
+    if not planner:
+        raise ValueError("no CPU given for the planning thread")
+    missing = planner - possible
+    if missing:
+        raise ValueError(f"CPU(s) {sorted(missing)} are not available to this process "
+                         f"(available: {sorted(possible)})")
+    return planner, (current - planner) or current
+
+
+def auto_planner_cpus(allowed) -> frozenset[int]:
+    """The CPU a bench isolates for the planner by default: the highest-numbered one, since low
+    CPUs take most device interrupts; none on a single-CPU machine (nothing to isolate)."""
+    allowed = sorted(int(c) for c in allowed)
+    return frozenset(allowed[-1:]) if len(allowed) >= 2 else frozenset()
+
+
+def parse_cpu_list(text: str) -> frozenset[int]:
+    """'3', '2,3' or '2-3' → {2, 3}; '' or 'none' → {}. ValueError names the bad part."""
+    text = text.strip().lower()
+    if text in ("", "none"):
+        return frozenset()
+    cpus: set[int] = set()
+    for part in text.split(","):
+        low, _, high = part.strip().partition("-")
+        try:
+            first, last = int(low), int(high or low)
+        except ValueError:
+            raise ValueError(f"{part!r}: expected a CPU number or a range such as 2-3") from None
+        if first < 0 or last < first:
+            raise ValueError(f"{part!r}: expected CPU numbers >= 0, low to high")
+        cpus.update(range(first, last + 1))
+    return frozenset(cpus)
+
+
+def apply_cpu_affinity(cpus) -> str:
+    """Restrict the calling thread to `cpus` (Linux: pid 0 is this thread only; threads it starts
+    later inherit the mask). Returns what it got, as `apply_realtime_priority` does."""
+    cpus = sorted(int(c) for c in cpus)
+    try:
+        os.sched_setaffinity(0, cpus)
+        granted = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError) as exc:  # not Linux, or a CPU outside this process's cpuset
+        return f"not granted ({exc}); any CPU"
+    return "CPUs " + ",".join(str(c) for c in granted)

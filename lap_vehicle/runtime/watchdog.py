@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-STAGES = ("input_age", "tracking", "features", "inference", "selection", "smoothing", "transmit")
+STAGES = ("input_age", "tracking", "features", "inference", "inference_cpu", "selection", "smoothing", "transmit")
 
 
 @dataclass

@@ -111,11 +111,31 @@ def _start_rig(tmp_path: Path) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True)
 
 
-def _watch(proc: subprocess.Popen, seen: set[int], until=lambda: False, timeout_s: float = 300.0) -> None:
+def _watch(proc: subprocess.Popen, seen: set[int], until=lambda: False, timeout_s: float = 300.0,
+           masks: dict | None = None) -> None:
+    """Collect the rig's descendants until it exits; with `masks`, also every thread's CPU mask
+    seen: {(pid, command, main thread?): set of masks}."""
     end = time.monotonic() + timeout_s
     while proc.poll() is None and not until() and time.monotonic() < end:
-        seen.update(_children_of(proc.pid))
+        children = _children_of(proc.pid)
+        seen.update(children)
+        if masks is not None:
+            for pid in children:
+                _sample_masks(pid, masks)
         time.sleep(0.2)
+
+
+def _sample_masks(pid: int, masks: dict) -> None:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as handle:
+            command = handle.read().replace(b"\0", b" ").decode(errors="replace")
+        if not command:
+            return  # exiting (its memory, the command line with it, is gone): nothing runs any more
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            mask = frozenset(os.sched_getaffinity(int(tid)))
+            masks.setdefault((pid, command, int(tid) == pid), set()).add(mask)
+    except OSError:
+        pass  # it exited meanwhile
 
 
 def _assert_none_left(seen: set[int]) -> None:
@@ -130,16 +150,37 @@ def _log_says(run_dir: Path, name: str, text: str) -> bool:
 
 
 def test_lap_rig_one_scenario_end_to_end_leaves_no_process(tmp_path):
+    """...and, with two or more CPUs, runs lap-vehicle's planning thread on a CPU of its own: no
+    other thread of the bench, lap-vehicle's own receive and setpoint threads included, is ever
+    allowed on it (`--planner-cpus auto`, the default)."""
     proc = _start_rig(tmp_path)
     seen: set[int] = set()
-    _watch(proc, seen)
+    masks: dict = {}
+    _watch(proc, seen, masks=masks)
     out = proc.stdout.read()
     assert proc.returncode == 0, out
     assert "report in" in out and (tmp_path / "report.html").exists()
-    run = json.loads((tmp_path / RIG_SCENARIO.rsplit("-", 1)[0] / "run.json").read_text())
+    run_dir = tmp_path / RIG_SCENARIO.rsplit("-", 1)[0]
+    run = json.loads((run_dir / "run.json").read_text())
     assert run["outcome"] == "completed" and run["sender_counts"]["hub_dropped"] == 0
     assert seen, "the rig started no processes?"
     _assert_none_left(seen)
+
+    allowed = os.sched_getaffinity(0)
+    if len(allowed) < 2:
+        assert run["cpus"] == "not pinned"
+        return
+    planner = {max(allowed)}
+    assert run["cpus"] == {"planner": sorted(planner), "bench": sorted(allowed - planner)}
+    placement = json.loads((run_dir / "watchdog" / "report.json").read_text())["cpu_affinity"]
+    assert placement == {"planning_thread": f"CPUs {max(allowed)}",
+                         "other_threads": "CPUs " + ",".join(map(str, sorted(allowed - planner)))}
+    vehicle_main = [m for (pid, cmd, main), m in masks.items() if "lap_vehicle.cli" in cmd and main]
+    assert vehicle_main and frozenset(planner) in vehicle_main[0], masks  # it moved there
+    for (pid, cmd, main), seen_masks in masks.items():
+        if "lap_vehicle.cli" in cmd and main:
+            continue
+        assert all(not (mask & planner) for mask in seen_masks), (cmd, main, seen_masks)
 
 
 def test_lap_rig_ctrl_c_stops_everything_and_still_reports(tmp_path):
