@@ -173,17 +173,15 @@ class MultiObjectTracker:
         if n_tracks == 0 or n_dets == 0:
             return [], list(range(n_tracks)), list(range(n_dets))
         cfg = self.config
-        det_xy = np.array([[d.x, d.y] for d in detections])
-        cost = np.full((n_tracks, n_dets), 1e6)
-        for ti, track in enumerate(self.tracks):
-            kf = track.kf
-            s_pos = kf.P[:2, :2] + kf.R[:2, :2]
-            s_inv = np.linalg.inv(s_pos)
-            innovation = det_xy - kf.x[:2, 0]
-            d2 = np.einsum("ni,ij,nj->n", innovation, s_inv, innovation)
-            euclid = np.hypot(innovation[:, 0], innovation[:, 1])
-            inside = (d2 <= cfg.gate_chi2) & (euclid <= cfg.max_gate_distance)
-            cost[ti, inside] = d2[inside]
+        det_xy = np.array([[d.x, d.y] for d in detections])  # [D, 2]
+        # All track/detection pairs at once: position innovation covariance S = P + R per track.
+        s_pos = np.stack([t.kf.P[:2, :2] + t.kf.R[:2, :2] for t in self.tracks])  # [T, 2, 2]
+        s_inv = np.linalg.inv(s_pos)
+        innovation = det_xy[None, :, :] - np.stack([t.kf.x[:2, 0] for t in self.tracks])[:, None, :]  # [T, D, 2]
+        d2 = np.einsum("tni,tij,tnj->tn", innovation, s_inv, innovation)  # squared Mahalanobis distance
+        euclid = np.hypot(innovation[..., 0], innovation[..., 1])  # [m]
+        inside = (d2 <= cfg.gate_chi2) & (euclid <= cfg.max_gate_distance)
+        cost = np.where(inside, d2, 1e6)
         rows, cols = linear_sum_assignment(cost)
         matches = [(r, c) for r, c in zip(rows, cols) if cost[r, c] < 1e6]
         matched_t = {r for r, _ in matches}
