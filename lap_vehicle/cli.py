@@ -159,6 +159,8 @@ def _components(config: dict, clock, bus, plan, map_context):
                    auto_engage=loop_cfg["auto_engage"] and bool(map_context.lanes),
                    safe_stop_decel=loop_cfg["safe_stop_decel"], safe_stop_jerk=loop_cfg["safe_stop_jerk"],
                    refine=loop_cfg["refine"], refine_reserve_s=loop_cfg["refine_reserve_ms"] / 1e3,
+                   refine_reserve_adaptive=loop_cfg["refine_reserve_adaptive"],
+                   refine_reserve_margin=loop_cfg["refine_reserve_margin"],
                    stitch=loop_cfg["stitch"]),
         tracker=MultiObjectTracker(TrackerConfig(**tracker_cfg)),
         smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])))
@@ -179,7 +181,10 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
             "setpoints": {"commands_sent": stream.sent_commands, "status_sent": stream.sent_status,
                           "send_errors": stream.send_errors, "thread_priority": stream.realtime},
             "model_errors": loop.model_errors, "final_state": loop.state,
-            "refine": {"enabled": loop.config.refine, "skipped_late_cycles": loop.refine_skipped},
+            "refine": {"enabled": loop.config.refine, "skipped_late_cycles": loop.refine_skipped,
+                       "reserve_ms": round(loop.refine_reserve() * 1e3, 2),
+                       "reserve_adaptive": loop.config.refine_reserve_adaptive,
+                       "cost_max_ms": round(max(loop.refine_costs) * 1e3, 2) if loop.refine_costs else None},
             "stitch": {"enabled": loop.config.stitch, "stitched_plans": loop.stitched,
                        "from_measured_state": loop.stitch_fallbacks}, **more}
 

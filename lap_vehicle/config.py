@@ -42,6 +42,10 @@ def load_config(path: str | Path | None = None) -> dict:
     if not 0 <= config["runtime"]["setpoint_rt_priority"] <= 99:
         raise ConfigError(f"{path}: [runtime] setpoint_rt_priority: must be 0 (normal priority) or a SCHED_FIFO "
                           f"priority 1..99, got {config['runtime']['setpoint_rt_priority']!r}")
+    if not config["loop"]["refine_reserve_margin"] >= 1.0:
+        raise ConfigError(f"{path}: [loop] refine_reserve_margin: must be >= 1 (a smaller one starts "
+                          f"refinements their measured cost says do not fit), got "
+                          f"{config['loop']['refine_reserve_margin']!r}")
     cpus = config["runtime"]["planner_cpus"]
     if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in cpus):
         raise ConfigError(f"{path}: [runtime] planner_cpus: expected a list of CPU numbers >= 0 "

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections import deque
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -67,6 +68,19 @@ class LoopConfig:
     # test had one overrun); later in the cycle the best proposal is only picked (counted as
     # refine_skipped), so refining never costs a deadline.
     refine_reserve_s: float = 0.045
+    # Adaptive reserve: once `refine_cost_samples` refined cycles are on record, the reserve is
+    # `refine_reserve_margin` x the longest refinement + smoothing of the last
+    # `refine_cost_window` of them (at least `refine_reserve_min_s`), so it follows what this
+    # scene costs on this machine. With the fixed 45 ms, a 2-core bench whose inference ran at
+    # 25-32 ms skipped refinement in 59 % of the smoke set's cycles at 80 ms, though no cycle came
+    # near the budget, and the learned planner alone left the road in two of the ten runs
+    # (docs/performance.md, 2026-12-18). The window is the longest of 5 s of refining: the
+    # scene's slow cycles, not a spike of the host, which no reserve predicts.
+    refine_reserve_adaptive: bool = True
+    refine_reserve_margin: float = 1.3
+    refine_reserve_min_s: float = 0.005
+    refine_cost_window: int = 50
+    refine_cost_samples: int = 10
     # Trajectory stitching: a plan starts from the previous plan's commanded acceleration and
     # curvature at the cycle start, not from the measured ones, which lag the command by the
     # actuators' delay and time constant (0.24 s longitudinal, 0.13 s steering on the rig). From
@@ -119,6 +133,8 @@ class PlanningLoop:
             self.drivable.prepare()  # at start-up, not in the first planning cycle's budget
         self.last_refined: RefinedChoice | None = None  # last cycle's refinement (config.refine)
         self.refine_skipped = 0  # cycles that only picked a proposal: too little budget left to refine
+        self.refine_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] refine + smoothing
+        self._refine_started: float | None = None  # this cycle's refinement start (clock), if it refined
         self.stitched = 0  # plans started from the commanded state (config.stitch)
         self.stitch_fallbacks = 0  # plans started from the measured state: it was too far from the command
         self.index = 0
@@ -172,10 +188,12 @@ class PlanningLoop:
         """[T, 2] the plan to smooth: the best proposal, or with `refine` its best refined variant
         when the cycle still has `refine_reserve_s` of its budget left."""
         ego = snapshot.ego
-        in_time = self.clock.now() - cycle_start <= self.config.budget_s - self.config.refine_reserve_s
+        now = self.clock.now()
+        in_time = now - cycle_start <= self.config.budget_s - self.refine_reserve()
         if self.config.refine and not in_time:
             self.refine_skipped += 1
         if self.config.refine and in_time:
+            self._refine_started = now
             choice = refine(proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading,
                             vehicle.speed, vehicle.accel, previous=self.last_refined,
                             static_objects=snapshot.static_objects, route=self.route)
@@ -183,6 +201,13 @@ class PlanningLoop:
             return choice.candidates[choice.index]
         choice = select_proposal(proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading)
         return proposals[choice.index, :, :2]
+
+    def refine_reserve(self) -> float:
+        """[s] the budget that must be left for refinement to start (LoopConfig, refine_reserve_*)."""
+        cfg = self.config
+        if not cfg.refine_reserve_adaptive or len(self.refine_costs) < cfg.refine_cost_samples:
+            return cfg.refine_reserve_s
+        return max(cfg.refine_reserve_min_s, cfg.refine_reserve_margin * max(self.refine_costs))
 
     def _track(self) -> None:
         for cycle in self.inputs.take_object_cycles():
@@ -284,6 +309,9 @@ class PlanningLoop:
             plan = np.concatenate([np.zeros((1, 2)), chosen], axis=0)
             status, smoothed = self.smoother.smooth(plan, PLAN_DT, plan_start)
             stages["smoothing"] = clock.now() - t
+            if self._refine_started is not None:  # what the reserve must cover: refine + smoothing
+                self.refine_costs.append(clock.now() - self._refine_started)
+                self._refine_started = None
         else:
             self.model_errors += 1
 

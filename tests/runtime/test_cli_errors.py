@@ -53,6 +53,9 @@ def test_config_errors_name_the_field(tmp_path):
     bad.write_text("[runtime]\ngil_switch_interval_ms = 0\n")
     with pytest.raises(ConfigError, match=r"\[runtime\] gil_switch_interval_ms: must be > 0 ms"):
         load_config(bad)
+    bad.write_text("[loop]\nrefine_reserve_margin = 0.9\n")
+    with pytest.raises(ConfigError, match=r"\[loop\] refine_reserve_margin: must be >= 1"):
+        load_config(bad)
     good = tmp_path / "good.toml"
     good.write_text("[loop]\nbudget_ms = 50\n")
     assert load_config(good)["loop"]["budget_ms"] == 50.0

@@ -318,6 +318,48 @@ def test_a_late_cycle_only_picks_and_counts_it():
     assert rig.loop.refine_skipped == 1 and rig.loop.last_refined is refined  # not refined this cycle
 
 
+def test_the_refinement_reserve_follows_what_refinement_costs(monkeypatch):
+    """After 10 refined cycles the reserve is 1.3 x the longest refine + smoothing on record, not
+    the fixed 30 ms: with refinement costing 10 ms (simulated), a cycle with 20 ms of budget left
+    refines, one with 10 ms left only picks; a refinement that got dearer raises the reserve."""
+    from lap_vehicle.runtime import planner_loop
+
+    cost = {"s": 0.010}
+    real_refine = planner_loop.refine
+
+    def timed_refine(*args, **kwargs):
+        rig.clock.advance(cost["s"])
+        return real_refine(*args, **kwargs)
+
+    monkeypatch.setattr(planner_loop, "refine", timed_refine)
+    rig = Rig(config=LoopConfig(budget_s=0.06, refine_reserve_s=0.03))
+    assert rig.loop.refine_reserve() == 0.03  # nothing measured yet: the configured reserve
+    for _ in range(10):
+        record, _ = rig.cycle()
+        assert record.outcome == "planned"
+    assert rig.loop.refine_skipped == 0 and len(rig.loop.refine_costs) == 10
+    assert rig.loop.refine_reserve() == pytest.approx(1.3 * 0.010)
+    rig.planner.slow, rig.planner.delay = {10, 11}, 0.04  # 20 ms left: more than 13 ms
+    record, _ = rig.cycle()
+    assert record.outcome == "planned" and not record.missed and rig.loop.refine_skipped == 0
+    rig.planner.delay = 0.05  # 10 ms left: less than 13 ms
+    record, _ = rig.cycle()
+    assert record.outcome == "planned" and not record.missed and rig.loop.refine_skipped == 1
+    cost["s"] = 0.020
+    record, _ = rig.cycle()
+    assert rig.loop.refine_reserve() == pytest.approx(1.3 * 0.020)
+
+
+def test_a_fixed_refinement_reserve_when_adaptation_is_off(monkeypatch):
+    rig = Rig(config=LoopConfig(budget_s=0.06, refine_reserve_s=0.03, refine_reserve_adaptive=False))
+    for _ in range(12):
+        rig.cycle()
+    assert len(rig.loop.refine_costs) == 12 and rig.loop.refine_reserve() == 0.03
+    rig.planner.slow, rig.planner.delay = {12}, 0.04  # 20 ms left: less than the fixed 30 ms
+    rig.cycle()
+    assert rig.loop.refine_skipped == 1
+
+
 def _braking_plan(features):
     """The model's plan: brake at 3 m/s^2 from the current speed (10 m/s) to a stop."""
     t = 0.1 * np.arange(1, 81)
