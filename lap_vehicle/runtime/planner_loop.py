@@ -77,10 +77,10 @@ class LoopConfig:
     # (docs/performance.md, 2026-12-18). The window is the longest of 5 s of refining: the
     # scene's slow cycles, not a spike of the host, which no reserve predicts.
     refine_reserve_adaptive: bool = True
-    refine_reserve_margin: float = 1.3
+    refine_reserve_margin: float = 1.15
     refine_reserve_min_s: float = 0.005
     refine_cost_window: int = 50
-    refine_cost_samples: int = 10
+    refine_cost_samples: int = 3
     # Trajectory stitching: a plan starts from the previous plan's commanded acceleration and
     # curvature at the cycle start, not from the measured ones, which lag the command by the
     # actuators' delay and time constant (0.24 s longitudinal, 0.13 s steering on the rig). From

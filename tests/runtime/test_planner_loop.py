@@ -319,7 +319,7 @@ def test_a_late_cycle_only_picks_and_counts_it():
 
 
 def test_the_refinement_reserve_follows_what_refinement_costs(monkeypatch):
-    """After 10 refined cycles the reserve is 1.3 x the longest refine + smoothing on record, not
+    """After 3 refined cycles the reserve is 1.15 x the longest refine + smoothing on record, not
     the fixed 30 ms: with refinement costing 10 ms (simulated), a cycle with 20 ms of budget left
     refines, one with 10 ms left only picks; a refinement that got dearer raises the reserve."""
     from lap_vehicle.runtime import planner_loop
@@ -338,16 +338,16 @@ def test_the_refinement_reserve_follows_what_refinement_costs(monkeypatch):
         record, _ = rig.cycle()
         assert record.outcome == "planned"
     assert rig.loop.refine_skipped == 0 and len(rig.loop.refine_costs) == 10
-    assert rig.loop.refine_reserve() == pytest.approx(1.3 * 0.010)
-    rig.planner.slow, rig.planner.delay = {10, 11}, 0.04  # 20 ms left: more than 13 ms
+    assert rig.loop.refine_reserve() == pytest.approx(1.15 * 0.010)
+    rig.planner.slow, rig.planner.delay = {10, 11}, 0.04  # 20 ms left: more than 11.5 ms
     record, _ = rig.cycle()
     assert record.outcome == "planned" and not record.missed and rig.loop.refine_skipped == 0
-    rig.planner.delay = 0.05  # 10 ms left: less than 13 ms
+    rig.planner.delay = 0.05  # 10 ms left: less than 11.5 ms
     record, _ = rig.cycle()
     assert record.outcome == "planned" and not record.missed and rig.loop.refine_skipped == 1
     cost["s"] = 0.020
     record, _ = rig.cycle()
-    assert rig.loop.refine_reserve() == pytest.approx(1.3 * 0.020)
+    assert rig.loop.refine_reserve() == pytest.approx(1.15 * 0.020)
 
 
 def test_a_fixed_refinement_reserve_when_adaptation_is_off(monkeypatch):
