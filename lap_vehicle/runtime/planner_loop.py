@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import functools
 import math
-from collections import deque
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -134,7 +134,6 @@ class PlanningLoop:
         self.last_refined: RefinedChoice | None = None  # last cycle's refinement (config.refine)
         self.refine_skipped = 0  # cycles that only picked a proposal: too little budget left to refine
         self.refine_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] refine + smoothing
-        self._refine_started: float | None = None  # this cycle's refinement start (clock), if it refined
         self.stitched = 0  # plans started from the commanded state (config.stitch)
         self.stitch_fallbacks = 0  # plans started from the measured state: it was too far from the command
         self.index = 0
@@ -184,23 +183,21 @@ class PlanningLoop:
                              static_objects=self.map.static_objects)
 
     def _choose(self, proposals: np.ndarray, snapshot: SceneSnapshot, vehicle: VehicleNow,
-                cycle_start: float) -> np.ndarray:
-        """[T, 2] the plan to smooth: the best proposal, or with `refine` its best refined variant
-        when the cycle still has `refine_reserve_s` of its budget left."""
+                cycle_start: float) -> tuple[np.ndarray, bool]:
+        """([T, 2] the plan to smooth, whether it was refined): the best proposal, or with `refine`
+        its best refined variant when the cycle still has `refine_reserve()` of its budget left."""
         ego = snapshot.ego
-        now = self.clock.now()
-        in_time = now - cycle_start <= self.config.budget_s - self.refine_reserve()
+        in_time = self.clock.now() - cycle_start <= self.config.budget_s - self.refine_reserve()
         if self.config.refine and not in_time:
             self.refine_skipped += 1
         if self.config.refine and in_time:
-            self._refine_started = now
             choice = refine(proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading,
                             vehicle.speed, vehicle.accel, previous=self.last_refined,
                             static_objects=snapshot.static_objects, route=self.route)
             self.last_refined = choice
-            return choice.candidates[choice.index]
+            return choice.candidates[choice.index], True
         choice = select_proposal(proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading)
-        return proposals[choice.index, :, :2]
+        return proposals[choice.index, :, :2], False
 
     def refine_reserve(self) -> float:
         """[s] the budget that must be left for refinement to start (LoopConfig, refine_reserve_*)."""
@@ -303,15 +300,14 @@ class PlanningLoop:
         if valid_output:
             t = clock.now()
             plan_start = self._plan_start(start, vehicle)
-            chosen = self._choose(proposals, snapshot, plan_start, start)
+            chosen, refined = self._choose(proposals, snapshot, plan_start, start)
             stages["selection"] = clock.now() - t
             t = clock.now()
             plan = np.concatenate([np.zeros((1, 2)), chosen], axis=0)
             status, smoothed = self.smoother.smooth(plan, PLAN_DT, plan_start)
             stages["smoothing"] = clock.now() - t
-            if self._refine_started is not None:  # what the reserve must cover: refine + smoothing
-                self.refine_costs.append(clock.now() - self._refine_started)
-                self._refine_started = None
+            if refined:  # what the reserve must cover: refinement and smoothing
+                self.refine_costs.append(stages["selection"] + stages["smoothing"])
         else:
             self.model_errors += 1
 
