@@ -185,6 +185,7 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
                        "reserve_ms": round(loop.refine_reserve() * 1e3, 2),
                        "reserve_adaptive": loop.config.refine_reserve_adaptive,
                        "cost_max_ms": round(max(loop.refine_costs) * 1e3, 2) if loop.refine_costs else None},
+            "signals": {"cycles_with_states": loop.signal_cycles, "lanes_now": inputs.signal_states()},
             "stitch": {"enabled": loop.config.stitch, "stitched_plans": loop.stitched,
                        "from_measured_state": loop.stitch_fallbacks}, **more}
 

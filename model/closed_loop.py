@@ -32,7 +32,7 @@ from firmware_sim.world import planners
 from firmware_sim.world.sim import Observation, Plan, build_snapshot
 from lap_vehicle.features import LaneCache, build_features
 from lap_vehicle.planner_artifact import ArtifactError, load_planner, read_metadata
-from lap_vehicle.runtime.refine import RoutePath, refine
+from lap_vehicle.runtime.refine import RoutePath, lane_signals, refine
 from lap_vehicle.runtime.selection import DrivableIndex, select_proposal
 
 ARTIFACT_DIR = Path(__file__).resolve().parent / "artifacts"
@@ -119,7 +119,8 @@ class ArtifactPlanner:
             drivable = self.drivable(obs)
             choice = refine(ego_plans, snapshot.agents, drivable, (obs.ego_x, obs.ego_y), obs.ego_hd,
                             obs.ego_v, obs.ego_a, previous=self._last_refined,
-                            static_objects=snapshot.static_objects, route=self._route)
+                            static_objects=snapshot.static_objects, route=self._route,
+                            signals=lane_signals(snapshot.lanes))
             self._last_refined = choice
             chosen = ego_to_map(choice.trajectory, obs.ego_x, obs.ego_y, obs.ego_hd)
             return Plan(trajectory=chosen, proposals=in_map, info={"refine": choice.describe()})

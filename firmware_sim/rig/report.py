@@ -23,10 +23,11 @@ import numpy as np
 
 from .buslog import BusLog, COMFORT_BOUNDS
 
-SCORE_KEYS = ("score", "collision", "drivable", "direction", "progress", "ttc", "speed", "comfort")
-# Column titles: the first three are nuPlan multipliers (1 = compliant), the rest weighted scores.
+SCORE_KEYS = ("score", "collision", "drivable", "direction", "progress", "ttc", "speed", "comfort", "red_light_entries")
+# Column titles: the first three are nuPlan multipliers (1 = compliant), then weighted scores, and
+# the red lights run, which is reported beside the score, not in it.
 SCORE_TITLES = ("score", "no at-fault collision ×", "drivable ×", "direction ×", "progress", "TTC", "speed limit",
-                "comfort")
+                "comfort", "red lights run")
 ANIMATION_FPS = 5  # [frames/s] of the GIF; the bus log is sampled at this rate of log time
 
 

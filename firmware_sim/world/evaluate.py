@@ -58,6 +58,7 @@ def evaluate(set_name: str, planner_name: str, reactive: bool = False, jobs: int
         "noise_seed": noise_seed,
         "num_scenarios": len(results),
         "at_fault_collision_rate": float(np.mean([r["collision"] < 1 for r in results])) if results else 0.0,
+        "red_light_entries": int(sum(r.get("red_light_entries", 0) for r in results)),  # reported, not scored
         "scenarios": results,
     }
 
@@ -66,15 +67,20 @@ def table(report: dict) -> str:
     by = defaultdict(list)
     for r in report["scenarios"]:
         by[r["type"]].append(r)
-    cols = ("n",) + FIELDS
+    cols = ("n",) + FIELDS + ("red lts",)  # red lights run: a count, beside the score
     w = max([len(t) for t in by] + [8])
     lines = [f"{'type':<{w}} " + " ".join(f"{c[:9]:>9}" for c in cols)]
+
+    def reds(rs) -> int:
+        return int(sum(r.get("red_light_entries", 0) for r in rs))
+
     for t in sorted(by):
         rs = by[t]
         vals = [len(rs)] + [float(np.mean([r[f] for r in rs])) for f in FIELDS]
-        lines.append(f"{t:<{w}} {vals[0]:>9d} " + " ".join(f"{v:>9.3f}" for v in vals[1:]))
+        lines.append(f"{t:<{w}} {vals[0]:>9d} " + " ".join(f"{v:>9.3f}" for v in vals[1:]) + f" {reds(rs):>9d}")
     allv = [float(np.mean([r[f] for r in report["scenarios"]])) for f in FIELDS] if report["scenarios"] else [0.0] * len(FIELDS)
-    lines.append(f"{'all':<{w}} {report['num_scenarios']:>9d} " + " ".join(f"{v:>9.3f}" for v in allv))
+    lines.append(f"{'all':<{w}} {report['num_scenarios']:>9d} " + " ".join(f"{v:>9.3f}" for v in allv)
+                 + f" {reds(report['scenarios']):>9d}")
     lines.append(f"{report['metric']} ({report['planner']} on {report['set']}): {report['cls']:.4f}")
     return "\n".join(lines)
 

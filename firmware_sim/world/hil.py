@@ -2,7 +2,9 @@
 
 It reads EGO_POSE (and VEHICLE_STATE for speed) from the bus, steps reactive traffic, publishes
 the sensor object list (OBJECT_LIST_HEADER, then OBJECT_GENERAL + OBJECT_EXTENDED per object)
-at 20 Hz, logs ground truth, and at the end scores the run and writes a JSON result.
+at 20 Hz and the traffic-signal state of every signalled lane within SIGNAL_RANGE_M
+(SIGNAL_STATE, one frame per lane) at 10 Hz, logs ground truth, and at the end scores the run and
+writes a JSON result.
 
 Timing:
   free-running  20 Hz on monotonic deadlines; the world uses the newest ego pose; traffic steps
@@ -44,6 +46,10 @@ from .sensors import SensorConfig, SensorModel
 from .traffic import EgoObj, ReactiveLogTraffic
 
 SENSOR_PERIOD = 0.05  # [s] object list at 20 Hz (DBC cycle time of OBJECT_LIST_HEADER)
+# Signals are reported out to a camera's or a V2X receiver's range, and at most this many per
+# cycle: the DBC's full-load budget (docs/bus.md) counts 32 signalled lanes.
+SIGNAL_RANGE_M = 150.0  # [m] from the ego to the signalled lane's stop line (its first point)
+MAX_SIGNALS_PER_CYCLE = 32
 POSE_PERIOD = 0.02  # [s] EGO_POSE cycle (DBC), one lockstep tick
 
 
@@ -115,6 +121,11 @@ class HILWorld:
         self.sensor = sensor
         lights = {tl.lane_id: tl.states for tl in scn.traffic_lights}
         self.traffic = ReactiveLogTraffic(scn, self.mi, scn.start_step, lights)
+        # (lane id, states [steps], stop line [x, y]) of every signalled lane the bus can name
+        lane_start = {lane.id: np.asarray(lane.centerline[0], float) for lane in scn.map.lanes}
+        self._signals = [(int(tl.lane_id), tl.states, lane_start[tl.lane_id]) for tl in scn.traffic_lights
+                         if isinstance(tl.lane_id, (int, np.integer)) and 0 <= tl.lane_id <= 0xFFFF
+                         and tl.lane_id in lane_start]
         self.cycle = 0
         self.ego_rows: list = []
         self.agent_rows: list = []
@@ -159,6 +170,19 @@ class HILWorld:
         self.frames_sent += len(msgs)
         self.cycle += 1
         return len(objs)
+
+    def publish_signals(self, pose: Pose) -> int:
+        """One SIGNAL_STATE frame per signalled lane within SIGNAL_RANGE_M, nearest first, with the
+        state of the scenario step the traffic is at (the one the object list just reported)."""
+        ego = np.array([pose.x, pose.y])
+        near = sorted((float(np.hypot(*(start - ego))), lane_id, states) for lane_id, states, start in self._signals)
+        msgs = [self.enc.message("SIGNAL_STATE", {"LANE_ID": lane_id,
+                                                  "STATE": int(states[min(self.traffic.k, len(states) - 1)])})
+                for dist, lane_id, states in near[:MAX_SIGNALS_PER_CYCLE] if dist <= SIGNAL_RANGE_M]
+        for m in msgs:
+            self.bus.send(m)
+        self.frames_sent += len(msgs)
+        return len(msgs)
 
     def result(self) -> dict:
         if len(self.ego_rows) < 2:
@@ -265,6 +289,8 @@ def _run_hil(a, stop: StopRequest) -> int:
                 if tick == 0 or t_ms // 50 != (t_ms - 20) // 50:
                     # the first pose tick at or after each 50 ms boundary carries a sensor cycle
                     world.publish(pose)
+                if t_ms % 100 == 0:
+                    world.publish_signals(pose)  # 10 Hz, after the traffic step's object list
                 if ack:
                     last = int(steps >= steps_left)  # the scenario ends with this pose: the world exits next
                     print(f"pose {tick} t_us={tick * 20000} frames={world.frames_sent - sent} last={last}", flush=True)
@@ -287,6 +313,7 @@ def _run_hil(a, stop: StopRequest) -> int:
                         world.world_step(pose, rx.speed, 0.1)
                         steps += 1
                         world.publish(pose)
+                        world.publish_signals(pose)
                     else:
                         world.publish(pose, extrapolate=SENSOR_PERIOD)
                     k += 1

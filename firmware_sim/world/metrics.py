@@ -239,6 +239,47 @@ def route_progress(scn: Scenario, mi: MapIndex, x, y, hd) -> float:
     return float(p[1] - p[0])
 
 
+RED = 3  # LIGHT_STATES index of "red"
+STOP_LINE_LATERAL = 2.0  # [m] a front bumper this close to a lane's first point, across it, is on its stop line
+
+
+def red_light_entries(scn: Scenario, log: RunLog, mi: MapIndex) -> list[dict]:
+    """Where the ego's front bumper crossed a signalled lane's stop line (the lane's first point)
+    while that lane was red. Reported, not scored: nuPlan's closed-loop score has no signal term.
+
+    The connectors of one approach share their stop line; the one the ego entered is the one it
+    was matched to (lane with heading) most often in the next 3 s, else the route's."""
+    if not scn.traffic_lights or len(log.ego_x) < 2:
+        return []
+    lanes = {lane.id: lane for lane in scn.map.lanes}
+    states = {tl.lane_id: tl.states for tl in scn.traffic_lights if tl.lane_id in lanes}
+    front = np.stack([log.ego_x + 0.5 * log.ego_length * np.cos(log.ego_hd),
+                      log.ego_y + 0.5 * log.ego_length * np.sin(log.ego_hd)], 1)  # [T, 2] m
+    matched = mi.project(np.stack([log.ego_x, log.ego_y], 1), log.ego_hd)[0]
+    groups: dict[tuple, list] = {}  # stop line (rounded to 0.1 m) -> its signalled lanes
+    for lane_id in states:
+        start = np.asarray(lanes[lane_id].centerline[0], float)
+        groups.setdefault(tuple(np.round(start, 1)), []).append(lane_id)
+    route = set(scn.route)
+    entries = []
+    horizon = int(round(3.0 / log.dt))
+    for members in groups.values():
+        c = np.asarray(lanes[members[0]].centerline, float)
+        direction = (c[1] - c[0]) / max(float(np.hypot(*(c[1] - c[0]))), 1e-9)
+        rel = front - c[0]
+        along = rel @ direction
+        across = np.abs(rel @ np.array([-direction[1], direction[0]]))
+        crossed = np.nonzero((along[:-1] <= 0.0) & (along[1:] > 0.0) & (across[1:] < STOP_LINE_LATERAL))[0] + 1
+        for k in crossed:
+            after = matched[k:k + horizon]
+            counts = {lane_id: int(np.sum(after == lane_id)) for lane_id in members}
+            entered = max(members, key=lambda lane_id: (counts[lane_id], lane_id in route))
+            state = states[entered]
+            if int(state[min(scn.start_step + int(k), len(state) - 1)]) == RED:
+                entries.append({"lane": int(entered), "step": int(k), "t_s": float(k * log.dt)})
+    return sorted(entries, key=lambda e: e["step"])
+
+
 def score_run(scn: Scenario, log: RunLog, mi: MapIndex | None = None) -> dict:
     from .mapindex import map_index
 
@@ -253,6 +294,7 @@ def score_run(scn: Scenario, log: RunLog, mi: MapIndex | None = None) -> dict:
     spd = speed_score(log.ego_v, lim, log.dt)
     comf, comf_checks = comfort_ok(log.ego_x, log.ego_y, log.ego_hd, log.ego_v, log.dt)
     ego_prog = route_progress(scn, mi, log.ego_x, log.ego_y, log.ego_hd)
+    reds = red_light_entries(scn, log, mi)
     if scn.expert is not None:
         k0 = scn.start_step
         k1 = min(scn.num_steps - 1, k0 + len(log.ego_x) - 1)
@@ -276,7 +318,9 @@ def score_run(scn: Scenario, log: RunLog, mi: MapIndex | None = None) -> dict:
         "ttc": float(ttc),
         "speed": spd,
         "comfort": float(comf),
+        "red_light_entries": len(reds),  # reported, not part of the score
         "details": {
+            "red_lights": reds,
             "collisions": events,
             "worst_offroad_m": worst_off,
             "against_direction_m": against,

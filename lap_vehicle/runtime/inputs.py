@@ -5,7 +5,9 @@ is E2E-checked by the Decoder, then range-checked against the DBC (a value outsi
 [min, max] or not finite is rejected and counted, never fed to the model). The cache keeps, per
 message, the latest accepted values with the monotonic receive time, and assembles sensor cycles
 (OBJECT_LIST_HEADER followed by OBJECT_GENERAL/OBJECT_EXTENDED pairs) into complete object lists
-for the tracker.
+for the tracker. SIGNAL_STATE frames (one per signalled lane) are kept per lane with their receive
+time: a lane whose last frame is older than the message's timeout (stale factor x its 100 ms
+cycle) has an unknown signal again, as it had before the first frame.
 """
 from __future__ import annotations
 
@@ -64,6 +66,7 @@ class InputCache(can.Listener):
         self._cycle: ObjectCycle | None = None
         self._pending_general: dict[int, dict] = {}
         self._cycles: deque[ObjectCycle] = deque(maxlen=max_cycles)
+        self._signals: dict[int, tuple[int, float]] = {}  # lane id -> (state, rx time [s])
         self.rejected_out_of_range: dict[str, int] = {}
         self.incomplete_cycles = 0
         self.frames = 0
@@ -89,6 +92,8 @@ class InputCache(can.Listener):
                 self._pending_general[int(values["OBJ_ID"])] = values
             elif name == "OBJECT_EXTENDED":
                 self._add_object(values)
+            elif name == "SIGNAL_STATE":
+                self._signals[int(values["LANE_ID"])] = (int(values["STATE"]), now)
 
     def _out_of_range(self, name: str, values: dict) -> bool:
         ranges = self._ranges[name]
@@ -140,6 +145,16 @@ class InputCache(can.Listener):
             cycles = list(self._cycles)
             self._cycles.clear()
             return cycles
+
+    def signal_states(self) -> dict[int, int]:
+        """{lane id: state} (LIGHT_* of the feature snapshot) of every lane whose last SIGNAL_STATE
+        is fresh; older ones are dropped, so their lanes read as unknown."""
+        now = self._clock()
+        max_age_s = self.freshness.timeout_s["SIGNAL_STATE"]
+        with self._lock:
+            for lane_id in [k for k, (_, t) in self._signals.items() if now - t > max_age_s]:
+                del self._signals[lane_id]
+            return {lane_id: state for lane_id, (state, _) in self._signals.items()}
 
     def stale(self, names=REQUIRED_INPUTS) -> list[str]:
         with self._lock:

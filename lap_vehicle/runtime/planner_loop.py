@@ -19,7 +19,7 @@ import functools
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -27,7 +27,7 @@ import numpy as np
 from ..features import LaneCache, build_features
 from ..features.snapshot import EgoState, LanePolyline, SceneSnapshot, StaticObject
 from .inputs import REQUIRED_INPUTS, InputCache
-from .refine import RefinedChoice, RoutePath, refine
+from .refine import RefinedChoice, RoutePath, lane_signals, refine, standing
 from .selection import DrivableIndex, select_proposal
 from .setpoints import (MODE_DRIVE, MODE_OFF, MODE_SAFE_STOP, STATE_ACTIVE, STATE_DEGRADED,
                         STATE_SAFE_STOP, STATE_STANDBY, PlannerStatus, SetpointStream)
@@ -134,6 +134,7 @@ class PlanningLoop:
         self.last_refined: RefinedChoice | None = None  # last cycle's refinement (config.refine)
         self.refine_skipped = 0  # cycles that only picked a proposal: too little budget left to refine
         self.refine_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] refine + smoothing
+        self.signal_cycles = 0  # cycles that had at least one fresh SIGNAL_STATE
         self.stitched = 0  # plans started from the commanded state (config.stitch)
         self.stitch_fallbacks = 0  # plans started from the measured state: it was too far from the command
         self.index = 0
@@ -178,8 +179,18 @@ class PlanningLoop:
         steer = dynamics.values["STEER_ANGLE"] if dynamics else 0.0
         ego = EgoState(x=pose["X"], y=pose["Y"], heading=pose["HEADING"], vx=vehicle.speed, vy=0.0,
                        ax=vehicle.accel, ay=lat_accel, steer=steer, yaw_rate=yaw_rate)
+        # The signal states on the bus now: the lanes they name carry them into the features (the
+        # model was trained with them) and the refinement's stop lines; every other lane, and a
+        # lane whose state went stale, is unknown. The geometry arrays are the map's own, so the
+        # features' lane cache still serves them.
+        signals = self.inputs.signal_states()
+        lanes = self.map.lanes
+        if signals:
+            self.signal_cycles += 1
+            lanes = [replace(lane, traffic_light=signals[lane.id]) if lane.id in signals else lane
+                     for lane in lanes]
         return SceneSnapshot(timestamp=now, ego=ego, agents=self.tracker.agent_histories(now),
-                             lanes=self.map.lanes, route_lane_ids=self.map.route_lane_ids,
+                             lanes=lanes, route_lane_ids=self.map.route_lane_ids,
                              static_objects=self.map.static_objects)
 
     def _choose(self, proposals: np.ndarray, snapshot: SceneSnapshot, vehicle: VehicleNow,
@@ -190,13 +201,17 @@ class PlanningLoop:
         in_time = self.clock.now() - cycle_start <= self.config.budget_s - self.refine_reserve()
         if self.config.refine and not in_time:
             self.refine_skipped += 1
+        signals = lane_signals(snapshot.lanes)
         if self.config.refine and in_time:
             choice = refine(proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading,
                             vehicle.speed, vehicle.accel, previous=self.last_refined,
-                            static_objects=snapshot.static_objects, route=self.route)
+                            static_objects=snapshot.static_objects, route=self.route, signals=signals)
             self.last_refined = choice
             return choice.candidates[choice.index], True
-        choice = select_proposal(proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading)
+        # Only picking: a red's stop line still stands in the way, as a car would.
+        stop_lines = standing(self.route.signal_stops(signals, (ego.x, ego.y), ego.heading, vehicle.speed))
+        choice = select_proposal(proposals, [*snapshot.agents, *stop_lines], self.drivable, (ego.x, ego.y),
+                                 ego.heading)
         return proposals[choice.index, :, :2], False
 
     def refine_reserve(self) -> float:

@@ -14,7 +14,10 @@ is ours, built on the map the runtime already has; it never invents a plan of it
 - score: collision x drivable x (5 progress + 5 TTC + 4 speed limit + 2 comfort) / 16, the world
   metric's weights, over the first 4 s as PDM-Closed does; drivable checks the ego box's corners
   against the drivable area as the metric defines it (the lane polygons' union, a raster built
-  once per map), not its centre; static objects count as obstacles like the tracks.
+  once per map), not its centre; static objects count as obstacles like the tracks;
+- signals: a red (or a yellow it can still stop for) on a route lane ahead puts a stop line
+  where that lane begins, a standing obstacle like a static object, as PDM-Closed treats a red
+  light (RoutePath.signal_stops).
 
 Everything is vectorised over candidates: K = 3 proposals give 28 candidates (the route lane's four
 included), scored in about 9 ms at the median (`lap-bench refine`, docs/performance.md).
@@ -23,12 +26,13 @@ included), scored in about 9 ms at the median (`lap-bench refine`, docs/performa
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Mapping
 
 import numpy as np
 
 from .selection import (DT, EGO_LENGTH, EGO_WIDTH, DrivableIndex, _to_ego, agent_checks, comfortable, ego_to_map,
                         finite_positions, forecasts, least_bad, path_segments)
-from ..features.snapshot import AGENT_VEHICLE, AgentHistory, StaticObject
+from ..features.snapshot import AGENT_VEHICLE, LIGHT_RED, LIGHT_YELLOW, AgentHistory, StaticObject
 
 SCORE_HORIZON_S = 4.0  # [s] scored, as PDM-Closed
 CORNER_TOLERANCE = 0.1  # [m] a corner further outside the drivable area vetoes a candidate (the metric: 0.3 m; the tracker needs the rest)
@@ -59,6 +63,12 @@ STANDSTILL_GAP = 2.0
 CREEP_SPEED = 0.3  # [m/s] slower than this a candidate stands: it keeps whatever gap it has
 LANE_BLEND_S = 1.5  # [s] of travel (at least 10 m) over which the lane path closes the ego's offset to the centreline
 LANE_PROPOSAL = -1  # RefinedChoice.proposal of the candidates that follow the route's lanes (RoutePath)
+# Signals, with the rules the world's traffic and expert obey (firmware_sim/world/traffic.py): a
+# red holds a vehicle whose front bumper is not yet STOP_LINE_ENTERED over the line; a yellow
+# holds one that can still stop at YELLOW_DECEL with a metre to spare.
+STOP_LINE_ENTERED = 0.5  # [m] front bumper over the stop line: inside the junction, it clears it
+YELLOW_DECEL = 3.0  # [m/s^2]
+STOP_LINE_DEPTH = 1.0  # [m] along the lane: the stop line's standing obstacle
 
 
 @dataclass(frozen=True)
@@ -79,10 +89,12 @@ class RefinedChoice:
         """[T, 3] the chosen plan (x, y, heading), ego frame."""
         return np.concatenate([self.candidates[self.index], self.headings[self.index][:, None]], 1)
 
+    stop_lines: int = 0  # signal stop lines the candidates were checked against (RoutePath.signal_stops)
+
     def describe(self) -> dict:
         i = self.index
         return {"proposal": int(self.proposal[i]), "kept_on_road": bool(self.kept_on_road[i]),
-                "speed": self.speed[i], "score": float(self.scores[i])}
+                "speed": self.speed[i], "score": float(self.scores[i]), "stop_lines": self.stop_lines}
 
 
 class RoutePath:
@@ -99,28 +111,37 @@ class RoutePath:
     def __init__(self, lanes, route_ids):
         by_id = {ln.id: ln for ln in lanes}
         pieces = []
+        starts = []  # (lane id, index of the lane's first point in the joined polyline, lane width [m])
+        count = 0
         for lane_id in route_ids:
             lane = by_id.get(lane_id)
             if lane is None:
                 continue
             c = np.asarray(lane.centerline, float)
+            width = float(np.hypot(*(np.asarray(lane.left_boundary, float)[0] - np.asarray(lane.right_boundary, float)[0])))
             if pieces and np.hypot(*(c[0] - pieces[-1][-1])) < 0.5:
                 c = c[1:]  # consecutive lanes share their joint
+                starts.append((lane_id, count - 1, width))
+            else:
+                starts.append((lane_id, count, width))
             pieces.append(c)
+            count += len(c)
         xy = np.concatenate(pieces) if pieces else np.zeros((0, 2))
+        kept_index = np.arange(len(xy))
         if len(xy) > 1:
             keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-3])
+            kept_index = np.cumsum(keep) - 1  # a dropped point is within 1 mm of the one kept before it
             xy = xy[keep]
         self.xy = xy
         self.empty = len(xy) < 2
+        self.lane_starts: list[tuple] = []  # (lane id, arc length of its first point [m], width [m])
         if not self.empty:
             self.cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+            self.lane_starts = [(lane_id, float(self.cum[kept_index[i]]), width) for lane_id, i, width in starts]
 
-    def ahead(self, ego_xy, ego_heading: float, ego_speed: float, steps: int) -> np.ndarray | None:
-        """[steps, 2] ego-frame points along the route from the ego, starting at its lateral offset
-        and blending onto the centreline; None off the route or facing against it."""
-        if self.empty:
-            return None
+    def locate(self, ego_xy, ego_heading: float) -> tuple[int, float, float] | None:
+        """(segment index, arc length [m], signed lateral offset [m], left positive) of the ego on the
+        route; None off it (further than MAX_OFFSET) or facing against it."""
         a, b = self.xy[:-1], self.xy[1:]
         d = b - a
         length2 = np.maximum((d * d).sum(1), 1e-12)
@@ -133,9 +154,52 @@ class RoutePath:
         i = int(np.argmin(dist))
         if not np.isfinite(dist[i]) or dist[i] > self.MAX_OFFSET:
             return None
-        s0 = self.cum[i] + t[i] * np.sqrt(length2[i])
         normal = np.array([-d[i, 1], d[i, 0]]) / np.sqrt(length2[i])
-        offset = float((np.asarray(ego_xy, float) - nearest[i]) @ normal)  # [m] left of the route positive
+        offset = float((np.asarray(ego_xy, float) - nearest[i]) @ normal)
+        return i, float(self.cum[i] + t[i] * np.sqrt(length2[i])), offset
+
+    def signal_stops(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> list[StaticObject]:
+        """A standing obstacle, STOP_LINE_DEPTH deep and as wide as the lane, at the start of every
+        route lane ahead whose signal holds the ego (`signals`: {lane id: LIGHT_*}; the rules above
+        STOP_LINE_ENTERED). Never where the ego already is: a vehicle over the line stands, it
+        does not collide."""
+        if self.empty or not signals:
+            return []
+        where = self.locate(ego_xy, ego_heading)
+        if where is None:
+            return []
+        front = where[1] + EGO_LENGTH / 2  # [m] the front bumper's arc length
+        stops = []
+        for lane_id, s_line, width in self.lane_starts:
+            state = signals.get(lane_id)
+            gap = s_line - front  # [m] front bumper to the stop line
+            if state == LIGHT_RED:
+                holds = gap > -STOP_LINE_ENTERED
+            elif state == LIGHT_YELLOW:
+                holds = gap > ego_speed ** 2 / (2 * YELLOW_DECEL) + 1.0
+            else:
+                holds = False
+            if not holds:
+                continue
+            s_mid = max(s_line, front + 0.1) + STOP_LINE_DEPTH / 2
+            if s_mid >= self.cum[-1]:
+                continue
+            x, y = np.interp(s_mid, self.cum, self.xy[:, 0]), np.interp(s_mid, self.cum, self.xy[:, 1])
+            j = min(int(np.searchsorted(self.cum, s_mid)), len(self.xy) - 1)
+            tangent = self.xy[j] - self.xy[max(j - 1, 0)]
+            stops.append(StaticObject(x=float(x), y=float(y), heading=float(np.arctan2(tangent[1], tangent[0])),
+                                      length=STOP_LINE_DEPTH, width=max(width, EGO_WIDTH)))
+        return stops
+
+    def ahead(self, ego_xy, ego_heading: float, ego_speed: float, steps: int) -> np.ndarray | None:
+        """[steps, 2] ego-frame points along the route from the ego, starting at its lateral offset
+        and blending onto the centreline; None off the route or facing against it."""
+        if self.empty:
+            return None
+        where = self.locate(ego_xy, ego_heading)
+        if where is None:
+            return None
+        _, s0, offset = where
         # Far enough for the fastest profile (limit speed + 1.5 m/s^2 for 8 s), at least 20 m.
         reach = min(max(8.0 * ego_speed + 48.0, 20.0), self.cum[-1] - s0)
         if reach < 1.0:
@@ -150,6 +214,11 @@ class RoutePath:
         tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
         points = np.stack([x, y], 1) + (offset * fade)[:, None] * np.stack([-tangent[:, 1], tangent[:, 0]], 1)
         return _to_ego(points, ego_xy, ego_heading)
+
+
+def lane_signals(lanes) -> dict:
+    """{lane id: state} of the lanes whose signal can hold the ego (red, yellow), for refine()."""
+    return {lane.id: lane.traffic_light for lane in lanes if lane.traffic_light in (LIGHT_RED, LIGHT_YELLOW)}
 
 
 def keep_on_road(xy: np.ndarray, drivable: DrivableIndex, ego_xy, ego_heading: float) -> np.ndarray:
@@ -367,11 +436,12 @@ def closes_in(xy, heading, speed, predicted: list[tuple], ego_heading: float) ->
 def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: DrivableIndex | None, ego_xy,
            ego_heading: float, ego_speed: float, ego_accel: float = 0.0,
            previous: RefinedChoice | None = None, static_objects: list[StaticObject] = (),
-           route: RoutePath | None = None) -> RefinedChoice:
+           route: RoutePath | None = None, signals: Mapping | None = None) -> RefinedChoice:
     """The best variant of the model's proposals ([K, T, >=2], ego frame, 10 Hz) by the metric's terms;
     `previous`: last cycle's choice, whose speed profile gets SAME_SPEED_BONUS; `static_objects`
     are obstacles like the agents (the metric counts hitting one); `route`: the route's lanes, whose
-    centreline is one more path (RoutePath)."""
+    centreline is one more path (RoutePath); `signals`: {lane id: LIGHT_*}, the route's red and
+    yellow lanes become stop lines (RoutePath.signal_stops)."""
     finite = np.all(np.isfinite(np.asarray(proposals, float)[..., :2]), axis=(1, 2))
     anchors = {name: (float(ego_speed), 0.0) for name in SPEEDS[2:]}
     if previous is not None and previous.brake_anchors and previous.speed[previous.index] in previous.brake_anchors:
@@ -392,8 +462,9 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     # Each agent and static object in reach forecast once, for the collision, TTC and gap checks.
     times = DT * np.arange(1, horizon + 1)
     moving_agents = forecasts(within_reach(agents, ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading, times, lanes)
-    statics = forecasts(within_reach(standing(static_objects), ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading,
-                        times)
+    stop_lines = route.signal_stops(signals, ego_xy, ego_heading, ego_speed) if route is not None and signals else []
+    statics = forecasts(within_reach(standing([*static_objects, *stop_lines]), ego_xy, reach, SCORE_HORIZON_S), ego_xy,
+                        ego_heading, times)
     collision, first_hit, ttc_bad = agent_checks(*near, [], ego_xy, ego_heading, SCORE_HORIZON_S,
                                                  predicted=moving_agents)
     hit_static, first_static, ttc_static = agent_checks(*near, [], ego_xy, ego_heading, SCORE_HORIZON_S, boxes=True,
@@ -424,4 +495,4 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     if previous is not None:
         scores = scores + (scores > 0) * SAME_SPEED_BONUS * (np.array(names) == previous.speed[previous.index])
     index = int(np.argmax(scores)) if scores.max() > 0.0 else least_bad(arc, first_hit, worst_outside, collision, valid)
-    return RefinedChoice(index, cands, heading, source, on_road, names, scores, anchors)
+    return RefinedChoice(index, cands, heading, source, on_road, names, scores, anchors, len(stop_lines))

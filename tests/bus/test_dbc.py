@@ -18,6 +18,7 @@ EXPECTED = {
     "OBJECT_LIST_HEADER": ("SENSOR", 50),
     "OBJECT_GENERAL": ("SENSOR", 50),
     "OBJECT_EXTENDED": ("SENSOR", 50),
+    "SIGNAL_STATE": ("SENSOR", 100),
 }
 
 
@@ -73,6 +74,21 @@ def test_object_list_carries_32_objects():
     assert index.maximum >= 31
 
 
+def test_signal_states_are_the_features_light_states():
+    """The bus's STATE values are the feature builder's light one-hot index and the world's
+    LIGHT_STATES, so a state crosses the bus unmapped."""
+    from firmware_sim.world.scenario import LIGHT_STATES
+    from lap_vehicle.features import snapshot
+
+    state = load_database().get_message_by_name("SIGNAL_STATE").get_signal_by_name("STATE")
+    assert {int(k): str(v) for k, v in state.choices.items()} == {
+        snapshot.LIGHT_UNKNOWN: "UNKNOWN", snapshot.LIGHT_GREEN: "GREEN", snapshot.LIGHT_YELLOW: "YELLOW",
+        snapshot.LIGHT_RED: "RED"}
+    assert [name.upper() for name in LIGHT_STATES] == [state.choices[i] for i in range(4)]
+    lane = load_database().get_message_by_name("SIGNAL_STATE").get_signal_by_name("LANE_ID")
+    assert (lane.minimum, lane.maximum, lane.scale) == (0, 65535, 1)
+
+
 def test_cantools_dump_lists_the_message_set():
     out = subprocess.run([sys.executable, "-m", "cantools", "dump", str(dbc_path())],
                          capture_output=True, text=True, check=True).stdout
@@ -92,7 +108,8 @@ def test_planner_acceptance_filters_pass_exactly_what_others_send():
     ids = {f["can_id"] for f in filters}
     specs = message_specs()
     assert ids == {specs[n].frame_id for n in ("VEHICLE_STATE", "VEHICLE_DYNAMICS", "EGO_POSE", "ECU_STATUS",
-                                               "ECU_DIAG", "OBJECT_LIST_HEADER", "OBJECT_GENERAL", "OBJECT_EXTENDED")}
+                                               "ECU_DIAG", "OBJECT_LIST_HEADER", "OBJECT_GENERAL", "OBJECT_EXTENDED",
+                                               "SIGNAL_STATE")}
     assert all(f["can_mask"] == 0x7FF and not f["extended"] for f in filters)
     # as python-can applies them (in the kernel on SocketCAN, after receiving elsewhere)
     with can.Bus(interface="virtual", channel="filters", can_filters=filters) as rx, \

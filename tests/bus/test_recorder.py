@@ -12,8 +12,9 @@ from lap_vehicle.bus.hub import JOIN_HOLD_S
 from lap_vehicle.bus.recorder import BusRecorder
 
 # One second of the project's full bus load, by DBC cycle time: 100 Hz state x2, 50 Hz command and
-# pose, 10 Hz planner heartbeat + ECU status + ECU diag, and 20 Hz object lists of 32 objects (1 + 2 x 32 frames).
-FULL_LOAD_PER_S = 2 * 100 + 2 * 50 + 3 * 10 + 20 * (1 + 2 * 32)
+# pose, 10 Hz planner heartbeat + ECU status + ECU diag, 20 Hz object lists of 32 objects (1 + 2 x 32 frames),
+# and 10 Hz signal states of 32 lanes (one frame each).
+FULL_LOAD_PER_S = 2 * 100 + 2 * 50 + 3 * 10 + 20 * (1 + 2 * 32) + 10 * 32
 
 
 def _full_load_second(encoder):
@@ -22,6 +23,8 @@ def _full_load_second(encoder):
     for message in db.messages:
         if message.name.startswith("OBJECT_") and message.name != "OBJECT_LIST_HEADER":
             per_s = 20 * 32
+        elif message.name == "SIGNAL_STATE":
+            per_s = 10 * 32
         else:
             per_s = round(1000 / message.cycle_time)
         values = {s.name: max(s.minimum, 0) for s in message.signals

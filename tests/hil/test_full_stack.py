@@ -51,13 +51,18 @@ DURATION_S = 8  # [s] per driving scenario: short, for CI
 # The queue ahead in stop_behind_traffic-4000000 creeps on until about 9 s (the lead's last
 # 0.3 m/s at 8 s): 8 s would end before there is a stop to make behind it.
 DRIVING_DURATION_S = {"stop_behind_traffic": 12}
-# Issue 7's driving cases and the world's scenario types that hold them.
+# Issue 7's driving cases, and a red light, with the world's scenario types (and seeds) that hold them.
+# The turn is left_turn-4000002, green throughout: left_turn-4000000's connector is red for all
+# of its 8 s, so before the signal states were on the bus its "turn" was a red light run, and it
+# is now the red-light case.
 DRIVING = {
-    "lane following on a curve": "curvy_road",
-    "following, then stopping behind a lead": "stop_behind_traffic",
-    "intersection turn along the route": "left_turn",
-    "a cut-in": "cut_in",
+    "lane following on a curve": ("curvy_road", SEED),
+    "following, then stopping behind a lead": ("stop_behind_traffic", SEED),
+    "intersection turn along the route": ("left_turn", SEED + 2),
+    "a cut-in": ("cut_in", SEED),
+    "stopping at a red light": ("left_turn", SEED),
 }
+RED_LIGHT_CASE = "stopping at a red light"
 
 
 def _scenario(kind: str, tmp_path: Path, seed: int = SEED, duration_s: int = DURATION_S):
@@ -138,7 +143,8 @@ def test_driving_scenario(case, bench, tmp_path):
     then the hub's relay times, so the log is read on the ECU's clock (VEHICLE_STATE count)."""
     from firmware_sim.rig.lockstep import LockstepMaster
 
-    scn, path = _scenario(DRIVING[case], tmp_path, duration_s=DRIVING_DURATION_S.get(DRIVING[case], DURATION_S))
+    kind, seed = DRIVING[case]
+    scn, path = _scenario(kind, tmp_path, seed=seed, duration_s=DRIVING_DURATION_S.get(kind, DURATION_S))
     vehicle, world, ecu = rig.start_stack(bench, scn, path, tmp_path, MODEL, lockstep=True)
     master = LockstepMaster(bench, vehicle, ecu, world, limit_s=scn.duration * 30 + 120)
     try:
@@ -155,12 +161,25 @@ def test_driving_scenario(case, bench, tmp_path):
     comfort = log.comfort(t_from=engaged.t, t_to=t_end)
     assert comfort.ok, comfort
     assert w["drivable"] == 1.0 and w["direction"] == 1.0, w
-    if DRIVING[case] == "stop_behind_traffic":
+    assert w["red_light_entries"] == 0, w["details"]["red_lights"]
+    if kind == "stop_behind_traffic":
         assert log.last("VEHICLE_STATE", before=t_end)["SPEED"] < 0.5  # it stopped behind the lead
-    if DRIVING[case] == "left_turn":
+    if case == RED_LIGHT_CASE:
+        assert log.last("VEHICLE_STATE", before=t_end)["SPEED"] < 0.5  # it stands at the line
+        assert w["making_progress"] == 1.0, w  # up to the line, as the expert
+    elif kind == "left_turn":
         assert w["making_progress"] == 1.0 and w["progress"] > 0.5, w  # along the route, through the turn
-    if DRIVING[case] == "cut_in":
+        assert _entered(scn, tmp_path / "ground_truth.npz", scn.route[1])  # through the junction
+    if kind == "cut_in":
         _cut_in_ahead(scn, tmp_path / "ground_truth.npz")
+
+
+def _entered(scn, ground_truth: Path, lane_id) -> bool:
+    """Whether the ego's centre came within 1 m of the middle of lane `lane_id` (a connector)."""
+    centre = np.asarray(next(lane for lane in scn.map.lanes if lane.id == lane_id).centerline, float)
+    middle = centre[len(centre) // 2]
+    gt = np.load(ground_truth)
+    return bool(np.min(np.hypot(gt["ego_x"] - middle[0], gt["ego_y"] - middle[1])) < 1.0)
 
 
 def _cut_in_ahead(scn, ground_truth: Path) -> None:

@@ -91,3 +91,31 @@ def test_freshness_uses_the_injected_clock():
     assert "EGO_POSE" not in cache.stale()
     clock.advance(0.02)
     assert "EGO_POSE" in cache.stale()
+
+
+def test_signal_states_are_kept_per_lane_until_their_frames_go_stale():
+    clock = FakeClock()
+    cache = InputCache(clock.now)  # SIGNAL_STATE: 3 x its 100 ms cycle
+    enc = Encoder()
+    assert cache.signal_states() == {}  # nothing received: every lane unknown
+    for lane_id, state in ((22, 3), (23, 1)):
+        cache.on_message_received(enc.message("SIGNAL_STATE", {"LANE_ID": lane_id, "STATE": state}))
+    assert cache.signal_states() == {22: 3, 23: 1}
+    clock.advance(0.2)
+    cache.on_message_received(enc.message("SIGNAL_STATE", {"LANE_ID": 22, "STATE": 1}))  # red -> green
+    clock.advance(0.15)  # lane 23's frame is 0.35 s old now, lane 22's 0.15 s
+    assert cache.signal_states() == {22: 1}
+    clock.advance(0.2)
+    assert cache.signal_states() == {}
+
+
+def test_a_corrupt_signal_frame_changes_no_state():
+    clock = FakeClock()
+    cache = InputCache(clock.now)
+    enc = Encoder()
+    cache.on_message_received(enc.message("SIGNAL_STATE", {"LANE_ID": 22, "STATE": 3}))
+    bad = bytearray(enc.message("SIGNAL_STATE", {"LANE_ID": 22, "STATE": 1}).data)
+    bad[3] ^= 0x01  # the lane id's high byte: 22 -> 278, caught by the CRC
+    cache.on_message_received(can.Message(arbitration_id=0x320, data=bytes(bad), is_extended_id=False))
+    assert cache.signal_states() == {22: 3}
+    assert cache.decoder.health["SIGNAL_STATE"].error_count == 1

@@ -6,6 +6,7 @@ from lap_vehicle.bus import Decoder, Encoder
 from lap_vehicle.features.snapshot import LanePolyline
 from lap_vehicle.runtime.inputs import InputCache
 from lap_vehicle.runtime.planner_loop import LoopConfig, MapContext, PlanningLoop
+from lap_vehicle.runtime.selection import EGO_LENGTH
 from lap_vehicle.runtime.setpoints import (MODE_DRIVE, MODE_SAFE_STOP, STATE_ACTIVE,
                                            STATE_DEGRADED, STATE_SAFE_STOP, STATE_STANDBY,
                                            SetpointStream)
@@ -43,7 +44,7 @@ def _straight_lane():
 class Rig:
     """Feeds the input cache with valid frames at the fake time, as the ECU and sensor would."""
 
-    def __init__(self, planner_slow=(), nan_on=(), config=None, object_timeout_s=None):
+    def __init__(self, planner_slow=(), nan_on=(), config=None, object_timeout_s=None, map_context=None):
         self.clock = FakeClock()
         self.encoder = Encoder()
         timeouts = {"OBJECT_LIST_HEADER": object_timeout_s} if object_timeout_s else None
@@ -52,7 +53,7 @@ class Rig:
         self.watchdog = LatencyWatchdog(budget_s=0.06)
         self.planner = SleepyPlanner(self.clock, planner_slow, nan_on=nan_on)
         self.loop = PlanningLoop(self.clock, self.inputs, self.planner,
-                                 MapContext(lanes=[_straight_lane()], route_lane_ids=[1]),
+                                 map_context or MapContext(lanes=[_straight_lane()], route_lane_ids=[1]),
                                  self.stream, self.watchdog, config or LoopConfig())
         self.x = 0.0
         self.feed_vehicle = True
@@ -424,3 +425,32 @@ def test_a_vehicle_far_from_the_command_is_planned_from_where_it_is():
     state["accel"] = rig.stream.last_command[0] + 2.0
     rig.cycle()
     assert rig.loop.stitch_fallbacks == 1
+
+
+def test_signal_states_on_the_bus_reach_the_features_and_hold_the_plan_at_a_red():
+    """SIGNAL_STATE names the connector beyond a stop line at x = 40 m: while it is red, the lane's
+    light one-hot says red in the model's features and the refined plan stops short of the line;
+    once its frames stop (stale after 0.3 s) the lane is unknown again and the plan drives on."""
+    def lane(lane_id, x0, x1):
+        x = np.linspace(x0, x1, 12)
+        return LanePolyline(id=lane_id, centerline=np.stack([x, 0 * x], 1), left_boundary=np.stack([x, 0 * x + 1.75], 1),
+                            right_boundary=np.stack([x, 0 * x - 1.75], 1), speed_limit=15.0)
+
+    rig = Rig(map_context=MapContext(lanes=[lane(1, -50.0, 40.0), lane(2, 40.0, 500.0)], route_lane_ids=[1, 2]))
+    seen = []
+    planner = rig.loop.planner
+    rig.loop.planner = lambda features: (seen.append(features), planner(features))[1]
+    red_column = 8 + 3  # lanes: x, y, dx, dy, left (x, y), right (x, y), then the light one-hot (LIGHT_RED = 3)
+    for _ in range(3):
+        rig.inputs.on_message_received(rig.encoder.message("SIGNAL_STATE", {"LANE_ID": 2, "STATE": 3}))
+        record, _ = rig.cycle()
+    assert record.outcome == "planned" and rig.loop.signal_cycles == 3
+    lanes, mask = seen[-1]["lanes"], seen[-1]["lanes_mask"]
+    assert lanes[mask][:, 0, red_column].sum() >= 1  # lane 2's pieces are red ...
+    assert lanes[mask][:, 0, 8:].sum(axis=-1).min() == 1.0  # ... and every lane has exactly one light state
+    assert rig.loop.last_refined.stop_lines == 1
+    assert rig.loop.plan_map_xy[:, 0].max() + EGO_LENGTH / 2 < 40.0  # the front bumper never crosses the line
+    rig.clock.advance(0.3)  # no SIGNAL_STATE since: stale
+    record, _ = rig.cycle()
+    assert seen[-1]["lanes"][seen[-1]["lanes_mask"]][:, 0, red_column].sum() == 0
+    assert rig.loop.last_refined.stop_lines == 0 and rig.loop.plan_map_xy[:, 0].max() > 60.0

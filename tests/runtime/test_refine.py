@@ -271,3 +271,41 @@ def test_an_oncoming_car_in_its_own_lane_through_a_curve_is_no_collision():
     lane_at_speed = (choice.proposal == R.LANE_PROPOSAL) & (np.array(choice.speed) == "model")
     assert choice.scores[lane_at_speed].min() > 0.5  # not vetoed: no forecast collision
     assert choice.proposal[choice.index] == R.LANE_PROPOSAL
+
+
+def _approach_and_connector(line_x=40.0, half=1.75):
+    """Lane 1 up to a stop line at x = line_x, lane 2 (the signalled connector) beyond it."""
+    def straight(lane_id, x0, x1):
+        x = np.linspace(x0, x1, max(2, int((x1 - x0) / 10) + 1))
+        return LanePolyline(lane_id, np.stack([x, 0 * x], 1), np.stack([x, 0 * x + half], 1),
+                            np.stack([x, 0 * x - half], 1))
+    lanes = [straight(1, -20.0, line_x), straight(2, line_x, 400.0)]
+    return lanes, DrivableIndex(lanes), R.RoutePath(lanes, [1, 2])
+
+
+def test_a_red_on_the_route_puts_a_stop_line_where_its_lane_begins():
+    lanes, _, route = _approach_and_connector(40.0)
+    (line,) = route.signal_stops({2: R.LIGHT_RED}, (0.0, 0.0), 0.0, 10.0)
+    assert abs(line.x - R.STOP_LINE_DEPTH / 2 - 40.0) < 1e-6 and abs(line.y) < 1e-9  # its near face on the line
+    assert line.width == 3.5 and line.length == R.STOP_LINE_DEPTH
+    assert route.signal_stops({2: R.LIGHT_RED}, (39.0 - R.EGO_LENGTH / 2, 0.0), 0.0, 1.0)  # 1 m short: held
+    # front bumper 0.6 m over the line: inside the junction, it clears it
+    assert route.signal_stops({2: R.LIGHT_RED}, (40.6 - R.EGO_LENGTH / 2, 0.0), 0.0, 1.0) == []
+    assert route.signal_stops({2: 1}, (0.0, 0.0), 0.0, 10.0) == []  # green
+    assert route.signal_stops({7: R.LIGHT_RED}, (0.0, 0.0), 0.0, 10.0) == []  # not on the route
+    # yellow: held where 10 m/s can stop at 3 m/s^2 with a metre to spare (17.7 m), not closer
+    assert len(route.signal_stops({2: R.LIGHT_YELLOW}, (0.0, 0.0), 0.0, 10.0)) == 1
+    assert route.signal_stops({2: R.LIGHT_YELLOW}, (30.0 - R.EGO_LENGTH / 2, 0.0), 0.0, 10.0) == []
+
+
+def test_the_refined_plan_stops_before_a_red_and_drives_through_a_green():
+    lanes, index, route = _approach_and_connector(40.0)
+    cruise = np.stack([_with_heading(np.stack([10 * T, 0 * T], -1))] * 3)  # the model drives on at 10 m/s
+    red = R.refine(cruise, [], index, (0.0, 0.0), 0.0, ego_speed=10.0, route=route, signals={2: R.LIGHT_RED})
+    assert red.stop_lines == 1 and red.scores[red.index] > 0.0
+    front = red.candidates[red.index][:, 0] + R.EGO_LENGTH / 2
+    assert front.max() < 40.0  # never over the line
+    green = R.refine(cruise, [], index, (0.0, 0.0), 0.0, ego_speed=10.0, route=route, signals={2: 1})
+    assert green.stop_lines == 0 and green.candidates[green.index][-1, 0] > 60.0
+    lanes[1].traffic_light = R.LIGHT_RED
+    assert R.lane_signals(lanes) == {2: R.LIGHT_RED}

@@ -84,3 +84,29 @@ def test_lockstep_world_process(tmp_path):
     assert objects == sum(headers) and sum(headers) > 0
     assert res["score"] > 0.8 and res["collision"] == 1.0
     assert (tmp_path / "gt.npz").exists()
+
+
+def test_the_world_publishes_each_signalled_lanes_state_in_range():
+    """SIGNAL_STATE: one frame per signalled lane within SIGNAL_RANGE_M of the ego, with the state
+    of the traffic's current step; none for an ego far from every junction."""
+    import can
+
+    from firmware_sim.world.hil import SIGNAL_RANGE_M, HILWorld, Pose
+    from firmware_sim.world.sensors import SensorConfig, SensorModel
+
+    scn = resolve_scenario("left_turn-4000003")
+    with can.Bus(interface="virtual", channel="signals") as tx, can.Bus(interface="virtual", channel="signals") as rx:
+        world = HILWorld(scn, tx, Encoder(), SensorModel(SensorConfig(), seed=0))
+        sent = world.publish_signals(Pose(scn.ego.x, scn.ego.y, scn.ego.heading, 0.0))
+        dec, got = Decoder(), {}
+        while (m := rx.recv(timeout=0.2)) is not None:
+            d = dec.decode_message(m)
+            assert d.usable and d.name == "SIGNAL_STATE"
+            got[int(d.values["LANE_ID"])] = int(d.values["STATE"])
+        far = world.publish_signals(Pose(scn.ego.x + 10 * SIGNAL_RANGE_M, scn.ego.y, 0.0, 0.0))
+    lanes = {lane.id: lane for lane in scn.map.lanes}
+    expected = {tl.lane_id: int(tl.states[scn.start_step]) for tl in scn.traffic_lights
+                if np.hypot(*(np.asarray(lanes[tl.lane_id].centerline[0]) - [scn.ego.x, scn.ego.y])) <= SIGNAL_RANGE_M}
+    assert sent == len(got) == len(expected) > 0 and got == expected
+    assert got[22] == 3  # the ego's route connector: red
+    assert far == 0 and world.frames_sent == sent

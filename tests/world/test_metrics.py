@@ -133,3 +133,31 @@ def test_raster_distance_matches_geometry():
     pts = np.array([[50.0, -WIDTH / 2 - d] for d in (0.0, 0.1, 0.3, 0.5, 1.0)])
     got = mi.offroad(pts)
     assert np.allclose(got, [0.0, 0.1, 0.3, 0.5, 1.0], atol=0.06)
+
+
+def _left_turn_at_a_red():
+    """smoke's left_turn: the ego's route connector (lane 22) is red for the whole scenario."""
+    from firmware_sim.world.mapindex import map_index
+    from firmware_sim.world.sets import scenario_for, set_specs
+
+    scn = scenario_for(set_specs("smoke")[3], None)
+    assert scn.type == "left_turn" and scn.route[1] == 22
+    assert all(int(v) == 3 for v in next(tl for tl in scn.traffic_lights if tl.lane_id == 22).states)
+    return scn, map_index(scn)
+
+
+def test_running_a_red_is_reported_and_the_experts_stop_is_not():
+    from firmware_sim.world.metrics import red_light_entries
+
+    scn, mi = _left_turn_at_a_red()
+    path = mi.path(mi.extend(list(scn.route), 1e9, prefer=set(scn.route)))
+    s, _ = path.project(np.array([[scn.ego.x, scn.ego.y]]))
+    n = scn.num_steps - scn.start_step
+    xy, heading, _ = path.at(float(s[0]) + 6.0 * DT * np.arange(n))  # 6 m/s along the route, through the junction
+    entries = red_light_entries(scn, run_log(xy[:, 0], xy[:, 1], heading, np.full(n, 6.0)), mi)
+    assert [e["lane"] for e in entries] == [22]
+    result = score_run(scn, run_log(xy[:, 0], xy[:, 1], heading, np.full(n, 6.0)), mi)
+    assert result["red_light_entries"] == 1 and result["details"]["red_lights"] == entries
+    k = slice(scn.start_step, scn.num_steps)
+    ex = scn.expert
+    assert red_light_entries(scn, run_log(ex.x[k], ex.y[k], ex.heading[k], np.hypot(ex.vx[k], ex.vy[k])), mi) == []

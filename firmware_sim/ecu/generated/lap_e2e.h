@@ -33,6 +33,9 @@
 #define LAP_E2E_DATA_ID_OBJECT_EXTENDED (13073u)
 #define LAP_E2E_CYCLE_MS_OBJECT_EXTENDED (50u)
 #define LAP_E2E_MAX_DELTA_OBJECT_EXTENDED (3u)
+#define LAP_E2E_DATA_ID_SIGNAL_STATE (13088u)
+#define LAP_E2E_CYCLE_MS_SIGNAL_STATE (100u)
+#define LAP_E2E_MAX_DELTA_SIGNAL_STATE (3u)
 
 /* Raw range of each signal from its DBC [min|max]: the ECU clamps values it sends into
    this range and saturates its reported counts at the maximum. */
@@ -182,9 +185,17 @@
 #define LAP_RAW_MAX_OBJECT_EXTENDED_HEADING (2047)
 #define LAP_RAW_MIN_OBJECT_EXTENDED_EXIST_PROB (0)
 #define LAP_RAW_MAX_OBJECT_EXTENDED_EXIST_PROB (100)
+#define LAP_RAW_MIN_SIGNAL_STATE_CRC (0)
+#define LAP_RAW_MAX_SIGNAL_STATE_CRC (255)
+#define LAP_RAW_MIN_SIGNAL_STATE_COUNTER (0)
+#define LAP_RAW_MAX_SIGNAL_STATE_COUNTER (15)
+#define LAP_RAW_MIN_SIGNAL_STATE_STATE (0)
+#define LAP_RAW_MAX_SIGNAL_STATE_STATE (3)
+#define LAP_RAW_MIN_SIGNAL_STATE_LANE_ID (0)
+#define LAP_RAW_MAX_SIGNAL_STATE_LANE_ID (65535)
 
 /* Every frame ID the contract defines (anything else is an unknown ID). */
-#define LAP_DBC_FRAME_IDS { 0x100u, 0x110u, 0x200u, 0x201u, 0x210u, 0x220u, 0x221u, 0x300u, 0x310u, 0x311u }
-#define LAP_DBC_FRAME_COUNT (10u)
+#define LAP_DBC_FRAME_IDS { 0x100u, 0x110u, 0x200u, 0x201u, 0x210u, 0x220u, 0x221u, 0x300u, 0x310u, 0x311u, 0x320u }
+#define LAP_DBC_FRAME_COUNT (11u)
 
 #endif
