@@ -463,8 +463,10 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     times = DT * np.arange(1, horizon + 1)
     moving_agents = forecasts(within_reach(agents, ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading, times, lanes)
     stop_lines = route.signal_stops(signals, ego_xy, ego_heading, ego_speed) if route is not None and signals else []
-    statics = forecasts(within_reach(standing([*static_objects, *stop_lines]), ego_xy, reach, SCORE_HORIZON_S), ego_xy,
-                        ego_heading, times)
+    obstacles = forecasts(within_reach(standing(static_objects), ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading,
+                          times)
+    lines = forecasts(within_reach(standing(stop_lines), ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading, times)
+    statics = obstacles + lines
     collision, first_hit, ttc_bad = agent_checks(*near, [], ego_xy, ego_heading, SCORE_HORIZON_S,
                                                  predicted=moving_agents)
     hit_static, first_static, ttc_static = agent_checks(*near, [], ego_xy, ego_heading, SCORE_HORIZON_S, boxes=True,
@@ -487,7 +489,9 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     valid = np.where(source == LANE_PROPOSAL, True, finite[np.maximum(source, 0)])
     # The standstill gap vetoes like a collision, while some candidate keeps it; where none can
     # (a cut-in closer than the gap), it is left to the collision and TTC terms.
-    too_close = closes_in(cands[:, :horizon], heading[:, :horizon], speed, moving_agents + statics, ego_heading)
+    # (Not to a stop line: the world's expert stops a metre short of it, the gap would hold the ego
+    # two metres back.)
+    too_close = closes_in(cands[:, :horizon], heading[:, :horizon], speed, moving_agents + obstacles, ego_heading)
     allowed = (~collision) & (~offroad) & valid
     if (allowed & ~too_close).any():
         allowed &= ~too_close

@@ -16,11 +16,12 @@ import pytest
 
 from firmware_sim.rig.bench import Bench, SenderCounts
 from firmware_sim.rig.buslog import BusLog, SPECS
-from lap_vehicle.bus import socketcan_available
+from lap_vehicle.bus import load_database, socketcan_available
 
 HERE = Path(__file__).resolve().parent
 NODES = HERE / "nodes.py"
-WORLD_IDS = {spec.frame_id for spec in SPECS.values() if spec.name.startswith("OBJECT_")}
+# What the world (the DBC's SENSOR node) sends: the object list and the signal states.
+WORLD_IDS = {m.frame_id for m in load_database().messages if m.senders == ["SENSOR"]}
 ECU_IDS = {spec.frame_id for spec in SPECS.values() if spec.name in
            ("VEHICLE_STATE", "VEHICLE_DYNAMICS", "EGO_POSE", "ECU_STATUS", "ECU_DIAG")}
 
@@ -120,7 +121,7 @@ def assert_no_data_lost(r: Result, killed_ids: tuple[int, ...] = (), senders: tu
             if int(can_id) not in killed_ids:
                 expected[int(can_id)] = expected.get(int(can_id), 0) + n
     logged = {i: n for i, n in by_id.items() if i not in ECU_IDS and i not in killed_ids}
-    if world_frames is not None:  # `lap-sim run` reports one total for its object-list frames
+    if world_frames is not None:  # `lap-sim run` reports one total for its object-list and signal frames
         assert sum(logged.pop(i, 0) for i in WORLD_IDS) == world_frames, (by_id, world_frames)
     assert logged == expected, {i: (logged.get(i), expected.get(i)) for i in set(logged) | set(expected)
                                 if logged.get(i) != expected.get(i)}
