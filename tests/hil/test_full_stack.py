@@ -61,6 +61,7 @@ DRIVING = {
     "intersection turn along the route": ("left_turn", SEED + 2),
     "a cut-in": ("cut_in", SEED),
     "stopping at a red light": ("left_turn", SEED),
+    "starting when the light turns green": ("start_from_stop", SEED + 2),  # red for the first 2 s
 }
 RED_LIGHT_CASE = "stopping at a red light"
 
@@ -167,6 +168,10 @@ def test_driving_scenario(case, bench, tmp_path):
     if case == RED_LIGHT_CASE:
         assert log.last("VEHICLE_STATE", before=t_end)["SPEED"] < 0.5  # it stands at the line
         assert w["making_progress"] == 1.0, w  # up to the line, as the expert
+    elif kind == "start_from_stop":
+        # it waits for the green, then goes: 0.17 of the expert's progress before the signal
+        # states were on the bus (2026-12-18), when it stood at an "unknown" light
+        assert w["making_progress"] == 1.0 and w["progress"] > 0.5, w
     elif kind == "left_turn":
         assert w["making_progress"] == 1.0 and w["progress"] > 0.5, w  # along the route, through the turn
         # Up to the green connector, not short of it: without the signal on the bus the ego
