@@ -56,6 +56,9 @@ def analyse_run(run_dir: Path) -> dict:
                  "watchdog": _read_json(run_dir / "watchdog" / "report.json")}
     if (run_dir / "bus.log").exists():
         log = BusLog.load(run_dir / "bus.log")
+        if out["run"].get("mode") == "lock-step":
+            # a lock-step log's times are the hub's relay times; motion and comfort need simulated time
+            log = log.on_ecu_clock()
         out["bus"] = log.summary()
         comfort = log.comfort()
         out["comfort_from_bus"] = {"ok": comfort.ok, "checks": comfort.checks, "worst": comfort.worst,

@@ -45,7 +45,8 @@ def _run_fast(out: Path, seen: set[int]) -> dict:
     world = json.loads((run_dir / "world.json").read_text())
     watchdog = json.loads((run_dir / "watchdog" / "report.json").read_text())
     log = BusLog.load(run_dir / "bus.log")
-    return {"run": run, "world": world, "watchdog": watchdog, "log": log}
+    analysis = json.loads((run_dir / "analysis.json").read_text())
+    return {"run": run, "world": world, "watchdog": watchdog, "log": log, "analysis": analysis}
 
 
 def test_fast_rig_is_deterministic_complete_and_leaves_nothing(tmp_path):
@@ -62,6 +63,11 @@ def test_fast_rig_is_deterministic_complete_and_leaves_nothing(tmp_path):
         # the watchdog says it ran on simulated time, and what the work cost on the wall clock
         assert watchdog["mode"] == "lock-step" and watchdog["cycles"] > 0 and watchdog["ended_by"] == "quit"
         assert watchdog["wall_inference"]["max_ms"] > 0
+        # the report reads a lock-step log on simulated time: one 10 Hz comfort sample per world
+        # step (on the hub's relay times it had as many as the wall-clock seconds gave, and
+        # following a lead failed the check on "accelerations" of compressed time)
+        comfort = r["analysis"]["comfort_from_bus"]
+        assert abs(comfort["samples_10hz"] - world["steps"]) <= 2 and comfort["ok"], comfort
         # the bus log decodes, every frame is E2E-clean, and it holds every frame sent through the hub
         assert len(log) == run["sender_counts"]["hub_frames_in"] and run["sender_counts"]["hub_dropped"] == 0
         assert all(f.status in (E2EStatus.OK,) for f in log.frames), log.e2e_summary()
