@@ -454,3 +454,31 @@ def test_signal_states_on_the_bus_reach_the_features_and_hold_the_plan_at_a_red(
     record, _ = rig.cycle()
     assert seen[-1]["lanes"][seen[-1]["lanes_mask"]][:, 0, red_column].sum() == 0
     assert rig.loop.last_refined.stop_lines == 0 and rig.loop.plan_map_xy[:, 0].max() > 60.0
+
+
+def test_picking_only_a_red_stop_line_still_stands_in_the_way():
+    """With `refine = false` (or a late cycle) the loop only picks a proposal: of one that drives
+    on at 10 m/s and one that stops short of the line at x = 40 m, the red picks the stop."""
+    def lane(lane_id, x0, x1):
+        x = np.linspace(x0, x1, 12)
+        return LanePolyline(id=lane_id, centerline=np.stack([x, 0 * x], 1), left_boundary=np.stack([x, 0 * x + 1.75], 1),
+                            right_boundary=np.stack([x, 0 * x - 1.75], 1), speed_limit=15.0)
+
+    def two_plans(features):
+        t = 0.1 * np.arange(1, 81)
+        stop_x = np.minimum(SPEED * t - 0.5 * 2.0 * t ** 2, 25.0)  # 2 m/s^2 down to a stand at 25 m
+        stop_x = np.maximum.accumulate(np.where(t <= SPEED / 2.0, stop_x, 25.0))
+        drive = np.stack([SPEED * t, 0 * t, np.ones_like(t), 0 * t], -1)
+        stop = np.stack([stop_x, 0 * t, np.ones_like(t), 0 * t], -1)
+        return np.stack([drive, stop])
+
+    for state, expected_end in ((3, 25.0), (1, 80.0)):
+        rig = Rig(config=LoopConfig(refine=False),
+                  map_context=MapContext(lanes=[lane(1, -50.0, 40.0), lane(2, 40.0, 500.0)], route_lane_ids=[1, 2]))
+        rig.loop.planner = two_plans
+        for _ in range(2):
+            rig.inputs.on_message_received(rig.encoder.message("SIGNAL_STATE", {"LANE_ID": 2, "STATE": state}))
+            record, _ = rig.cycle()
+        assert record.outcome == "planned"
+        ego_x = rig.x - SPEED * 0.1  # the pose of the cycle just planned (Rig.cycle moves on after it)
+        assert abs(rig.loop.plan_map_xy[-1, 0] - ego_x - expected_end) < 1.0, (state, rig.loop.plan_map_xy[-1])
