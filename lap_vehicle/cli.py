@@ -145,7 +145,8 @@ def _warm_up(plan, map_context: MapContext, ego_start: dict, count: int) -> None
 def _components(config: dict, clock, bus, plan, map_context):
     loop_cfg = config["loop"]
     inputs = InputCache(clock=clock.now, stale_factor=config["inputs"]["stale_factor"],
-                        timeouts_s={"OBJECT_LIST_HEADER": config["inputs"]["object_list_timeout_s"]})
+                        timeouts_s={"OBJECT_LIST_HEADER": config["inputs"]["object_list_timeout_s"],
+                                    "SIGNAL_STATE": config["inputs"]["signal_timeout_s"]})
     stream = SetpointStream(bus, clock, max_plan_age_s=loop_cfg["max_plan_age_s"],
                             safe_stop_decel=loop_cfg["safe_stop_decel"],
                             safe_stop_jerk=loop_cfg["safe_stop_jerk"],

@@ -6,8 +6,9 @@ is E2E-checked by the Decoder, then range-checked against the DBC (a value outsi
 message, the latest accepted values with the monotonic receive time, and assembles sensor cycles
 (OBJECT_LIST_HEADER followed by OBJECT_GENERAL/OBJECT_EXTENDED pairs) into complete object lists
 for the tracker. SIGNAL_STATE frames (one per signalled lane) are kept per lane with their receive
-time: a lane whose last frame is older than the message's timeout (stale factor x its 100 ms
-cycle) has an unknown signal again, as it had before the first frame.
+time: a lane's last state holds until it is older than the message's timeout (by default the
+config's `[inputs] signal_timeout_s`); then the lane is "dark": known to be signalled, its state
+unknown (`dark_signals`).
 """
 from __future__ import annotations
 
@@ -67,6 +68,7 @@ class InputCache(can.Listener):
         self._pending_general: dict[int, dict] = {}
         self._cycles: deque[ObjectCycle] = deque(maxlen=max_cycles)
         self._signals: dict[int, tuple[int, float]] = {}  # lane id -> (state, rx time [s])
+        self._signalled: set[int] = set()  # every lane id a SIGNAL_STATE ever named
         self.rejected_out_of_range: dict[str, int] = {}
         self.incomplete_cycles = 0
         self.frames = 0
@@ -94,6 +96,7 @@ class InputCache(can.Listener):
                 self._add_object(values)
             elif name == "SIGNAL_STATE":
                 self._signals[int(values["LANE_ID"])] = (int(values["STATE"]), now)
+                self._signalled.add(int(values["LANE_ID"]))
 
     def _out_of_range(self, name: str, values: dict) -> bool:
         ranges = self._ranges[name]
@@ -155,6 +158,14 @@ class InputCache(can.Listener):
             for lane_id in [k for k, (_, t) in self._signals.items() if now - t > max_age_s]:
                 del self._signals[lane_id]
             return {lane_id: state for lane_id, (state, _) in self._signals.items()}
+
+    def dark_signals(self) -> set[int]:
+        """Lanes a SIGNAL_STATE named before whose state is no longer fresh: a signal that went
+        dark (or a perception that lost it). The features say unknown for them, as for any lane;
+        the planner treats them as a yellow (docs/bus.md)."""
+        fresh = self.signal_states()
+        with self._lock:
+            return self._signalled - set(fresh)
 
     def stale(self, names=REQUIRED_INPUTS) -> list[str]:
         with self._lock:

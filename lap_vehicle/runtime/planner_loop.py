@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 
 from ..features import LaneCache, build_features
-from ..features.snapshot import EgoState, LanePolyline, SceneSnapshot, StaticObject
+from ..features.snapshot import LIGHT_YELLOW, EgoState, LanePolyline, SceneSnapshot, StaticObject
 from .inputs import REQUIRED_INPUTS, InputCache
 from .refine import RefinedChoice, RoutePath, lane_signals, refine, standing
 from .selection import DrivableIndex, select_proposal
@@ -201,7 +201,8 @@ class PlanningLoop:
         in_time = self.clock.now() - cycle_start <= self.config.budget_s - self.refine_reserve()
         if self.config.refine and not in_time:
             self.refine_skipped += 1
-        signals = lane_signals(snapshot.lanes)
+        # A signal that went dark holds the ego like a yellow: it stops where it comfortably can.
+        signals = {**{lane_id: LIGHT_YELLOW for lane_id in self.inputs.dark_signals()}, **lane_signals(snapshot.lanes)}
         if self.config.refine and in_time:
             choice = refine(proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading,
                             vehicle.speed, vehicle.accel, previous=self.last_refined,

@@ -95,3 +95,16 @@ def test_map_file_errors_name_field_and_index(tmp_path):
     path.write_text("{not json")
     with pytest.raises(MapFileError, match="not readable as JSON"):
         load_map(path)
+
+
+def test_the_inputs_timeouts_come_from_the_config(tmp_path):
+    from lap_vehicle.cli import _components
+    from lap_vehicle.runtime.planner_loop import MapContext
+    from lap_vehicle.runtime.timing import FakeClock
+
+    user = tmp_path / "c.toml"
+    user.write_text("[inputs]\nsignal_timeout_s = 2.5\n")
+    for config, signal_s in ((load_config(), 1.0), (load_config(user), 2.5)):
+        inputs, _, _, _ = _components(config, FakeClock(), None, lambda features: None, MapContext())
+        assert inputs.freshness.timeout_s["SIGNAL_STATE"] == signal_s
+        assert inputs.freshness.timeout_s["OBJECT_LIST_HEADER"] == config["inputs"]["object_list_timeout_s"]

@@ -97,7 +97,7 @@ def test_signal_states_are_kept_per_lane_until_their_frames_go_stale():
     clock = FakeClock()
     cache = InputCache(clock.now)  # SIGNAL_STATE: 3 x its 100 ms cycle
     enc = Encoder()
-    assert cache.signal_states() == {}  # nothing received: every lane unknown
+    assert cache.signal_states() == {} and cache.dark_signals() == set()  # nothing received: no signal known
     for lane_id, state in ((22, 3), (23, 1)):
         cache.on_message_received(enc.message("SIGNAL_STATE", {"LANE_ID": lane_id, "STATE": state}))
     assert cache.signal_states() == {22: 3, 23: 1}
@@ -105,8 +105,9 @@ def test_signal_states_are_kept_per_lane_until_their_frames_go_stale():
     cache.on_message_received(enc.message("SIGNAL_STATE", {"LANE_ID": 22, "STATE": 1}))  # red -> green
     clock.advance(0.15)  # lane 23's frame is 0.35 s old now, lane 22's 0.15 s
     assert cache.signal_states() == {22: 1}
+    assert cache.dark_signals() == {23}  # named before, stale now
     clock.advance(0.2)
-    assert cache.signal_states() == {}
+    assert cache.signal_states() == {} and cache.dark_signals() == {22, 23}
 
 
 def test_a_corrupt_signal_frame_changes_no_state():

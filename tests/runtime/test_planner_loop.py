@@ -429,8 +429,9 @@ def test_a_vehicle_far_from_the_command_is_planned_from_where_it_is():
 
 def test_signal_states_on_the_bus_reach_the_features_and_hold_the_plan_at_a_red():
     """SIGNAL_STATE names the connector beyond a stop line at x = 40 m: while it is red, the lane's
-    light one-hot says red in the model's features and the refined plan stops short of the line;
-    once its frames stop (stale after 0.3 s) the lane is unknown again and the plan drives on."""
+    light one-hot says red in the model's features and the refined plan stops short of the line.
+    When its frames stop (stale after 0.3 s here) the signal is dark: unknown in the features,
+    and a yellow for the plan, which can still stop and does. A green frame lets it drive on."""
     def lane(lane_id, x0, x1):
         x = np.linspace(x0, x1, 12)
         return LanePolyline(id=lane_id, centerline=np.stack([x, 0 * x], 1), left_boundary=np.stack([x, 0 * x + 1.75], 1),
@@ -450,9 +451,14 @@ def test_signal_states_on_the_bus_reach_the_features_and_hold_the_plan_at_a_red(
     assert lanes[mask][:, 0, 8:].sum(axis=-1).min() == 1.0  # ... and every lane has exactly one light state
     assert rig.loop.last_refined.stop_lines == 1
     assert rig.loop.plan_map_xy[:, 0].max() + EGO_LENGTH / 2 < 40.0  # the front bumper never crosses the line
-    rig.clock.advance(0.3)  # no SIGNAL_STATE since: stale
+    rig.clock.advance(0.3)  # no SIGNAL_STATE since: stale, the signal is dark
     record, _ = rig.cycle()
+    assert rig.inputs.dark_signals() == {2}
     assert seen[-1]["lanes"][seen[-1]["lanes_mask"]][:, 0, red_column].sum() == 0
+    assert rig.loop.last_refined.stop_lines == 1 and rig.loop.plan_map_xy[:, 0].max() + EGO_LENGTH / 2 < 40.0
+    rig.inputs.on_message_received(rig.encoder.message("SIGNAL_STATE", {"LANE_ID": 2, "STATE": 1}))  # green
+    record, _ = rig.cycle()
+    assert rig.inputs.dark_signals() == set()
     assert rig.loop.last_refined.stop_lines == 0 and rig.loop.plan_map_xy[:, 0].max() > 60.0
 
 
