@@ -55,7 +55,7 @@ def test_a_refined_planner_plans_with_the_same_artifact_and_refines():
     assert refined.refined and not plain.refined
     plan = refined(obs)
     assert plan.trajectory.shape == (80, 3) and np.isfinite(plan.trajectory).all()
-    assert set(plan.info["refine"]) == {"proposal", "kept_on_road", "speed", "score"}
+    assert set(plan.info["refine"]) == {"proposal", "kept_on_road", "speed", "score", "stop_lines"}
     assert np.hypot(plan.trajectory[0, 0] - obs.ego_x, plan.trajectory[0, 1] - obs.ego_y) < 5.0
 
 
