@@ -69,6 +69,13 @@ LANE_PROPOSAL = -1  # RefinedChoice.proposal of the candidates that follow the r
 STOP_LINE_ENTERED = 0.5  # [m] front bumper over the stop line: inside the junction, it clears it
 YELLOW_DECEL = 3.0  # [m/s^2]
 STOP_LINE_DEPTH = 1.0  # [m] along the lane: the stop line's standing obstacle
+# The model's and the limit's speed profiles stop for a holding stop line, this far short of it
+# (the world's expert: a metre), braking at the constant rate that gets there once that rate is
+# STOP_BRAKE_START; the braking profiles keep their own rates. Without this every candidate that
+# reached the line was vetoed and the ego stood wherever a braking profile ended, 5 m short.
+STOP_MARGIN = 1.0  # [m]
+STOP_BRAKE_START = 1.0  # [m/s^2]
+STOP_HOLD = 2.0  # [m] this close to its stop a profile does not speed up
 
 
 @dataclass(frozen=True)
@@ -158,18 +165,16 @@ class RoutePath:
         offset = float((np.asarray(ego_xy, float) - nearest[i]) @ normal)
         return i, float(self.cum[i] + t[i] * np.sqrt(length2[i])), offset
 
-    def signal_stops(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> list[StaticObject]:
-        """A standing obstacle, STOP_LINE_DEPTH deep and as wide as the lane, at the start of every
-        route lane ahead whose signal holds the ego (`signals`: {lane id: LIGHT_*}; the rules above
-        STOP_LINE_ENTERED). Never where the ego already is: a vehicle over the line stands, it
-        does not collide."""
+    def _holding_lines(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> list[tuple]:
+        """(arc length of the stop line [m], lane width [m], the ego front bumper's arc length [m])
+        of every route lane ahead whose signal holds the ego (signal_stops)."""
         if self.empty or not signals:
             return []
         where = self.locate(ego_xy, ego_heading)
         if where is None:
             return []
         front = where[1] + EGO_LENGTH / 2  # [m] the front bumper's arc length
-        stops = []
+        lines = []
         for lane_id, s_line, width in self.lane_starts:
             state = signals.get(lane_id)
             gap = s_line - front  # [m] front bumper to the stop line
@@ -179,8 +184,22 @@ class RoutePath:
                 holds = gap > ego_speed ** 2 / (2 * YELLOW_DECEL) + 1.0
             else:
                 holds = False
-            if not holds:
-                continue
+            if holds:
+                lines.append((s_line, width, front))
+        return lines
+
+    def stop_gap(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> float:
+        """[m] front bumper to the nearest stop line that holds the ego (signal_stops); inf if none."""
+        lines = self._holding_lines(signals, ego_xy, ego_heading, ego_speed)
+        return min((s_line - front for s_line, _, front in lines), default=np.inf)
+
+    def signal_stops(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> list[StaticObject]:
+        """A standing obstacle, STOP_LINE_DEPTH deep and as wide as the lane, at the start of every
+        route lane ahead whose signal holds the ego (`signals`: {lane id: LIGHT_*}; the rules above
+        STOP_LINE_ENTERED). Never where the ego already is: a vehicle over the line stands, it
+        does not collide."""
+        stops = []
+        for s_line, width, front in self._holding_lines(signals, ego_xy, ego_heading, ego_speed):
             s_mid = max(s_line, front + 0.1) + STOP_LINE_DEPTH / 2
             if s_mid >= self.cum[-1]:
                 continue
@@ -261,23 +280,35 @@ def retime(xy: np.ndarray, heading: np.ndarray, speeds: np.ndarray) -> tuple[np.
             np.interp(arc, cum, hd).reshape(shape))
 
 
-def follow(targets: np.ndarray, ego_speed: float, ego_accel: float, floor: np.ndarray | None = None) -> np.ndarray:
+def follow(targets: np.ndarray, ego_speed: float, ego_accel: float, floor: np.ndarray | None = None,
+           stop_at: np.ndarray | None = None) -> np.ndarray:
     """[P, T] speeds [m/s] that track each of `targets` [P, T] from the current speed and
     acceleration within FOLLOW_JERK and FOLLOW_ACCEL: what the vehicle can actually do, so a plan
     never asks the tracker for a jump (a learned plan's first step is often off the current speed).
     `floor` [P] m/s^2: a lower bound on the acceleration above FOLLOW_ACCEL's (a braking profile
-    brakes no harder than its own rate)."""
+    brakes no harder than its own rate). `stop_at` [P] m (inf: none): travel after which the
+    profile stands; it brakes at the constant rate that stops it there once that rate reaches
+    STOP_BRAKE_START, as a driver brakes for a stop line."""
     out = np.empty_like(targets)
     count, horizon = targets.shape
     v = np.full(count, float(ego_speed))
+    travelled = np.zeros(count)  # [m]
+    stop_at = np.full(count, np.inf) if stop_at is None else np.asarray(stop_at, float)
     low = np.full(count, FOLLOW_ACCEL[0]) if floor is None else np.maximum(np.asarray(floor, float), FOLLOW_ACCEL[0])
     high = FOLLOW_ACCEL[1]
     a = np.full(count, float(np.clip(ego_accel, *FOLLOW_ACCEL)))  # a start below `floor` ramps up to it
     step = FOLLOW_JERK * DT
     for i in range(horizon):  # a loop over time, vectorised over the profiles
         wanted = np.minimum(np.maximum((targets[:, i] - v) / FOLLOW_TAU, low), high)
+        left = stop_at - travelled  # [m]
+        stopping = -v * v / (2.0 * np.maximum(left, 0.05))  # [m/s^2] the rate that stands there
+        # Close to its stop (STOP_HOLD) it never speeds up: a standing vehicle stays standing.
+        brake = (stopping <= -STOP_BRAKE_START) | (left <= STOP_HOLD)
+        wanted = np.where(brake, np.maximum(np.minimum(wanted, stopping), FOLLOW_ACCEL[0]), wanted)
         a = np.minimum(np.maximum(wanted, a - step), a + step)
-        v = np.maximum(v + a * DT, 0.0)
+        v_next = np.maximum(v + a * DT, 0.0)
+        travelled = travelled + 0.5 * (v + v_next) * DT
+        v = v_next
         a = np.where(v == 0.0, np.maximum(a, 0.0), a)
         out[:, i] = v
     return out
@@ -314,10 +345,11 @@ def plan_headings(proposals: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def candidates(proposals: np.ndarray, drivable: DrivableIndex | None, ego_xy, ego_heading: float,
                ego_speed: float, ego_accel: float = 0.0, anchors: dict | None = None,
-               route: RoutePath | None = None):
+               route: RoutePath | None = None, stop_gap: float = np.inf):
     """Every variant of every proposal, and of the route's lane (`route`, at the proposals' median
     speed): positions [N, T, 2], headings [N, T], proposal index [N] (LANE_PROPOSAL for the lane),
-    kept on road [N] and speed names [N]."""
+    kept on road [N] and speed names [N]. `stop_gap` [m]: the front bumper's distance to a stop
+    line that holds the ego (RoutePath.stop_gap), where the non-braking profiles stop."""
     xy, finite = finite_positions(proposals)
     k, steps, _ = xy.shape
     heading = plan_headings(proposals, xy)
@@ -349,7 +381,9 @@ def candidates(proposals: np.ndarray, drivable: DrivableIndex | None, ego_xy, eg
         model_speed.append(np.median((np.linalg.norm(path_segments(xy)[0], axis=-1) / DT)[finite], axis=0))
     targets = np.concatenate([speed_targets(g, lim, ego_speed, anchors, model=m)
                               for g, lim, m in zip(geometries, limit, model_speed)])
-    speeds = follow(targets, ego_speed, ego_accel, floor=np.tile(PROFILE_FLOOR, len(geometries)))
+    stop_at = np.where([name in ("model", "limit") for name in SPEEDS], stop_gap - STOP_MARGIN, np.inf)
+    speeds = follow(targets, ego_speed, ego_accel, floor=np.tile(PROFILE_FLOOR, len(geometries)),
+                    stop_at=np.tile(stop_at, len(geometries)))
     speeds = speeds.reshape(len(geometries), len(SPEEDS), steps)
     headings = [h[i] for _, h, _ in paths for i in range(k)]
     sources = [i for _ in paths for i in range(k)]
@@ -448,8 +482,11 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
         kept = previous.speed[previous.index]
         speed, age = previous.brake_anchors[kept]
         anchors[kept] = (speed, age + DT)  # one planning cycle later
+    holding = route is not None and bool(signals)
+    stop_lines = route.signal_stops(signals, ego_xy, ego_heading, ego_speed) if holding else []
+    stop_gap = route.stop_gap(signals, ego_xy, ego_heading, ego_speed) if holding else np.inf
     cands, heading, source, on_road, names = candidates(proposals, drivable, ego_xy, ego_heading, ego_speed,
-                                                         ego_accel, anchors, route)
+                                                         ego_accel, anchors, route, stop_gap)
     n, steps, _ = cands.shape
     horizon = min(steps, int(round(SCORE_HORIZON_S / DT)))
     seg, _ = path_segments(cands)
@@ -462,7 +499,6 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     # Each agent and static object in reach forecast once, for the collision, TTC and gap checks.
     times = DT * np.arange(1, horizon + 1)
     moving_agents = forecasts(within_reach(agents, ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading, times, lanes)
-    stop_lines = route.signal_stops(signals, ego_xy, ego_heading, ego_speed) if route is not None and signals else []
     obstacles = forecasts(within_reach(standing(static_objects), ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading,
                           times)
     lines = forecasts(within_reach(standing(stop_lines), ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading, times)

@@ -309,3 +309,24 @@ def test_the_refined_plan_stops_before_a_red_and_drives_through_a_green():
     assert green.stop_lines == 0 and green.candidates[green.index][-1, 0] > 60.0
     lanes[1].traffic_light = R.LIGHT_RED
     assert R.lane_signals(lanes) == {2: R.LIGHT_RED}
+
+
+def test_a_profile_with_a_stop_brakes_to_stand_just_short_of_it():
+    # 6 m/s, 25 m to the stop: 0.72 m/s^2 would do now, so it cruises until 1 m/s^2 is needed
+    speeds = R.follow(np.full((2, 80), 6.0), ego_speed=6.0, ego_accel=0.0, stop_at=np.array([25.0, np.inf]))
+    travelled = np.cumsum(speeds, axis=1) * DT
+    assert speeds[0, -1] < 0.1 and 24.0 < travelled[0, -1] <= 25.5  # at its stop (its last 5 cm at walking pace)
+    accel = np.diff(np.concatenate([[6.0], speeds[0]])) / DT
+    assert np.all(accel[:10] == 0.0) and -1.6 < accel.min() < -0.9  # cruises first, then brakes gently
+    np.testing.assert_allclose(speeds[1], 6.0)  # no stop: as before
+    standing = R.follow(np.full((1, 80), 10.0), ego_speed=0.0, ego_accel=0.0, stop_at=np.array([1.5]))
+    assert standing.max() == 0.0  # within STOP_HOLD of its stop a standing vehicle stays
+
+
+def test_at_a_red_the_plan_stops_close_to_the_line_not_where_a_brake_profile_ends():
+    lanes, index, route = _approach_and_connector(30.0)
+    cruise = np.stack([_with_heading(np.stack([6 * T, 0 * T], -1))] * 3)  # the model drives on at 6 m/s
+    choice = R.refine(cruise, [], index, (0.0, 0.0), 0.0, ego_speed=6.0, route=route, signals={2: R.LIGHT_RED})
+    front = choice.candidates[choice.index][:, 0] + R.EGO_LENGTH / 2
+    assert 30.0 - R.STOP_MARGIN - 1.0 < front.max() < 30.0, (choice.speed[choice.index], front.max())
+    assert choice.speed[choice.index] in ("model", "limit")  # not brake1.5, which stands 16 m short
