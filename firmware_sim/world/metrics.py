@@ -13,7 +13,7 @@ from scipy.signal import savgol_filter
 
 from .geometry import box_corners, boxes_overlap, points_in_polygon, wrap
 from .mapindex import MapIndex
-from .scenario import Scenario
+from .scenario import LIGHT_STATES, Scenario
 
 DRIVABLE_TOL = 0.3  # [m] a corner this far outside the drivable area zeroes the score
 STOPPED_SPEED = 0.05  # [m/s] below this the ego (or an object) counts as stopped
@@ -239,7 +239,7 @@ def route_progress(scn: Scenario, mi: MapIndex, x, y, hd) -> float:
     return float(p[1] - p[0])
 
 
-RED = 3  # LIGHT_STATES index of "red"
+RED = LIGHT_STATES.index("red")
 STOP_LINE_LATERAL = 2.0  # [m] a front bumper this close to a lane's first point, across it, is on its stop line
 
 

@@ -90,13 +90,12 @@ class RefinedChoice:
     # {braking profile: (speed [m/s], age [s])} the braking targets fell from this cycle; the
     # chosen one's is carried on to the next cycle (FOLLOW_TAU's comment)
     brake_anchors: dict = None
+    stop_lines: int = 0  # signal stop lines the candidates were checked against (RoutePath.signal_stops)
 
     @property
     def trajectory(self) -> np.ndarray:
         """[T, 3] the chosen plan (x, y, heading), ego frame."""
         return np.concatenate([self.candidates[self.index], self.headings[self.index][:, None]], 1)
-
-    stop_lines: int = 0  # signal stop lines the candidates were checked against (RoutePath.signal_stops)
 
     def describe(self) -> dict:
         i = self.index
@@ -165,9 +164,9 @@ class RoutePath:
         offset = float((np.asarray(ego_xy, float) - nearest[i]) @ normal)
         return i, float(self.cum[i] + t[i] * np.sqrt(length2[i])), offset
 
-    def _holding_lines(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> list[tuple]:
+    def holding_lines(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> list[tuple]:
         """(arc length of the stop line [m], lane width [m], the ego front bumper's arc length [m])
-        of every route lane ahead whose signal holds the ego (signal_stops)."""
+        of every route lane ahead whose signal holds the ego (the rules above STOP_LINE_ENTERED)."""
         if self.empty or not signals:
             return []
         where = self.locate(ego_xy, ego_heading)
@@ -188,18 +187,17 @@ class RoutePath:
                 lines.append((s_line, width, front))
         return lines
 
-    def stop_gap(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> float:
-        """[m] front bumper to the nearest stop line that holds the ego (signal_stops); inf if none."""
-        lines = self._holding_lines(signals, ego_xy, ego_heading, ego_speed)
-        return min((s_line - front for s_line, _, front in lines), default=np.inf)
-
     def signal_stops(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> list[StaticObject]:
         """A standing obstacle, STOP_LINE_DEPTH deep and as wide as the lane, at the start of every
         route lane ahead whose signal holds the ego (`signals`: {lane id: LIGHT_*}; the rules above
         STOP_LINE_ENTERED). Never where the ego already is: a vehicle over the line stands, it
         does not collide."""
+        return self.stop_objects(self.holding_lines(signals, ego_xy, ego_heading, ego_speed))
+
+    def stop_objects(self, lines: list[tuple]) -> list[StaticObject]:
+        """The standing obstacles of `holding_lines`' stop lines (signal_stops)."""
         stops = []
-        for s_line, width, front in self._holding_lines(signals, ego_xy, ego_heading, ego_speed):
+        for s_line, width, front in lines:
             s_mid = max(s_line, front + 0.1) + STOP_LINE_DEPTH / 2
             if s_mid >= self.cum[-1]:
                 continue
@@ -349,7 +347,7 @@ def candidates(proposals: np.ndarray, drivable: DrivableIndex | None, ego_xy, eg
     """Every variant of every proposal, and of the route's lane (`route`, at the proposals' median
     speed): positions [N, T, 2], headings [N, T], proposal index [N] (LANE_PROPOSAL for the lane),
     kept on road [N] and speed names [N]. `stop_gap` [m]: the front bumper's distance to a stop
-    line that holds the ego (RoutePath.stop_gap), where the non-braking profiles stop."""
+    line that holds the ego (RoutePath.holding_lines), where the non-braking profiles stop."""
     xy, finite = finite_positions(proposals)
     k, steps, _ = xy.shape
     heading = plan_headings(proposals, xy)
@@ -482,9 +480,9 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
         kept = previous.speed[previous.index]
         speed, age = previous.brake_anchors[kept]
         anchors[kept] = (speed, age + DT)  # one planning cycle later
-    holding = route is not None and bool(signals)
-    stop_lines = route.signal_stops(signals, ego_xy, ego_heading, ego_speed) if holding else []
-    stop_gap = route.stop_gap(signals, ego_xy, ego_heading, ego_speed) if holding else np.inf
+    holding = route.holding_lines(signals, ego_xy, ego_heading, ego_speed) if route is not None and signals else []
+    stop_lines = route.stop_objects(holding) if holding else []
+    stop_gap = min((s_line - front for s_line, _, front in holding), default=np.inf)  # [m] to the nearest line
     cands, heading, source, on_road, names = candidates(proposals, drivable, ego_xy, ego_heading, ego_speed,
                                                          ego_accel, anchors, route, stop_gap)
     n, steps, _ = cands.shape
