@@ -162,6 +162,7 @@ def _components(config: dict, clock, bus, plan, map_context):
                    refine=loop_cfg["refine"], refine_reserve_s=loop_cfg["refine_reserve_ms"] / 1e3,
                    refine_reserve_adaptive=loop_cfg["refine_reserve_adaptive"],
                    refine_reserve_margin=loop_cfg["refine_reserve_margin"],
+                   refine_probe=loop_cfg["refine_probe"],
                    stitch=loop_cfg["stitch"]),
         tracker=MultiObjectTracker(TrackerConfig(**tracker_cfg)),
         smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])))
@@ -185,6 +186,7 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
             "refine": {"enabled": loop.config.refine, "skipped_late_cycles": loop.refine_skipped,
                        "reserve_ms": round(loop.refine_reserve() * 1e3, 2),
                        "reserve_adaptive": loop.config.refine_reserve_adaptive,
+                       "cost_probes": loop.refine_probes,
                        "cost_max_ms": round(max(loop.refine_costs) * 1e3, 2) if loop.refine_costs else None},
             "signals": {"cycles_with_states": loop.signal_cycles, "lanes_now": inputs.signal_states()},
             "stitch": {"enabled": loop.config.stitch, "stitched_plans": loop.stitched,

@@ -33,7 +33,7 @@ from .setpoints import (MODE_DRIVE, MODE_OFF, MODE_SAFE_STOP, STATE_ACTIVE, STAT
                         STATE_SAFE_STOP, STATE_STANDBY, PlannerStatus, SetpointStream)
 from .smoothing import (SmoothedTrajectory, SmoothStatus, TrajectorySmoother, VehicleNow,
                         safe_stop_trajectory)
-from .timing import Clock
+from .timing import PLANNING_PERIOD_S, Clock
 from .tracking import MultiObjectTracker, detections_from_ego_frame
 from .watchdog import MISS_MODEL_ERROR, MISS_OVERRUN, CycleRecord, LatencyWatchdog
 
@@ -81,6 +81,14 @@ class LoopConfig:
     refine_reserve_min_s: float = 0.005
     refine_cost_window: int = 50
     refine_cost_samples: int = 3
+    # Cost probes: a cycle that only picked because too little of its budget was left times a
+    # refinement of its own proposals once its plan is out, in the slack before the next cycle
+    # (when that slack holds the reserve), and records the cost; the result is discarded. The
+    # reserve learns only from what it measures: without probes, at a 60 ms budget the fixed
+    # 45 ms never let the first refinement start, so the vehicle never refined at all, and once a
+    # crowded scene had raised the reserve, a cheaper scene after it never brought it down.
+    refine_probe: bool = True
+    period_s: float = PLANNING_PERIOD_S  # [s] cycle start to cycle start: the probe ends before the next
     # Trajectory stitching: a plan starts from the previous plan's commanded acceleration and
     # curvature at the cycle start, not from the measured ones, which lag the command by the
     # actuators' delay and time constant (0.24 s longitudinal, 0.13 s steering on the rig). From
@@ -134,6 +142,8 @@ class PlanningLoop:
         self.last_refined: RefinedChoice | None = None  # last cycle's refinement (config.refine)
         self.refine_skipped = 0  # cycles that only picked a proposal: too little budget left to refine
         self.refine_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] refine + smoothing
+        self.refine_probes = 0  # refinements timed after a cycle that only picked (LoopConfig.refine_probe)
+        self._probe: tuple | None = None  # this cycle's refine() arguments, when it only picked
         self.signal_cycles = 0  # cycles that had at least one fresh SIGNAL_STATE
         self.stitched = 0  # plans started from the commanded state (config.stitch)
         self.stitch_fallbacks = 0  # plans started from the measured state: it was too far from the command
@@ -199,21 +209,38 @@ class PlanningLoop:
         its best refined variant when the cycle still has `refine_reserve()` of its budget left."""
         ego = snapshot.ego
         in_time = self.clock.now() - cycle_start <= self.config.budget_s - self.refine_reserve()
-        if self.config.refine and not in_time:
-            self.refine_skipped += 1
         # A signal that went dark holds the ego like a yellow: it stops where it comfortably can.
         signals = {**{lane_id: LIGHT_YELLOW for lane_id in self.inputs.dark_signals()}, **lane_signals(snapshot.lanes)}
+        refine_args = ((proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading, vehicle.speed,
+                        vehicle.accel),
+                       dict(previous=self.last_refined, static_objects=snapshot.static_objects, route=self.route,
+                            signals=signals))
         if self.config.refine and in_time:
-            choice = refine(proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading,
-                            vehicle.speed, vehicle.accel, previous=self.last_refined,
-                            static_objects=snapshot.static_objects, route=self.route, signals=signals)
+            choice = refine(*refine_args[0], **refine_args[1])
             self.last_refined = choice
             return choice.candidates[choice.index], True
+        if self.config.refine:
+            self.refine_skipped += 1
+            self._probe = refine_args
         # Only picking: a red's stop line still stands in the way, as a car would.
         stop_lines = standing(self.route.signal_stops(signals, (ego.x, ego.y), ego.heading, vehicle.speed))
         choice = select_proposal(proposals, [*snapshot.agents, *stop_lines], self.drivable, (ego.x, ego.y),
                                  ego.heading)
         return proposals[choice.index, :, :2], False
+
+    def _probe_refinement(self, cycle_start: float, smoothing_s: float) -> None:
+        """Time the refinement this cycle skipped, after its plan went out, if the time to the next
+        cycle holds the reserve; record refine + this cycle's smoothing, as a refined cycle does."""
+        args, self._probe = self._probe, None
+        cfg = self.config
+        if args is None or not (cfg.refine_probe and cfg.refine_reserve_adaptive):
+            return
+        if self.clock.now() - cycle_start + self.refine_reserve() > cfg.period_s:
+            return
+        t = self.clock.now()
+        refine(*args[0], **args[1])  # only its cost: this cycle's plan is already on the bus
+        self.refine_costs.append(self.clock.now() - t + smoothing_s)
+        self.refine_probes += 1
 
     def refine_reserve(self) -> float:
         """[s] the budget that must be left for refinement to start (LoopConfig, refine_reserve_*)."""
@@ -358,7 +385,9 @@ class PlanningLoop:
         t = clock.now()
         self._publish(inputs_valid=True, reused=reused)
         stages["transmit"] = clock.now() - t
-        return self._record(start, stages, outcome=outcome, cause=cause)
+        record = self._record(start, stages, outcome=outcome, cause=cause)
+        self._probe_refinement(start, stages.get("smoothing", 0.0))
+        return record
 
     def _record(self, start: float, stages: dict, outcome: str, cause: str = "") -> CycleRecord:
         end = self.clock.now()

@@ -361,6 +361,83 @@ def test_a_fixed_refinement_reserve_when_adaptation_is_off(monkeypatch):
     assert rig.loop.refine_skipped == 1
 
 
+def _timed_refine(monkeypatch, rig_holder: dict, cost: dict):
+    """planner_loop.refine that costs cost["s"] of fake time (real refinement underneath)."""
+    from lap_vehicle.runtime import planner_loop
+
+    real_refine = planner_loop.refine
+
+    def timed_refine(*args, **kwargs):
+        rig_holder["rig"].clock.advance(cost["s"])
+        return real_refine(*args, **kwargs)
+
+    monkeypatch.setattr(planner_loop, "refine", timed_refine)
+
+
+def test_a_skipped_refinement_is_probed_after_the_plan_is_out(monkeypatch):
+    """At a 60 ms budget the fixed 45 ms reserve never lets refinement start after a 20 ms
+    inference. Each such cycle times the refinement it skipped once its plan is published (the
+    cycle's own time and outcome unchanged, the result not used), so after 3 probes the reserve is
+    what refining costs (1.15 x 10 ms) and the next cycle refines in-line."""
+    holder, cost = {}, {"s": 0.010}
+    _timed_refine(monkeypatch, holder, cost)
+    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06))
+    rig.planner.slow, rig.planner.delay = set(range(100)), 0.020  # inference 20 ms every cycle
+    for n in range(1, 4):
+        record, _ = rig.cycle()
+        assert record.outcome == "planned" and not record.missed
+        assert record.total == pytest.approx(0.020)  # the probe ran after the cycle was recorded
+        assert rig.loop.refine_skipped == n and rig.loop.refine_probes == n and rig.loop.last_refined is None
+    assert rig.loop.refine_reserve() == pytest.approx(1.15 * 0.010)
+    record, _ = rig.cycle()
+    assert record.outcome == "planned" and not record.missed and record.total == pytest.approx(0.030)
+    assert rig.loop.refine_skipped == 3 and rig.loop.refine_probes == 3 and rig.loop.last_refined is not None
+    # the next cycle still started on its 100 ms deadline: every probe fit in the slack
+    starts = [r.start - rig.watchdog.records[0].start for r in rig.watchdog.records]
+    assert starts == pytest.approx([0.0, 0.1, 0.2, 0.3])
+
+
+def test_no_probe_where_the_slack_before_the_next_cycle_is_too_short(monkeypatch):
+    """A cycle that ends at 58 ms has 42 ms to the next one: less than the 45 ms reserve, so
+    nothing is timed and the next cycle is not delayed."""
+    holder, cost = {}, {"s": 0.010}
+    _timed_refine(monkeypatch, holder, cost)
+    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06))
+    rig.planner.slow, rig.planner.delay = {0}, 0.058
+    record, _ = rig.cycle()
+    assert record.outcome == "planned" and rig.loop.refine_skipped == 1 and rig.loop.refine_probes == 0
+    assert rig.clock.now() == pytest.approx(record.start + 0.1)
+
+
+def test_probes_bring_a_raised_reserve_down_when_refining_gets_cheaper(monkeypatch):
+    """A crowded scene's 40 ms refinements raise the reserve to 46 ms, more than a 20 ms inference
+    leaves; the probes of the cycles that then only pick see the cost fall to 10 ms, and once the
+    dear samples left the window the cycles refine again. Without probes they never would."""
+    for probe in (True, False):
+        holder, cost = {}, {"s": 0.040}
+        _timed_refine(monkeypatch, holder, cost)
+        rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06, refine_reserve_s=0.0,
+                                                    refine_cost_window=5, refine_probe=probe))
+        for _ in range(3):  # no inference time: 40 ms of refining fit
+            record, _ = rig.cycle()
+            assert rig.loop.last_refined is not None and not record.missed
+        assert rig.loop.refine_reserve() == pytest.approx(1.15 * 0.040)
+        rig.planner.slow, rig.planner.delay = set(range(3, 100)), 0.020
+        cost["s"] = 0.010
+        refined = []
+        for _ in range(8):
+            before = rig.loop.last_refined
+            record, _ = rig.cycle()
+            assert not record.missed
+            refined.append(rig.loop.last_refined is not before)
+        if probe:  # 5 probes of 10 ms push the 40 ms samples out of the window
+            assert refined == [False] * 5 + [True] * 3 and rig.loop.refine_probes == 5
+            assert rig.loop.refine_reserve() == pytest.approx(1.15 * 0.010)
+        else:
+            assert refined == [False] * 8 and rig.loop.refine_probes == 0
+            assert rig.loop.refine_reserve() == pytest.approx(1.15 * 0.040)
+
+
 def _braking_plan(features):
     """The model's plan: brake at 3 m/s^2 from the current speed (10 m/s) to a stop."""
     t = 0.1 * np.arange(1, 81)
