@@ -296,18 +296,21 @@ def follow(targets: np.ndarray, ego_speed: float, ego_accel: float, floor: np.nd
     high = FOLLOW_ACCEL[1]
     a = np.full(count, float(np.clip(ego_accel, *FOLLOW_ACCEL)))  # a start below `floor` ramps up to it
     step = FOLLOW_JERK * DT
+    stops = bool(np.isfinite(stop_at).any())  # most cycles have no stop line: skip its arithmetic
     for i in range(horizon):  # a loop over time, vectorised over the profiles
         wanted = np.minimum(np.maximum((targets[:, i] - v) / FOLLOW_TAU, low), high)
-        left = stop_at - travelled  # [m]
-        stopping = -v * v / (2.0 * np.maximum(left, 0.05))  # [m/s^2] the rate that stands there
-        # Close to its stop (STOP_HOLD) it never speeds up: a standing vehicle stays standing.
-        brake = (stopping <= -STOP_BRAKE_START) | (left <= STOP_HOLD)
-        wanted = np.where(brake, np.maximum(np.minimum(wanted, stopping), FOLLOW_ACCEL[0]), wanted)
+        if stops:
+            left = stop_at - travelled  # [m]
+            stopping = -v * v / (2.0 * np.maximum(left, 0.05))  # [m/s^2] the rate that stands there
+            # Close to its stop (STOP_HOLD) it never speeds up: a standing vehicle stays standing.
+            brake = (stopping <= -STOP_BRAKE_START) | (left <= STOP_HOLD)
+            wanted = np.where(brake, np.maximum(np.minimum(wanted, stopping), FOLLOW_ACCEL[0]), wanted)
         a = np.minimum(np.maximum(wanted, a - step), a + step)
         v_next = np.maximum(v + a * DT, 0.0)
-        travelled = travelled + 0.5 * (v + v_next) * DT
+        if stops:
+            travelled = travelled + 0.5 * (v + v_next) * DT
         v = v_next
-        a = np.where(v == 0.0, np.maximum(a, 0.0), a)
+        np.maximum(a, 0.0, out=a, where=v == 0.0)  # a standing profile does not roll back
         out[:, i] = v
     return out
 
@@ -413,11 +416,10 @@ def box_corners(xy: np.ndarray, heading: np.ndarray) -> np.ndarray:
 def held_headings(seg: np.ndarray, heading: np.ndarray) -> np.ndarray:
     """Headings [K, T] with a standing step keeping the previous one (0 = the ego's at the start)."""
     moving = np.linalg.norm(seg, axis=-1) > 1e-3
-    held = np.where(moving, heading, np.nan)
-    held[:, 0] = np.where(moving[:, 0], heading[:, 0], 0.0)
-    for t in range(1, held.shape[1]):
-        held[:, t] = np.where(np.isnan(held[:, t]), held[:, t - 1], held[:, t])
-    return held
+    steps = np.arange(heading.shape[1])
+    last_moving = np.maximum.accumulate(np.where(moving, steps, -1), axis=1)  # [K, T] -1: none yet
+    held = np.take_along_axis(heading, np.maximum(last_moving, 0), axis=1)
+    return np.where(last_moving >= 0, held, 0.0)
 
 
 def standing(static_objects: list[StaticObject]) -> list[AgentHistory]:
@@ -431,18 +433,19 @@ def standing(static_objects: list[StaticObject]) -> list[AgentHistory]:
 def within_reach(agents: list[AgentHistory], ego_xy, reach: float, horizon_s: float) -> list[AgentHistory]:
     """The agents whose constant-velocity forecast comes within `reach` [m] of the ego's current
     position within `horizon_s`: no candidate can touch the others in that time."""
-    keep = []
-    for agent in agents:
-        if not agent.valid[-1]:
-            continue
-        offset = np.asarray(agent.xy[-1], float) - np.asarray(ego_xy, float)
-        velocity = np.asarray(agent.velocity[-1], float)
-        # closest approach of offset + t * velocity to the origin, t in [0, horizon]
-        speed2 = float(velocity @ velocity)
-        t = 0.0 if speed2 < 1e-9 else float(np.clip(-(offset @ velocity) / speed2, 0.0, horizon_s))
-        if np.linalg.norm(offset + t * velocity) - 0.5 * np.hypot(agent.length, agent.width) <= reach:
-            keep.append(agent)
-    return keep
+    valid = [agent for agent in agents if agent.valid[-1]]
+    if not valid:
+        return []
+    offset = np.array([agent.xy[-1] for agent in valid], float) - np.asarray(ego_xy, float)  # [A, 2]
+    velocity = np.array([agent.velocity[-1] for agent in valid], float)
+    # closest approach of offset + t * velocity to the origin, t in [0, horizon]
+    speed2 = velocity[:, 0] ** 2 + velocity[:, 1] ** 2
+    along = -(offset[:, 0] * velocity[:, 0] + offset[:, 1] * velocity[:, 1])
+    t = np.where(speed2 < 1e-9, 0.0, np.clip(along / np.maximum(speed2, 1e-9), 0.0, horizon_s))
+    closest = offset + t[:, None] * velocity
+    size = 0.5 * np.hypot([agent.length for agent in valid], [agent.width for agent in valid])
+    inside = np.sqrt(closest[:, 0] ** 2 + closest[:, 1] ** 2) - size <= reach
+    return [agent for agent, keep in zip(valid, inside) if keep]
 
 
 def closes_in(xy, heading, speed, predicted: list[tuple], ego_heading: float) -> np.ndarray:
@@ -456,9 +459,13 @@ def closes_in(xy, heading, speed, predicted: list[tuple], ego_heading: float) ->
     moving = speed > CREEP_SPEED
     close = np.zeros(k, dtype=bool)
     for agent, centre, _, _ in predicted:  # centre [H, 2]
+        d = probe - centre[None]
+        # beyond the widened box's half diagonal at every step: nothing to check (most agents)
+        if not (d[..., 0] ** 2 + d[..., 1] ** 2 <= (agent.length / 2) ** 2
+                + (agent.width / 2 + EGO_WIDTH / 2) ** 2 + 0.01).any():
+            continue
         angle = agent.heading[-1] - ego_heading
         axis = np.array([np.cos(angle), np.sin(angle)])
-        d = probe - centre[None]
         along = np.abs(d @ axis) <= agent.length / 2
         across = np.abs(d @ np.array([-axis[1], axis[0]])) <= agent.width / 2 + EGO_WIDTH / 2
         close |= (along & across & moving).any(axis=1)

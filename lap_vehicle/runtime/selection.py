@@ -294,9 +294,27 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
     for group, gap in ((as_box, _box_gap), (as_disc, _disc_gap)):
         if not group:
             continue
-        agents_of = [a for a, _, _, _ in group]
         future = np.stack([f for _, f, _, _ in group])  # [A, T, 2]
         future_ttc = future + 0.95 * np.stack([v for _, _, v, _ in group])[:, None, :]
+        # An agent whose centre stays further from every plan's centre, at the same time, than
+        # the two can reach (the ego's discs and radius, the agent's half diagonal or disc) can
+        # neither hit a plan nor fail its TTC: both gaps below are at least that distance minus
+        # the reach. Dropped here, exactly, before the [A, K, T, 3] arithmetic that most agents
+        # in reach of the ego would otherwise go through every cycle.
+        if gap is _box_gap:
+            agent_reach = np.array([0.5 * np.hypot(a.length, a.width) for a, _, _, _ in group]) + ego_radius
+        else:
+            agent_reach = ego_radius + 0.8 * 0.5 * np.hypot([a.length for a, _, _, _ in group],
+                                                            [a.width for a, _, _, _ in group])
+        slack = 0.01  # [m] on top, for rounding: keeping an agent too many only costs time
+        near_hit = (_centre_distance(xy, future) < (agent_reach + EGO_LENGTH / 3 + slack)[:, None, None]).any(axis=(1, 2))
+        near_ttc = (_centre_distance(ahead, future_ttc) < (agent_reach + slack)[:, None, None]).any(axis=(1, 2))
+        keep = near_hit | near_ttc
+        if not keep.any():
+            continue
+        group = [g for g, k in zip(group, keep) if k]
+        future, future_ttc = future[keep], future_ttc[keep]
+        agents_of = [a for a, _, _, _ in group]
         if gap is _box_gap:
             # Its own box: a static object where it stands, or an agent along its lane (the lane
             # is the forecast's margin; the disc's was for constant velocity's guess, and it asked
@@ -319,6 +337,12 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
         ttc = gap(ahead[None], future_ttc[:, None], None if axis is None else axis[:, None], size, radius, 3)
         ttc_bad |= (ttc[:, :, :horizon] < 0.0).any(axis=(0, 2))
     return collision, first_hit, ttc_bad
+
+
+def _centre_distance(xy: np.ndarray, future: np.ndarray) -> np.ndarray:
+    """[A, K, T] m between each plan's position [K, T, 2] and each agent's [A, T, 2] at each time."""
+    d = xy[None] - future[:, None]
+    return np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
 
 
 def _per_agent(values, ndim: int) -> np.ndarray:
