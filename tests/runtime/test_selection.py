@@ -75,3 +75,73 @@ def test_when_every_proposal_is_out_the_least_bad_one_is_taken():
     sidestep = np.stack([T, 0 * T + 5.0], -1)  # 3.25 m outside, 13 m long
     result = select_proposal(np.stack([sidestep, drift]), [], DrivableIndex([_lane()]), (0.0, 0.0), 0.0)
     assert result.offroad.all() and result.index == 1
+
+
+def _reference_checks(xy, seg, heading, predicted, horizon, boxes):
+    """agent_checks' collision, first hit [s] and TTC, by plain loops over agents, plans, times
+    and the ego's three discs: the definition, without the vectorisation or the pruning."""
+    import math
+
+    from lap_vehicle.runtime.selection import DT, EGO_LENGTH, EGO_WIDTH
+
+    k, steps, _ = xy.shape
+    ego_radius = math.hypot(EGO_LENGTH / 6, EGO_WIDTH / 2)
+    collision, first_hit, ttc_bad = np.zeros(k, bool), np.full(k, np.inf), np.zeros(k, bool)
+
+    def gap(point, centre, agent, axis):
+        d = point - centre
+        if axis is None:
+            return math.hypot(*d) - (ego_radius + 0.5 * math.hypot(agent.length, agent.width) * 0.8)
+        u = abs(d @ axis) - agent.length / 2
+        v = abs(d @ np.array([-axis[1], axis[0]])) - agent.width / 2
+        return math.hypot(max(u, 0.0), max(v, 0.0)) - ego_radius
+
+    for agent, future, velocity, direction in predicted:
+        as_box = boxes or direction is not None
+        for i in range(k):
+            for t in range(horizon):
+                axis = None
+                if as_box:
+                    axis = direction[t] if direction is not None else np.array(
+                        [math.cos(agent.heading[-1]), math.sin(agent.heading[-1])])
+                forward = np.array([math.cos(heading[i, t]), math.sin(heading[i, t])])
+                for offset in (-EGO_LENGTH / 3, 0.0, EGO_LENGTH / 3):
+                    if gap(xy[i, t] + offset * forward, future[t], agent, axis) < 0.0:
+                        collision[i] = True
+                        first_hit[i] = min(first_hit[i], DT * (t + 1))
+                ahead = xy[i, t] + 0.95 * seg[i, t] / DT
+                if gap(ahead, future[t] + 0.95 * velocity, agent, axis) < 0.0:
+                    ttc_bad[i] = True
+    return collision, first_hit, ttc_bad
+
+
+def test_agent_checks_match_their_definition_for_near_and_far_agents():
+    """Random scenes with agents anywhere from touching to far: the vectorised checks, which drop
+    the agents no plan comes near, give exactly what the plain definition gives."""
+    from lap_vehicle.runtime.selection import DT, agent_checks, forecasts, path_segments
+
+    rng = np.random.default_rng(4)
+    times = DT * np.arange(1, 41)
+    hits = ttcs = 0
+    for scene in range(12):
+        k = 4
+        speed = rng.uniform(0.0, 12.0, (k, 1))
+        lateral = rng.uniform(-1.0, 1.0, (k, 1)) * times[None] ** 2 * 0.05
+        xy = np.stack([np.cumsum(np.repeat(speed, 40, 1) * DT, axis=1), lateral], -1)
+        seg, heading = path_segments(xy)
+        agents = []
+        for a in range(6):
+            start = rng.uniform([-10.0, -8.0], [50.0, 8.0])
+            velocity = rng.uniform(-8.0, 8.0, 2) * (a % 3 != 0)  # some stand
+            agents.append(AgentHistory(id=a, kind=1, length=rng.uniform(0.5, 6.0), width=rng.uniform(0.5, 2.5),
+                                       xy=start[None], heading=np.array([rng.uniform(-np.pi, np.pi)]),
+                                       velocity=velocity[None], valid=np.ones(1, bool)))
+        predicted = forecasts(agents, (0.0, 0.0), 0.0, times)
+        for boxes in (False, True):
+            got = agent_checks(xy, seg, heading, [], (0.0, 0.0), 0.0, 4.0, boxes=boxes, predicted=predicted)
+            want = _reference_checks(xy, seg, heading, predicted, 40, boxes)
+            for g, w in zip(got, want):
+                np.testing.assert_array_equal(g, w)
+            hits += int(want[0].sum())
+            ttcs += int(want[2].sum())
+    assert hits > 5 and ttcs > 5  # the scenes do collide: the near agents were checked, not only the far
