@@ -37,6 +37,9 @@ def _train_args(p: argparse.ArgumentParser) -> None:
                    help="VAE trajectories in each agent's own frame (default of small/paper) or in the ego frame")
     p.add_argument("--vae-per-step", action=argparse.BooleanOptionalAction, default=None,
                    help="VAE normalisation statistics per waypoint (default of small/paper) or per channel")
+    p.add_argument("--vae-heading-norm", type=float, default=None, metavar="S",
+                   help="VAE statistics per channel, x and y on one shared scale, cos and sin divided by S "
+                        "(VAEConfig.heading_norm; needs --no-vae-per-step)")
     p.add_argument("--init-from", default=None,
                    help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
     p.add_argument("--state-perturbation", type=float, default=None, metavar="P",
@@ -95,6 +98,8 @@ def _cfg(args):
         cfg.vae.frame = args.vae_frame
     if args.vae_per_step is not None:
         cfg.vae.per_step = args.vae_per_step
+    if args.vae_heading_norm is not None:
+        cfg.vae.heading_norm = args.vae_heading_norm
     if args.state_perturbation is not None:
         cfg.train.state_perturbation = args.state_perturbation
     if getattr(args, "vae_decoder_only", False):

@@ -261,9 +261,11 @@ PER_STEP_STD_FLOOR = (0.5, 0.5, 0.05, 0.05)
 
 
 @torch.no_grad()
-def trajectory_stats(loader_iter, n_batches: int, frame: str = "ego", per_step: bool = False):
+def trajectory_stats(loader_iter, n_batches: int, frame: str = "ego", per_step: bool = False,
+                     heading_norm: float = 0.0):
     """Normalisation statistics of the fully valid trajectories, in the VAE's frame: per channel
-    ([4] lists) or per waypoint and channel ([80][4] lists, the std floored at PER_STEP_STD_FLOOR)."""
+    ([4] lists), per waypoint and channel ([80][4] lists, the std floored at PER_STEP_STD_FLOOR),
+    or with `heading_norm` > 0 per channel with one shared position scale (VAEConfig.heading_norm)."""
     xs = []
     for _ in range(n_batches):
         traj, w, pose = vae_batch(next(loader_iter), "cpu")
@@ -271,6 +273,12 @@ def trajectory_stats(loader_iter, n_batches: int, frame: str = "ego", per_step: 
         traj = to_agent_frame(traj[keep], pose[keep]) if frame == "agent" else traj[keep]
         xs.append(traj)
     x = torch.cat(xs)  # [N, 80, 4]
+    if heading_norm > 0.0:
+        if per_step:
+            raise ValueError("heading_norm > 0 sets per-channel statistics: leave per_step off (--no-vae-per-step)")
+        x = x.reshape(-1, 4)
+        position = float(x[:, :2].std(0).pow(2).mean().sqrt())  # [m] pooled over x and y
+        return x.mean(0).tolist(), [position, position, heading_norm, heading_norm]
     if not per_step:
         x = x.reshape(-1, 4)
         return x.mean(0).tolist(), x.std(0).clamp(min=1e-3).tolist()
@@ -375,7 +383,8 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
         cfg.vae = config_from_dict(init_ck["config"]).vae
     elif stage == "vae" and resume is None:
         cfg.vae.traj_mean, cfg.vae.traj_std = trajectory_stats(
-            iter(ShardLoader(data_dir, tc.batch_size, "train", seed=1)), 8, cfg.vae.frame, cfg.vae.per_step)
+            iter(ShardLoader(data_dir, tc.batch_size, "train", seed=1)), 8, cfg.vae.frame, cfg.vae.per_step,
+            cfg.vae.heading_norm)
     if stage == "lap":
         vae, vae_cfg, _ = load_stage(out_dir, "vae", device)
         teacher, _, _ = load_stage(out_dir, "teacher", device) if (out_dir / "teacher.pt").exists() else (None, None, None)

@@ -161,3 +161,19 @@ def test_per_step_statistics_in_the_agent_frame(scene_batch):
     assert abs(float(mean[0, 1])) < 1.0 and float(mean[0, 2]) > 0.9
     ego_mean, _ = trajectory_stats(iter([scene_batch] * 2), 2)
     assert len(ego_mean) == 4
+
+
+def test_shared_position_scale_with_heading_norm(scene_batch):
+    """heading_norm: x and y divided by one pooled std, cos and sin by heading_norm, the means per
+    channel; with per-waypoint statistics asked for too it is an error that says which flag."""
+    from model.train import trajectory_stats, vae_batch
+    from model.vae import to_agent_frame
+
+    mean, std = trajectory_stats(iter([scene_batch] * 2), 2, "agent", False, heading_norm=2.0)
+    traj, w, pose = vae_batch(scene_batch, "cpu")
+    x = to_agent_frame(traj[w > 0], pose[w > 0]).reshape(-1, 4).repeat(2, 1)  # the two batches
+    pooled = float(x[:, :2].std(0).pow(2).mean().sqrt())
+    assert std == pytest.approx([pooled, pooled, 2.0, 2.0], rel=1e-5)
+    assert mean == pytest.approx(x.mean(0).tolist(), rel=1e-5, abs=1e-6)
+    with pytest.raises(ValueError, match="no-vae-per-step"):
+        trajectory_stats(iter([scene_batch] * 2), 2, "agent", True, heading_norm=2.0)
