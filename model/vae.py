@@ -42,8 +42,9 @@ class VAEConfig:
     # this, so the loss counts a metre of position error alike along and across and the headings
     # as a small share. Plain z-normalisation gives cos and sin (std 0.12, 0.18 in the agent frame)
     # the most weight, and per-waypoint statistics the first waypoints: with L = 10 a linear code
-    # (PCA) reconstructs validation positions to 1.29 m and 0.73 m ADE in those two spaces, to
-    # 0.10 m in this one (heading_norm 2.0; 0.02 m on the positions alone). 0: as `per_step` says.
+    # (PCA) reconstructs validation positions to 1.29 m and 1.59 m ADE in those two spaces, to
+    # 0.10 m in this one (heading_norm 2.0; 0.02 m on the positions alone;
+    # benchmarks/vae_linear_floor.py, benchmarks/results/vae-linear-floor.json). 0: as `per_step` says.
     heading_norm: float = 0.0
     # z-normalisation of (x, y, cos, sin); overwritten from data statistics before training
     traj_mean: list = field(default_factory=lambda: [10.0, 0.0, 0.0, 0.0])
