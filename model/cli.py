@@ -40,6 +40,9 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vae-heading-norm", type=float, default=None, metavar="S",
                    help="VAE statistics per channel, x and y on one shared scale, cos and sin divided by S "
                         "(VAEConfig.heading_norm; needs --no-vae-per-step)")
+    p.add_argument("--vae-linear-skip", action=argparse.BooleanOptionalAction, default=None,
+                   help="a linear path beside the VAE's transformers, both ways, zero at the start "
+                        "(VAEConfig.linear_skip)")
     p.add_argument("--init-from", default=None,
                    help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
     p.add_argument("--state-perturbation", type=float, default=None, metavar="P",
@@ -100,6 +103,8 @@ def _cfg(args):
         cfg.vae.per_step = args.vae_per_step
     if args.vae_heading_norm is not None:
         cfg.vae.heading_norm = args.vae_heading_norm
+    if args.vae_linear_skip is not None:
+        cfg.vae.linear_skip = args.vae_linear_skip
     if args.state_perturbation is not None:
         cfg.train.state_perturbation = args.state_perturbation
     if getattr(args, "vae_decoder_only", False):

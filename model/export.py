@@ -36,7 +36,7 @@ METADATA_FILE = "metadata.json"
 # head), as a torch.save'd dict beside the scripted module: the runtime never reads them, but
 # training can go on from a shipped artifact (`lap-model unpack`, model/from_artifact.py).
 TRAINING_FILE = "training_weights.pt"
-VAE_ENCODER_PREFIXES = ("inp.", "pos", "queries", "enc.", "enc_norm.", "to_stats.")
+VAE_ENCODER_PREFIXES = ("inp.", "pos", "queries", "enc.", "enc_norm.", "to_stats.", "skip_enc.")
 
 
 def training_weights(vae: TrajectoryVAE, lap: Optional[LatentPlanner]) -> bytes:
@@ -71,6 +71,8 @@ class _VAEDecoder(nn.Module):
         self.register_buffer("traj_mean", vae.traj_mean.clone())
         self.register_buffer("traj_std", vae.traj_std.clone())
         self.agent_frame = vae.agent_frame  # decoded trajectories are in each agent's own frame
+        self.linear_skip = vae.linear_skip  # VAEConfig.linear_skip: z -> trajectory beside the attention
+        self.skip_dec = vae.skip_dec if vae.linear_skip else nn.Identity()
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         N = z.shape[0]
@@ -79,6 +81,8 @@ class _VAEDecoder(nn.Module):
         for blk in self.dec:
             h = blk(h, mem)
         traj = self.out(self.dec_norm(h)).reshape(N, self.horizon, 4)
+        if self.linear_skip:
+            traj = traj + self.skip_dec(z).reshape(N, self.horizon, 4)
         return traj * self.traj_std + self.traj_mean
 
 

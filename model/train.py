@@ -8,6 +8,7 @@ Checkpoints: <out>/<stage>.ckpt (resumable: model, EMA, optimiser, step, RNG, co
 from __future__ import annotations
 
 import copy
+from dataclasses import replace
 import hashlib
 import json
 import math
@@ -130,7 +131,10 @@ def warm_start(model: nn.Module, state: Dict[str, torch.Tensor]) -> list[str]:
     error: the two networks are not the same architecture. Returns the names that were widened.
     """
     own = model.state_dict()
-    missing = sorted(set(own) - set(state))
+    # parts a model may add at zero (TrajectoryVAE's linear skip): absent in the checkpoint, they
+    # keep their zero start and the network computes what the old one did
+    optional = getattr(model, "warm_start_optional", ())
+    missing = sorted(n for n in set(own) - set(state) if not n.startswith(optional))
     unexpected = sorted(set(state) - set(own))
     if missing or unexpected:
         raise ValueError(f"warm start: the checkpoint is another architecture (missing {missing[:4]}, "
@@ -380,7 +384,9 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
         init_ck = torch.load(Path(init_from) / f"{stage}.pt", map_location=device, weights_only=False)
     if stage == "vae" and init_ck is not None:
         # the warm-started encoder is only valid with the normalisation it was trained with
-        cfg.vae = config_from_dict(init_ck["config"]).vae
+        # (a linear skip asked for now is added at zero: VAEConfig.linear_skip)
+        cfg.vae = replace(config_from_dict(init_ck["config"]).vae,
+                          linear_skip=config_from_dict(init_ck["config"]).vae.linear_skip or cfg.vae.linear_skip)
     elif stage == "vae" and resume is None:
         cfg.vae.traj_mean, cfg.vae.traj_std = trajectory_stats(
             iter(ShardLoader(data_dir, tc.batch_size, "train", seed=1)), 8, cfg.vae.frame, cfg.vae.per_step,

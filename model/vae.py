@@ -46,6 +46,11 @@ class VAEConfig:
     # 0.10 m in this one (heading_norm 2.0; 0.02 m on the positions alone;
     # benchmarks/vae_linear_floor.py, benchmarks/results/vae-linear-floor.json). 0: as `per_step` says.
     heading_norm: float = 0.0
+    # A linear path beside the transformers, both ways (flattened trajectory -> mu, logvar; z ->
+    # trajectory), zero at the start: the best linear code is 0.1 m ADE here (above), and the
+    # attention layers alone took 3,000 steps to get to half a metre. The transformers learn what
+    # is left. A warm start from a VAE without it begins exactly where that VAE was.
+    linear_skip: bool = False
     # z-normalisation of (x, y, cos, sin); overwritten from data statistics before training
     traj_mean: list = field(default_factory=lambda: [10.0, 0.0, 0.0, 0.0])
     traj_std: list = field(default_factory=lambda: [20.0, 20.0, 1.0, 1.0])
@@ -92,10 +97,18 @@ class TrajectoryVAE(nn.Module):
         self.dec = nn.ModuleList([CrossBlock(D, cfg.n_head) for _ in range(cfg.n_layer)])
         self.dec_norm = nn.LayerNorm(D)
         self.out = nn.Linear(D, 4 * P)
+        self.linear_skip = cfg.linear_skip
+        self.warm_start_optional = ("skip_enc.", "skip_dec.")  # train.warm_start: zero-started, may be absent
+        if cfg.linear_skip:
+            self.skip_enc = nn.Linear(4 * cfg.horizon, 2 * cfg.latent_dim)
+            self.skip_dec = nn.Linear(cfg.latent_dim, 4 * cfg.horizon)
+            for layer in (self.skip_enc, self.skip_dec):
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
 
     def encoder_parameters(self) -> list[nn.Parameter]:
         """The parameters that define the latent space (trajectory -> mu, logvar)."""
-        parts = [self.inp, self.enc, self.enc_norm, self.to_stats]
+        parts = [self.inp, self.enc, self.enc_norm, self.to_stats] + ([self.skip_enc] if self.linear_skip else [])
         return [self.pos, self.queries] + [p for m in parts for p in m.parameters()]
 
     def to_model_frame(self, traj: torch.Tensor, pose: Optional[torch.Tensor]) -> torch.Tensor:
@@ -125,7 +138,10 @@ class TrajectoryVAE(nn.Module):
         for blk in self.enc:
             h = blk(h, None)
         q = self.enc_norm(h[:, -self.n_query :]).reshape(N, -1)
-        mu, logvar = self.to_stats(q).chunk(2, dim=-1)
+        stats = self.to_stats(q)
+        if self.linear_skip:
+            stats = stats + self.skip_enc(traj_n.reshape(N, -1))
+        mu, logvar = stats.chunk(2, dim=-1)
         return mu, logvar.clamp(-30.0, 20.0)
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
@@ -135,7 +151,10 @@ class TrajectoryVAE(nn.Module):
         h = self.wp_queries.expand(N, -1, -1)
         for blk in self.dec:
             h = blk(h, mem)
-        return self.out(self.dec_norm(h)).reshape(N, self.horizon, 4)
+        traj = self.out(self.dec_norm(h)).reshape(N, self.horizon, 4)
+        if self.linear_skip:
+            traj = traj + self.skip_dec(z).reshape(N, self.horizon, 4)
+        return traj
 
     def forward(self, traj_n: torch.Tensor, sample: bool = True):
         mu, logvar = self.encode(traj_n)

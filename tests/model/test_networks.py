@@ -96,6 +96,47 @@ def test_vae_round_trip_tiny(tiny_cfg, scene_batch):
     assert vae.decode(mu).shape == traj.shape
 
 
+def test_vae_linear_skip_starts_where_the_vae_without_it_is_and_ships(tiny_cfg, tiny_models, scene_batch):
+    """VAEConfig.linear_skip: warm-started from a VAE without it, the skip paths start at zero and
+    the VAE encodes and decodes exactly as before; once trained they take part, in the shipped
+    sampler too (eager and TorchScript alike), and the encoder's half counts as the encoder."""
+    from dataclasses import replace
+
+    from model.export import VAE_ENCODER_PREFIXES, script
+    from model.train import warm_start
+    from model.vae import TrajectoryVAE
+    from model_test_utils import perturb
+
+    plain, _, lap = tiny_models
+    vae = TrajectoryVAE(replace(tiny_cfg.vae, linear_skip=True))
+    assert warm_start(vae, plain.state_dict()) == []
+    vae.eval()
+    traj, w, _ = vae_batch(scene_batch, "cpu")
+    x = plain.normalize(traj[w > 0])
+    with torch.no_grad():
+        for a, b in zip(plain.encode(x), vae.encode(x)):
+            torch.testing.assert_close(a, b, atol=0, rtol=0)
+        z = plain.encode(x)[0]
+        torch.testing.assert_close(plain.decode(z), vae.decode(z), atol=0, rtol=0)
+    encoder = {id(p) for p in vae.encoder_parameters()}
+    assert id(vae.skip_enc.weight) in encoder and id(vae.skip_dec.weight) not in encoder
+    assert "skip_enc.weight".startswith(VAE_ENCODER_PREFIXES) and not "skip_dec.weight".startswith(VAE_ENCODER_PREFIXES)
+    perturb(vae.skip_enc, 5)
+    perturb(vae.skip_dec, 6)
+    with torch.no_grad():
+        assert not torch.allclose(plain.decode(z), vae.decode(z))
+    sampler = LAPSampler(lap, vae, DPMSolver(1, 1), 2)
+    f = inputs_of(scene_batch)
+    noise = torch.randn(noise_shape(sampler, f["ego_current_state"].shape[0]), generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        eager = sampler(f, noise)
+        without = LAPSampler(lap, plain, DPMSolver(1, 1), 2)(f, noise)
+    assert "vae.skip_dec.weight" in sampler.state_dict()
+    torch.testing.assert_close(eager["latents"], without["latents"], atol=0, rtol=0)  # same plan in latent space,
+    assert not torch.allclose(eager["trajectories"], without["trajectories"])  # decoded with the skip
+    torch.testing.assert_close(script(sampler)(f, noise)["trajectories"], eager["trajectories"], atol=1e-4, rtol=0)
+
+
 def _one_step_reduces(model, loss_fn, lr=1e-3):
     opt = torch.optim.SGD(model.parameters(), lr=lr)
     torch.manual_seed(123)

@@ -163,6 +163,22 @@ def test_vae_decoder_only_refinement_keeps_the_latent_space(shards, tmp_path):
     assert after["history"][0]["decoder_only"] is True
 
 
+def test_a_linear_skip_joins_a_trained_vae_at_zero(shards, tmp_path):
+    """train-vae --init-from DIR --vae-linear-skip: the warm start's normalisation and weights,
+    the skip paths added at zero (the run's history names the warm start), then trained."""
+    base, skip = tmp_path / "base", tmp_path / "skip"
+    args = ["--config", "tiny", "--data", str(shards), "--no-progress"]
+    assert main(["train-vae", *args, "--out", str(base), "--steps", "2"]) == 0
+    assert main(["train-vae", *args, "--out", str(skip), "--steps", "3", "--lr", "1e-2", "--init-from", str(base),
+                 "--vae-linear-skip"]) == 0
+    before = torch.load(base / "vae.pt", weights_only=False)
+    after = torch.load(skip / "vae.pt", weights_only=False)
+    assert after["config"]["vae"]["linear_skip"] is True and before["config"]["vae"]["linear_skip"] is False
+    assert after["config"]["vae"]["traj_std"] == before["config"]["vae"]["traj_std"]
+    assert after["history"][0]["warm_start"] == str(base)
+    assert float(after["model"]["skip_dec.weight"].abs().max()) > 0.0  # trained from zero
+
+
 def test_training_goes_on_from_the_shipped_artifacts(shards, tmp_path):
     """`lap-model unpack` turns the artifacts back into checkpoints: every weight the artifact has,
     the training-only ones (VAE encoder, alignment head) from its training file, and an export of
