@@ -290,6 +290,39 @@ def trajectory_stats(loader_iter, n_batches: int, frame: str = "ego", per_step: 
     return x.mean(0).tolist(), torch.maximum(x.std(0), floor).tolist()
 
 
+PCA_INIT_LOGVAR = -6.0  # the encoder's log-variance at the start (sigma 0.05): as nearly deterministic as PCA
+
+
+@torch.no_grad()
+def pca_init(vae: TrajectoryVAE, loader_iter, n_batches: int) -> float:
+    """Start a VAE's linear skip (VAEConfig.linear_skip) at the best linear code: the first L
+    principal components of the normalised training trajectories, the encoder's half projecting
+    onto them and the decoder's adding them back; the log-variance starts at PCA_INIT_LOGVAR and
+    the transformers' output layers at zero, so the VAE starts as that code. The transformers
+    learn what the components leave. Returns the share of the variance they explain."""
+    xs = []
+    for _ in range(n_batches):
+        traj, w, pose = vae_batch(next(loader_iter), "cpu")
+        keep = w > 0
+        xs.append(vae.normalize(vae.to_model_frame(traj[keep], pose[keep])).reshape(int(keep.sum()), -1))
+    x = torch.cat(xs).double()
+    centre = x.mean(0)
+    _, singular, basis = torch.linalg.svd(x - centre, full_matrices=False)
+    L = vae.cfg.latent_dim
+    components = basis[:L]  # [L, 4T]
+    vae.skip_enc.weight.zero_()
+    vae.skip_enc.bias.zero_()
+    vae.skip_enc.weight[:L] = components.float()
+    vae.skip_enc.bias[:L] = -(components @ centre).float()
+    vae.skip_enc.bias[L:] = PCA_INIT_LOGVAR
+    vae.skip_dec.weight.copy_(components.T.float())
+    vae.skip_dec.bias.copy_(centre.float())
+    for layer in (vae.to_stats, vae.out):  # the transformers' outputs start at zero: exactly PCA
+        layer.weight.zero_()
+        layer.bias.zero_()
+    return float(singular[:L].pow(2).sum() / singular.pow(2).sum())
+
+
 def alignment_head_trained(ck: dict) -> bool:
     """False for a LAP checkpoint unpacked from an artifact that carried no alignment head
     (model/from_artifact.py unpack): its head is random until training runs."""
@@ -408,6 +441,9 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
         aux = LatentTargets(vae, teacher, cfg.lap.latent_std, device)
 
     model = build_model(stage, cfg).to(device)
+    if stage == "vae" and resume is None and init_ck is None and cfg.vae.linear_skip:
+        explained = pca_init(model, iter(ShardLoader(data_dir, tc.batch_size, "train", seed=1)), 32)
+        log(f"[vae] linear skip initialised from the training trajectories' PCA ({explained:.4f} of the variance)")
     decoder_only = stage == "vae" and cfg.train.vae_decoder_only
     encoder_only = stage == "vae" and cfg.train.vae_encoder_only
     if decoder_only and encoder_only:

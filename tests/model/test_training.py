@@ -307,3 +307,33 @@ def test_validate_re_measures_lap_with_the_vae_beside_it(shards, tmp_path):
     torch.save(vae, out / "vae.pt")
     with pytest.raises(SystemExit, match="another VAE config.*--vae-decoder-only"):
         main(["validate", "--ckpt", str(out), "--val-data", str(shards)])
+
+
+def test_a_linear_skip_from_scratch_starts_at_the_pca_code(scene_batch):
+    """pca_init: the untrained VAE with a linear skip reconstructs as the first L principal
+    components do (the best linear code), far better than one without it; its encoder gives
+    the PCA coefficients and a small variance."""
+    from dataclasses import replace
+
+    from model.configs import get_config
+    from model.train import PCA_INIT_LOGVAR, pca_init, vae_batch
+    from model.vae import TrajectoryVAE
+
+    cfg = replace(get_config("tiny").vae, linear_skip=True)
+    torch.manual_seed(0)
+    vae, plain = TrajectoryVAE(cfg), TrajectoryVAE(replace(cfg, linear_skip=False))
+    share = pca_init(vae, iter([scene_batch] * 2), 2)
+    assert 0.0 < share <= 1.0
+    traj, w, pose = vae_batch(scene_batch, "cpu")
+    traj, pose = traj[w > 0], pose[w > 0]
+    x = vae.normalize(vae.to_model_frame(traj, pose)).reshape(len(traj), -1).double()
+    centre = x.mean(0)
+    _, _, basis = torch.linalg.svd(x - centre, full_matrices=False)
+    b = basis[: cfg.latent_dim]
+    pca = (((x - centre) @ b.T) @ b + centre).float().reshape(-1, 80, 4)
+    with torch.no_grad():
+        mu, logvar = vae.encode(x.float().reshape(-1, 80, 4))
+        torch.testing.assert_close(vae.decode(mu), pca, atol=1e-4, rtol=0)
+        assert torch.all(logvar == PCA_INIT_LOGVAR)
+        ones = torch.ones(len(traj))
+        assert float(vae.ade(traj, ones, pose)) < 0.5 * float(plain.ade(traj, ones, pose))
