@@ -161,6 +161,7 @@ def run(args) -> dict:
         "lap_vehicle_torch_threads": args.torch_threads or 1,  # 1: the runtime's default
         "planner_cpus": args.planner_cpus, "cpus": runs[0].get("cpus") if runs else None,
         "refine_skipped_cycles": sum((w.get("refine") or {}).get("skipped_late_cycles", 0) for w in wds),
+        "refine_cost_probes": sum((w.get("refine") or {}).get("cost_probes", 0) for w in wds),
         "runs": len(runs), "cycles_requested": args.cycles, "hub_rt_priority": args.hub_rt_priority,
         "cycles": sum(w["cycles"] for w in wds), "planning_cycles": planning,
         "deadline_misses": sum(w["deadline_misses"] for w in wds),
