@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import torch
@@ -86,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  VAE {args.vae} (L={cfg.vae.latent_dim}): validation ADE {ade:.3f} m")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1, default=lambda v: None if isinstance(v, float) and math.isnan(v) else v))
+        args.json.write_text(json.dumps(result, indent=1))
     return 0
 
 

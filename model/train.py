@@ -418,8 +418,8 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
     if stage == "vae" and init_ck is not None:
         # the warm-started encoder is only valid with the normalisation it was trained with
         # (a linear skip asked for now is added at zero: VAEConfig.linear_skip)
-        cfg.vae = replace(config_from_dict(init_ck["config"]).vae,
-                          linear_skip=config_from_dict(init_ck["config"]).vae.linear_skip or cfg.vae.linear_skip)
+        trained = config_from_dict(init_ck["config"]).vae
+        cfg.vae = replace(trained, linear_skip=trained.linear_skip or cfg.vae.linear_skip)
     elif stage == "vae" and resume is None:
         cfg.vae.traj_mean, cfg.vae.traj_std = trajectory_stats(
             iter(ShardLoader(data_dir, tc.batch_size, "train", seed=1)), 8, cfg.vae.frame, cfg.vae.per_step,

@@ -143,7 +143,7 @@ class PlanningLoop:
         self.refine_skipped = 0  # cycles that only picked a proposal: too little budget left to refine
         self.refine_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] refine + smoothing
         self.refine_probes = 0  # refinements timed after a cycle that only picked (LoopConfig.refine_probe)
-        self._probe: tuple | None = None  # this cycle's refine() arguments, when it only picked
+        self._probe: Callable[[], RefinedChoice] | None = None  # the refinement this cycle skipped, to time
         self.signal_cycles = 0  # cycles that had at least one fresh SIGNAL_STATE
         self.stitched = 0  # plans started from the commanded state (config.stitch)
         self.stitch_fallbacks = 0  # plans started from the measured state: it was too far from the command
@@ -211,17 +211,18 @@ class PlanningLoop:
         in_time = self.clock.now() - cycle_start <= self.config.budget_s - self.refine_reserve()
         # A signal that went dark holds the ego like a yellow: it stops where it comfortably can.
         signals = {**{lane_id: LIGHT_YELLOW for lane_id in self.inputs.dark_signals()}, **lane_signals(snapshot.lanes)}
-        refine_args = ((proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading, vehicle.speed,
-                        vehicle.accel),
-                       dict(previous=self.last_refined, static_objects=snapshot.static_objects, route=self.route,
-                            signals=signals))
-        if self.config.refine and in_time:
-            choice = refine(*refine_args[0], **refine_args[1])
+        refine_now = functools.partial(refine, proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading,
+                                       vehicle.speed, vehicle.accel, previous=self.last_refined,
+                                       static_objects=snapshot.static_objects, route=self.route, signals=signals)
+        cfg = self.config
+        if cfg.refine and in_time:
+            choice = refine_now()
             self.last_refined = choice
             return choice.candidates[choice.index], True
-        if self.config.refine:
+        if cfg.refine:
             self.refine_skipped += 1
-            self._probe = refine_args
+            if cfg.refine_probe and cfg.refine_reserve_adaptive:
+                self._probe = refine_now
         # Only picking: a red's stop line still stands in the way, as a car would.
         stop_lines = standing(self.route.signal_stops(signals, (ego.x, ego.y), ego.heading, vehicle.speed))
         choice = select_proposal(proposals, [*snapshot.agents, *stop_lines], self.drivable, (ego.x, ego.y),
@@ -231,14 +232,11 @@ class PlanningLoop:
     def _probe_refinement(self, cycle_start: float, smoothing_s: float) -> None:
         """Time the refinement this cycle skipped, after its plan went out, if the time to the next
         cycle holds the reserve; record refine + this cycle's smoothing, as a refined cycle does."""
-        args, self._probe = self._probe, None
-        cfg = self.config
-        if args is None or not (cfg.refine_probe and cfg.refine_reserve_adaptive):
-            return
-        if self.clock.now() - cycle_start + self.refine_reserve() > cfg.period_s:
+        run, self._probe = self._probe, None
+        if run is None or self.clock.now() - cycle_start + self.refine_reserve() > self.config.period_s:
             return
         t = self.clock.now()
-        refine(*args[0], **args[1])  # only its cost: this cycle's plan is already on the bus
+        run()  # only its cost: this cycle's plan is already on the bus
         self.refine_costs.append(self.clock.now() - t + smoothing_s)
         self.refine_probes += 1
 

@@ -301,11 +301,10 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
         # neither hit a plan nor fail its TTC: both gaps below are at least that distance minus
         # the reach. Dropped here, exactly, before the [A, K, T, 3] arithmetic that most agents
         # in reach of the ego would otherwise go through every cycle.
-        if gap is _box_gap:
-            agent_reach = np.array([0.5 * np.hypot(a.length, a.width) for a, _, _, _ in group]) + ego_radius
-        else:
-            agent_reach = ego_radius + 0.8 * 0.5 * np.hypot([a.length for a, _, _, _ in group],
-                                                            [a.width for a, _, _, _ in group])
+        half_diagonal = 0.5 * np.hypot([a.length for a, _, _, _ in group], [a.width for a, _, _, _ in group])
+        # the disc group's radius is the agent's disc (0.8 of its half diagonal) plus the ego's
+        disc_radius = None if gap is _box_gap else ego_radius + half_diagonal * 0.8
+        agent_reach = half_diagonal + ego_radius if gap is _box_gap else disc_radius
         slack = 0.01  # [m] on top, for rounding: keeping an agent too many only costs time
         near_hit = (_centre_distance(xy, future) < (agent_reach + EGO_LENGTH / 3 + slack)[:, None, None]).any(axis=(1, 2))
         near_ttc = (_centre_distance(ahead, future_ttc) < (agent_reach + slack)[:, None, None]).any(axis=(1, 2))
@@ -327,7 +326,7 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
         else:
             axis = None
             size = None
-            radius = ego_radius + 0.5 * np.hypot([a.length for a in agents_of], [a.width for a in agents_of]) * 0.8
+            radius = disc_radius[keep]
         dist = gap(discs[None], future[:, None, :, None, :], None if axis is None else axis[:, None, :, None, :],
                    size, radius, 4).min(axis=3)  # [A, K, T]
         hit = dist[:, :, :horizon] < 0.0
