@@ -76,7 +76,12 @@ def _load(path: Path, files: dict, device: str):
         # TorchScript is deprecated upstream in favour of torch.export; we ship TorchScript on
         # purpose. Hide exactly that notice.
         warnings.filterwarnings("ignore", message=r"`torch\.jit\.\w+` is deprecated", category=FutureWarning)
-        return torch.jit.load(str(path), map_location=device, _extra_files=files)
+        load = getattr(torch.jit, "load", None)
+        if load is None:  # torch 2.16 dropped TorchScript from torch.jit
+            raise ArtifactError(f"{path}: torch {torch.__version__} cannot load TorchScript artifacts "
+                                "(torch.jit.load was removed in torch 2.16); install torch<2.16, "
+                                "as pyproject.toml pins it (bash scripts/bootstrap.sh)")
+        return load(str(path), map_location=device, _extra_files=files)
 
 
 def load_planner(path: str | Path, device: str = "cpu", expected_feature_version: str = FEATURE_SPEC_VERSION) -> PlannerArtifact:

@@ -105,6 +105,13 @@ def test_mismatched_feature_version_is_rejected(artifacts, tmp_path):
         load_planner(tmp_path / "missing.pt")
 
 
+def test_a_torch_without_torchscript_is_named(artifacts, monkeypatch):
+    # torch 2.16 removed torch.jit.load: the loader says so and what to install, not AttributeError
+    monkeypatch.delattr(torch.jit, "load")
+    with pytest.raises(ArtifactError, match=r"torch<2\.16"):
+        load_planner(artifacts["lap_o1s2"])
+
+
 def test_loads_with_only_torch(artifacts):
     code = (
         "import sys, torch\n"
