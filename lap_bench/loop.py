@@ -51,19 +51,51 @@ def scenarios(name: str, cycles: int) -> list:
     return [resolve_scenario(name, duration=max(15.0, cycles / 10.0 + 2.0))]
 
 
-def _config_file(run_dir: Path, budget_ms: float, refine: bool = True, torch_threads: int | None = None) -> Path:
-    path = run_dir / "lap-vehicle.toml"
-    text = (f"# written by lap-bench loop\n[loop]\nbudget_ms = {float(budget_ms)}\n"
-            f"refine = {'true' if refine else 'false'}\n")
+def parse_overrides(items: list[str]) -> dict[str, dict]:
+    """['loop.refine_stage_guard=false', ...] → {'loop': {'refine_stage_guard': False}}; values are
+    TOML literals. ValueError names the bad item."""
+    import tomllib
+
+    out: dict[str, dict] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not (sep and dot and section and name):
+            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE, e.g. loop.refine_stage_guard=false")
+        try:
+            out.setdefault(section, {})[name] = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            raise ValueError(f"--set {item!r}: {value!r} is not a TOML value (true, 1.5, \"text\")") from None
+    return out
+
+
+def _config_file(run_dir: Path, budget_ms: float, refine: bool = True, torch_threads: int | None = None,
+                 overrides: dict[str, dict] | None = None) -> Path:
+    """The lap-vehicle config of a run: the budget, refinement on or off, torch threads, and any
+    `overrides` ({section: {key: value}}, `--set`), checked by the runtime's own loader."""
+    from lap_vehicle.config import load_config
+
+    sections: dict[str, dict] = {"loop": {"budget_ms": float(budget_ms), "refine": bool(refine)}}
     if torch_threads is not None:  # otherwise the runtime's default (default_config.toml)
-        text += f"[runtime]\ntorch_threads = {int(torch_threads)}\n"
+        sections["runtime"] = {"torch_threads": int(torch_threads)}
+    for section, values in (overrides or {}).items():
+        sections.setdefault(section, {}).update(values)
+
+    def literal(value) -> str:
+        return "true" if value is True else "false" if value is False else json.dumps(value)
+
+    text = "# written by lap-bench loop\n" + "".join(
+        f"[{section}]\n" + "".join(f"{key} = {literal(v)}\n" for key, v in values.items())
+        for section, values in sections.items())
+    path = run_dir / "lap-vehicle.toml"
     path.write_text(text)
+    load_config(path)  # an unknown key or a wrong type fails here, naming the field
     return path
 
 
 def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_factor: float,
                  hub_rt_priority: int = 0, refine: bool = True, torch_threads: int | None = None,
-                 planner_cpus: str = "auto") -> dict:
+                 planner_cpus: str = "auto", overrides: dict[str, dict] | None = None) -> dict:
     """One scenario on a fresh bench, exactly as lap-rig runs it, with the given planning budget."""
     from argparse import Namespace
 
@@ -72,7 +104,7 @@ def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_fact
     run_dir.mkdir(parents=True, exist_ok=True)
     rig = Rig(Namespace(can=None, model=model, timeout_factor=timeout_factor, hub_rt_priority=hub_rt_priority,
                         planner_cpus=planner_cpus))
-    record = rig.run_scenario(scn, run_dir, vehicle_args=("--config", str(_config_file(run_dir, budget_ms, refine, torch_threads))))
+    record = rig.run_scenario(scn, run_dir, vehicle_args=("--config", str(_config_file(run_dir, budget_ms, refine, torch_threads, overrides))))
     report = run_dir / "watchdog" / "report.json"
     record["watchdog"] = json.loads(report.read_text()) if report.is_file() else None
     record["bus"] = bus_figures(run_dir / "bus.log")
@@ -136,6 +168,14 @@ def run(args) -> dict:
         raise SystemExit(f"lap-bench loop: {exc}") from None
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
     out = Path(args.report_dir) if args.report_dir else REPO / "reports" / "lap-bench" / f"loop-{stamp}"
+    try:
+        overrides = parse_overrides(args.set or [])
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as check_dir:  # a bad --set fails before any run
+            _config_file(Path(check_dir), args.budget_ms, not args.no_refine, args.torch_threads, overrides)
+    except ValueError as exc:  # ConfigError is one
+        raise SystemExit(f"lap-bench loop: {exc}") from None
     scns = scenarios(args.scenario, args.cycles)
     runs, planning = [], 0
     while planning < args.cycles and len(runs) < args.max_runs:
@@ -143,7 +183,7 @@ def run(args) -> dict:
         print(f"lap-bench loop: run {len(runs) + 1}: {scn.id} ({planning}/{args.cycles} planning cycles so far)", flush=True)
         rec = run_scenario(scn, out / f"{len(runs):03d}-{scn.id}", model, args.budget_ms, args.timeout_factor,
                            args.hub_rt_priority, refine=not args.no_refine, torch_threads=args.torch_threads,
-                           planner_cpus=args.planner_cpus)
+                           planner_cpus=args.planner_cpus, overrides=overrides)
         wd = rec["watchdog"] or {}
         rec["planning_cycles"] = sum(n for k, n in wd.get("outcomes", {}).items() if k != "idle")
         planning += rec["planning_cycles"]
@@ -162,6 +202,8 @@ def run(args) -> dict:
         "planner_cpus": args.planner_cpus, "cpus": runs[0].get("cpus") if runs else None,
         "refine_skipped_cycles": sum((w.get("refine") or {}).get("skipped_late_cycles", 0) for w in wds),
         "refine_cost_probes": sum((w.get("refine") or {}).get("cost_probes", 0) for w in wds),
+        "refine_abandoned_cycles": sum((w.get("refine") or {}).get("abandoned", 0) for w in wds),
+        "vehicle_config_overrides": overrides,
         "runs": len(runs), "cycles_requested": args.cycles, "hub_rt_priority": args.hub_rt_priority,
         "cycles": sum(w["cycles"] for w in wds), "planning_cycles": planning,
         "deadline_misses": sum(w["deadline_misses"] for w in wds),
@@ -217,6 +259,9 @@ def add_args(p) -> None:
                    help="as lap-rig --planner-cpus (default auto: the planning thread on a CPU of its own)")
     p.add_argument("--torch-threads", type=int, default=None, metavar="N",
                    help="run lap-vehicle with [runtime] torch_threads = N (default: the runtime's default, 1)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="one more lap-vehicle config value for every run (repeatable; TOML value), e.g. "
+                        "--set loop.refine_stage_guard=false --set runtime.gil_switch_interval_ms=0.25")
     p.add_argument("--report-dir", default=None, metavar="DIR", help="default reports/lap-bench/loop-<UTC time>")
     p.add_argument("--max-runs", type=int, default=200, help="stop after this many scenario runs in any case")
     p.add_argument("--timeout-factor", type=float, default=3.0, help="as lap-rig --timeout-factor")

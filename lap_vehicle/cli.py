@@ -163,6 +163,7 @@ def _components(config: dict, clock, bus, plan, map_context):
                    refine_reserve_adaptive=loop_cfg["refine_reserve_adaptive"],
                    refine_reserve_margin=loop_cfg["refine_reserve_margin"],
                    refine_probe=loop_cfg["refine_probe"],
+                   refine_stage_guard=loop_cfg["refine_stage_guard"], pick_reserve_s=loop_cfg["pick_reserve_ms"] / 1e3,
                    stitch=loop_cfg["stitch"]),
         tracker=MultiObjectTracker(TrackerConfig(**tracker_cfg)),
         smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])))
@@ -187,6 +188,10 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
                        "reserve_ms": round(loop.refine_reserve() * 1e3, 2),
                        "reserve_adaptive": loop.config.refine_reserve_adaptive,
                        "cost_probes": loop.refine_probes,
+                       "abandoned": loop.refine_abandoned, "stage_guard": loop.config.refine_stage_guard,
+                       "pick_reserve_ms": round(loop.pick_reserve() * 1e3, 2),
+                       "stage_cost_max_ms": {name: round(max(costs) * 1e3, 2) if costs else None
+                                             for name, costs in loop.stage_costs.items()},
                        "cost_max_ms": round(max(loop.refine_costs) * 1e3, 2) if loop.refine_costs else None},
             "signals": {"cycles_with_states": loop.signal_cycles, "lanes_now": inputs.signal_states()},
             "stitch": {"enabled": loop.config.stitch, "stitched_plans": loop.stitched,

@@ -27,7 +27,7 @@ import numpy as np
 from ..features import LaneCache, build_features
 from ..features.snapshot import LIGHT_YELLOW, EgoState, LanePolyline, SceneSnapshot, StaticObject
 from .inputs import REQUIRED_INPUTS, InputCache
-from .refine import RefinedChoice, RoutePath, lane_signals, refine, standing
+from .refine import REFINE_STAGES, RefinedChoice, RoutePath, lane_signals, refine_stages, standing
 from .selection import DrivableIndex, select_proposal
 from .setpoints import (MODE_DRIVE, MODE_OFF, MODE_SAFE_STOP, STATE_ACTIVE, STATE_DEGRADED,
                         STATE_SAFE_STOP, STATE_STANDBY, PlannerStatus, SetpointStream)
@@ -89,6 +89,18 @@ class LoopConfig:
     # crowded scene had raised the reserve, a cheaper scene after it never brought it down.
     refine_probe: bool = True
     period_s: float = PLANNING_PERIOD_S  # [s] cycle start to cycle start: the probe ends before the next
+    # Stage guard: a refinement under way goes on to its next stage (refine.REFINE_STAGES) only
+    # while refine_reserve_margin x that stage's longest recorded cost still fits the budget with
+    # what must follow it: the pick reserve (after any stage but the last, the cycle may still
+    # have to fall back), or after the last stage its plan's smoothing; otherwise it stops there
+    # and the cycle picks the best proposal (counted as refine_abandoned). The start gate (refine_reserve) predicts a whole refinement
+    # from the past 5 s; a host that slows down within a scene outruns that prediction (on the
+    # 2-core bench inference went from 22 to 33 ms p50 in one stretch of a run, and 5 of 7
+    # misses came there, 2026-12-18), and the guard still ends the cycle inside its budget.
+    refine_stage_guard: bool = True
+    # [s] what falling back costs, picking a proposal and smoothing it, until 3 cycles that picked
+    # were timed; then refine_reserve_margin x the longest of the last refine_cost_window.
+    pick_reserve_s: float = 0.012
     # Trajectory stitching: a plan starts from the previous plan's commanded acceleration and
     # curvature at the cycle start, not from the measured ones, which lag the command by the
     # actuators' delay and time constant (0.24 s longitudinal, 0.13 s steering on the rig). From
@@ -143,7 +155,14 @@ class PlanningLoop:
         self.refine_skipped = 0  # cycles that only picked a proposal: too little budget left to refine
         self.refine_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] refine + smoothing
         self.refine_probes = 0  # refinements timed after a cycle that only picked (LoopConfig.refine_probe)
-        self._probe: Callable[[], RefinedChoice] | None = None  # the refinement this cycle skipped, to time
+        self._probe: Callable[[], object] | None = None  # the refinement this cycle skipped (refine_stages), to time
+        # [s] each refinement stage's recent costs, for the stage guard (LoopConfig.refine_stage_guard)
+        self.stage_costs: dict[str, deque] = {name: deque(maxlen=self.config.refine_cost_window)
+                                              for name in REFINE_STAGES}
+        self.pick_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] pick + smoothing
+        self.smooth_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] a refined plan's smoothing
+        self.refine_abandoned = 0  # refinements stopped by the stage guard; those cycles picked
+        self._pick_s = 0.0  # [s] this cycle's pick, when it picked
         self.signal_cycles = 0  # cycles that had at least one fresh SIGNAL_STATE
         self.stitched = 0  # plans started from the commanded state (config.stitch)
         self.stitch_fallbacks = 0  # plans started from the measured state: it was too far from the command
@@ -211,23 +230,68 @@ class PlanningLoop:
         in_time = self.clock.now() - cycle_start <= self.config.budget_s - self.refine_reserve()
         # A signal that went dark holds the ego like a yellow: it stops where it comfortably can.
         signals = {**{lane_id: LIGHT_YELLOW for lane_id in self.inputs.dark_signals()}, **lane_signals(snapshot.lanes)}
-        refine_now = functools.partial(refine, proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading,
-                                       vehicle.speed, vehicle.accel, previous=self.last_refined,
+        stages_now = functools.partial(refine_stages, proposals, snapshot.agents, self.drivable, (ego.x, ego.y),
+                                       ego.heading, vehicle.speed, vehicle.accel, previous=self.last_refined,
                                        static_objects=snapshot.static_objects, route=self.route, signals=signals)
         cfg = self.config
         if cfg.refine and in_time:
-            choice = refine_now()
-            self.last_refined = choice
-            return choice.candidates[choice.index], True
-        if cfg.refine:
+            choice = self._run_stages(stages_now(), cycle_start if cfg.refine_stage_guard else None)
+            if choice is not None:
+                self.last_refined = choice
+                return choice.candidates[choice.index], True
+            self.refine_abandoned += 1
+        elif cfg.refine:
             self.refine_skipped += 1
-            if cfg.refine_probe and cfg.refine_reserve_adaptive:
-                self._probe = refine_now
+        if cfg.refine and cfg.refine_probe and cfg.refine_reserve_adaptive:
+            self._probe = stages_now  # it was skipped or stopped: time it once the plan is out
         # Only picking: a red's stop line still stands in the way, as a car would.
+        t = self.clock.now()
         stop_lines = standing(self.route.signal_stops(signals, (ego.x, ego.y), ego.heading, vehicle.speed))
         choice = select_proposal(proposals, [*snapshot.agents, *stop_lines], self.drivable, (ego.x, ego.y),
                                  ego.heading)
+        self._pick_s = self.clock.now() - t
         return proposals[choice.index, :, :2], False
+
+    def _run_stages(self, stages, cycle_start: float | None) -> RefinedChoice | None:
+        """Run a refinement (refine_stages) stage by stage, recording each stage's cost. With
+        `cycle_start`, stop before a stage that may not leave the budget's pick reserve (the
+        stage guard) and return None."""
+        clock = self.clock
+        try:
+            stage = next(stages)
+            while True:
+                if cycle_start is not None and not self._stage_fits(stage, cycle_start):
+                    return None
+                t = clock.now()
+                try:
+                    following = next(stages)
+                except StopIteration as done:
+                    self.stage_costs[stage].append(clock.now() - t)
+                    return done.value
+                self.stage_costs[stage].append(clock.now() - t)
+                stage = following
+        finally:
+            stages.close()
+
+    def _stage_fits(self, stage: str, cycle_start: float) -> bool:
+        """Whether `stage` (margin x its longest recorded cost) still fits the budget with what
+        must follow it: a fall-back pick, or after the last stage the plan's smoothing. A stage
+        with fewer than refine_cost_samples costs on record passes: the start gate's fixed
+        reserve covers the first refinements."""
+        cfg, costs = self.config, self.stage_costs[stage]
+        if len(costs) < cfg.refine_cost_samples:
+            return True
+        after = self.pick_reserve()
+        if stage == REFINE_STAGES[-1] and len(self.smooth_costs) >= cfg.refine_cost_samples:
+            after = cfg.refine_reserve_margin * max(self.smooth_costs)
+        return self.clock.now() - cycle_start + cfg.refine_reserve_margin * max(costs) + after <= cfg.budget_s
+
+    def pick_reserve(self) -> float:
+        """[s] the budget a cycle keeps to pick a proposal and smooth it (LoopConfig.pick_reserve_s)."""
+        cfg = self.config
+        if len(self.pick_costs) < cfg.refine_cost_samples:
+            return cfg.pick_reserve_s
+        return cfg.refine_reserve_margin * max(self.pick_costs)
 
     def _probe_refinement(self, cycle_start: float, smoothing_s: float) -> None:
         """Time the refinement this cycle skipped, after its plan went out, if the time to the next
@@ -236,7 +300,7 @@ class PlanningLoop:
         if run is None or self.clock.now() - cycle_start + self.refine_reserve() > self.config.period_s:
             return
         t = self.clock.now()
-        run()  # only its cost: this cycle's plan is already on the bus
+        self._run_stages(run(), None)  # only its cost: this cycle's plan is already on the bus
         self.refine_costs.append(self.clock.now() - t + smoothing_s)
         self.refine_probes += 1
 
@@ -349,6 +413,9 @@ class PlanningLoop:
             stages["smoothing"] = clock.now() - t
             if refined:  # what the reserve must cover: refinement and smoothing
                 self.refine_costs.append(stages["selection"] + stages["smoothing"])
+                self.smooth_costs.append(stages["smoothing"])
+            else:  # what the pick reserve must cover
+                self.pick_costs.append(self._pick_s + stages["smoothing"])
         else:
             self.model_errors += 1
 

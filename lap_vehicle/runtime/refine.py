@@ -481,6 +481,30 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     are obstacles like the agents (the metric counts hitting one); `route`: the route's lanes, whose
     centreline is one more path (RoutePath); `signals`: {lane id: LIGHT_*}, the route's red and
     yellow lanes become stop lines (RoutePath.signal_stops)."""
+    stages = refine_stages(proposals, agents, drivable, ego_xy, ego_heading, ego_speed, ego_accel, previous,
+                           static_objects, route, signals)
+    while True:
+        try:
+            next(stages)
+        except StopIteration as done:
+            return done.value
+
+
+# refine_stages' stages, in order: each name is yielded before its stage runs.
+REFINE_STAGES = ("candidates", "agents", "road", "score")
+
+
+def refine_stages(proposals: np.ndarray, agents: list[AgentHistory], drivable: DrivableIndex | None, ego_xy,
+                  ego_heading: float, ego_speed: float, ego_accel: float = 0.0,
+                  previous: RefinedChoice | None = None, static_objects: list[StaticObject] = (),
+                  route: RoutePath | None = None, signals: Mapping | None = None):
+    """`refine`, one stage at a time: a generator that yields the name of each stage of
+    REFINE_STAGES before running it and returns the RefinedChoice (StopIteration.value). The
+    planning loop times each stage and stops (closes the generator) before one that would not
+    leave it time to fall back to picking a proposal (PlanningLoop._refine_in_budget); every
+    other caller runs it to the end through `refine`. No clock in here: where it stops is the
+    caller's decision."""
+    yield "candidates"
     finite = np.all(np.isfinite(np.asarray(proposals, float)[..., :2]), axis=(1, 2))
     anchors = {name: (float(ego_speed), 0.0) for name in SPEEDS[2:]}
     if previous is not None and previous.brake_anchors and previous.speed[previous.index] in previous.brake_anchors:
@@ -494,6 +518,7 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
                                                          ego_accel, anchors, route, stop_gap)
     n, steps, _ = cands.shape
     horizon = min(steps, int(round(SCORE_HORIZON_S / DT)))
+    yield "agents"
     seg, _ = path_segments(cands)
     # Moving agents as inflated discs (their constant-velocity forecast is a guess; the disc is the
     # margin for it), static objects as their boxes (they stand where they are). Only the scored
@@ -513,6 +538,7 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
     hit_static, first_static, ttc_static = agent_checks(*near, [], ego_xy, ego_heading, SCORE_HORIZON_S, boxes=True,
                                                         predicted=statics)
     collision, first_hit, ttc_bad = collision | hit_static, np.minimum(first_hit, first_static), ttc_bad | ttc_static
+    yield "road"
     worst_outside = np.zeros(n)
     overspeed = np.zeros(n)
     speed = np.linalg.norm(seg, axis=-1)[:, :horizon] / DT  # [m/s]
@@ -522,6 +548,7 @@ def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: Drivable
         worst_outside = out.reshape(n, -1).max(axis=1)
         _, _, limit = drivable.lateral_outside(ego_to_map(cands[:, :horizon], ego_xy, ego_heading).reshape(-1, 2))
         overspeed = np.maximum(speed - limit.reshape(n, horizon), 0.0).sum(axis=1) * DT  # [m]
+    yield "score"
     offroad = worst_outside > CORNER_TOLERANCE
     arc = np.linalg.norm(seg[:, :horizon], axis=-1).sum(axis=1)
     progress = arc / max(arc.max(), 1e-3)

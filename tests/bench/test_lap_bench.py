@@ -191,3 +191,20 @@ def test_refine_times_both_proposal_steps_and_the_smoother_on_the_same_recorded_
     for key in ("select_ms", "refine_ms", "smooth_ms"):
         assert res[key]["n"] == 30 and res[key]["p50"] > 0, key
     assert res["raster_build_ms"]["n"] == 10
+
+
+def test_loop_config_overrides_reach_the_runtime_config_and_bad_ones_are_named(tmp_path):
+    from lap_bench.loop import _config_file, parse_overrides
+    from lap_vehicle.config import ConfigError, load_config
+
+    overrides = parse_overrides(["loop.refine_stage_guard=false", "runtime.gil_switch_interval_ms=0.25"])
+    assert overrides == {"loop": {"refine_stage_guard": False}, "runtime": {"gil_switch_interval_ms": 0.25}}
+    config = load_config(_config_file(tmp_path, 60.0, True, 1, overrides))
+    assert config["loop"]["budget_ms"] == 60.0 and config["loop"]["refine_stage_guard"] is False
+    assert config["runtime"]["gil_switch_interval_ms"] == 0.25 and config["runtime"]["torch_threads"] == 1
+    with pytest.raises(ValueError, match="SECTION.KEY=VALUE"):
+        parse_overrides(["refine_stage_guard=false"])
+    with pytest.raises(ValueError, match="not a TOML value"):
+        parse_overrides(["loop.refine=maybe"])
+    with pytest.raises(ConfigError, match="refine_stage_gard: unknown key"):
+        _config_file(tmp_path, 60.0, overrides=parse_overrides(["loop.refine_stage_gard=false"]))

@@ -323,17 +323,9 @@ def test_the_refinement_reserve_follows_what_refinement_costs(monkeypatch):
     """After 3 refined cycles the reserve is 1.15 x the longest refine + smoothing on record, not
     the fixed 30 ms: with refinement costing 10 ms (simulated), a cycle with 20 ms of budget left
     refines, one with 10 ms left only picks; a refinement that got dearer raises the reserve."""
-    from lap_vehicle.runtime import planner_loop
-
-    cost = {"s": 0.010}
-    real_refine = planner_loop.refine
-
-    def timed_refine(*args, **kwargs):
-        rig.clock.advance(cost["s"])
-        return real_refine(*args, **kwargs)
-
-    monkeypatch.setattr(planner_loop, "refine", timed_refine)
-    rig = Rig(config=LoopConfig(budget_s=0.06, refine_reserve_s=0.03))
+    holder, cost = {}, {"s": 0.010}
+    _timed_refine(monkeypatch, holder, cost)
+    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06, refine_reserve_s=0.03))
     assert rig.loop.refine_reserve() == 0.03  # nothing measured yet: the configured reserve
     for _ in range(10):
         record, _ = rig.cycle()
@@ -362,16 +354,25 @@ def test_a_fixed_refinement_reserve_when_adaptation_is_off(monkeypatch):
 
 
 def _timed_refine(monkeypatch, rig_holder: dict, cost: dict):
-    """planner_loop.refine that costs cost["s"] of fake time (real refinement underneath)."""
+    """planner_loop.refine_stages whose stages cost cost["s"] of fake time in all, or each stage
+    its own cost["stages"][name] where given (real refinement underneath)."""
     from lap_vehicle.runtime import planner_loop
 
-    real_refine = planner_loop.refine
+    real_stages = planner_loop.refine_stages
 
-    def timed_refine(*args, **kwargs):
-        rig_holder["rig"].clock.advance(cost["s"])
-        return real_refine(*args, **kwargs)
+    def timed_stages(*args, **kwargs):
+        inner = real_stages(*args, **kwargs)
+        try:
+            stage = next(inner)
+            while True:
+                yield stage
+                per_stage = cost.get("stages", {})
+                rig_holder["rig"].clock.advance(per_stage.get(stage, cost["s"] / len(planner_loop.REFINE_STAGES)))
+                stage = next(inner)
+        except StopIteration as done:
+            return done.value
 
-    monkeypatch.setattr(planner_loop, "refine", timed_refine)
+    monkeypatch.setattr(planner_loop, "refine_stages", timed_stages)
 
 
 def test_a_skipped_refinement_is_probed_after_the_plan_is_out(monkeypatch):
@@ -565,3 +566,50 @@ def test_picking_only_a_red_stop_line_still_stands_in_the_way():
         assert record.outcome == "planned"
         ego_x = rig.x - SPEED * 0.1  # the pose of the cycle just planned (Rig.cycle moves on after it)
         assert abs(rig.loop.plan_map_xy[-1, 0] - ego_x - expected_end) < 1.0, (state, rig.loop.plan_map_xy[-1])
+
+
+@pytest.mark.parametrize("guard", [True, False])
+def test_a_refinement_that_runs_late_stops_at_a_stage_and_the_cycle_picks_on_time(monkeypatch, guard):
+    """Refinement's four stages cost 5 ms each (simulated), so after 3 refined cycles the start
+    gate keeps 23 ms. Then a cycle with a 20 ms inference starts refining (40 ms left) and its
+    first stage takes 27 ms, as on a host that slowed down: at 47 ms the next stage (5.75 ms)
+    and a fall-back pick (the 12 ms pick reserve) no longer fit, so the guard stops there and
+    the cycle picks, on time; then the skipped rest is timed as a probe. Without the guard the
+    refinement runs to the end, 62 ms: a miss."""
+    holder, cost = {}, {"s": 0.020}
+    _timed_refine(monkeypatch, holder, cost)
+    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06, refine_stage_guard=guard))
+    for _ in range(3):
+        record, _ = rig.cycle()
+        assert record.outcome == "planned" and rig.loop.last_refined is not None
+    assert rig.loop.refine_reserve() == pytest.approx(1.15 * 0.020)
+    refined = rig.loop.last_refined
+    rig.planner.slow, rig.planner.delay = {3}, 0.020
+    cost["stages"] = {"candidates": 0.027}
+    record, _ = rig.cycle()
+    if guard:
+        assert record.outcome == "planned" and not record.missed and record.total == pytest.approx(0.047)
+        assert rig.loop.refine_abandoned == 1 and rig.loop.refine_skipped == 0
+        assert rig.loop.last_refined is refined  # this cycle picked
+        assert rig.loop.refine_probes == 1  # and timed the whole refinement after its plan went out
+        assert rig.loop.refine_reserve() == pytest.approx(1.15 * 0.042)
+    else:
+        assert record.missed and record.cause == "overrun" and record.total == pytest.approx(0.062)
+        assert rig.loop.refine_abandoned == 0 and rig.loop.last_refined is not refined
+
+
+def test_the_last_stage_needs_only_the_smoothing_after_it(monkeypatch):
+    """Before the last stage the cycle no longer has to be able to fall back: the refined plan
+    only has to be smoothed (0 ms on the fake clock). A cycle at 46 ms with a 5 ms last stage
+    refines to the end, where keeping the 12 ms pick reserve would have stopped it."""
+    holder, cost = {}, {"s": 0.020}
+    _timed_refine(monkeypatch, holder, cost)
+    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06))
+    for _ in range(3):
+        rig.cycle()
+    rig.planner.slow, rig.planner.delay = {3}, 0.020
+    cost["stages"] = {"road": 0.016}  # 20 + 5 + 5 + 16 = 46 ms before the last stage
+    before = rig.loop.last_refined
+    record, _ = rig.cycle()
+    assert not record.missed and record.total == pytest.approx(0.051)
+    assert rig.loop.last_refined is not before and rig.loop.refine_abandoned == 0
