@@ -19,6 +19,7 @@ Figures:
 from __future__ import annotations
 
 import json
+import os
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -93,6 +94,24 @@ def _config_file(run_dir: Path, budget_ms: float, refine: bool = True, torch_thr
     return path
 
 
+def cpu_steal_s(stat_text: str | None = None) -> dict[str, float]:
+    """{cpu name: seconds} of steal time since boot (/proc/stat): time a virtual CPU was ready
+    but the hypervisor ran something else. A planning thread on a CPU of its own still loses
+    that time, and nothing inside the guest predicts it. {} where /proc/stat has no such column."""
+    if stat_text is None:
+        try:
+            stat_text = Path("/proc/stat").read_text()
+        except OSError:
+            return {}
+    hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+    out = {}
+    for line in stat_text.splitlines():
+        fields = line.split()
+        if fields and fields[0].startswith("cpu") and fields[0] != "cpu" and len(fields) > 8:
+            out[fields[0]] = int(fields[8]) / hz  # user nice system idle iowait irq softirq steal
+    return out
+
+
 def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_factor: float,
                  hub_rt_priority: int = 0, refine: bool = True, torch_threads: int | None = None,
                  planner_cpus: str = "auto", overrides: dict[str, dict] | None = None) -> dict:
@@ -102,12 +121,16 @@ def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_fact
     from firmware_sim.rig.cli import Rig
 
     run_dir.mkdir(parents=True, exist_ok=True)
+    steal_before = cpu_steal_s()
     rig = Rig(Namespace(can=None, model=model, timeout_factor=timeout_factor, hub_rt_priority=hub_rt_priority,
                         planner_cpus=planner_cpus))
     record = rig.run_scenario(scn, run_dir, vehicle_args=("--config", str(_config_file(run_dir, budget_ms, refine, torch_threads, overrides))))
     report = run_dir / "watchdog" / "report.json"
     record["watchdog"] = json.loads(report.read_text()) if report.is_file() else None
     record["bus"] = bus_figures(run_dir / "bus.log")
+    steal_after = cpu_steal_s()
+    record["steal_ms"] = {cpu: round((steal_after[cpu] - t) * 1e3, 1) for cpu, t in steal_before.items()
+                          if cpu in steal_after}
     return record
 
 
@@ -150,12 +173,18 @@ def _run_row(r: dict) -> dict:
             "planning_cycles": r["planning_cycles"], "cycles": wd.get("cycles"),
             "deadline_misses": wd.get("deadline_misses"), "rejected_plans": wd.get("rejected_plans", 0),
             "miss_causes": wd.get("miss_causes", {}), "outcomes": wd.get("outcomes"),
-            "watchdog_cycle_ms": stages.get("cycle"), "watchdog_inference_ms": stages.get("inference"), "bus": r["bus"]}
+            "watchdog_cycle_ms": stages.get("cycle"), "watchdog_inference_ms": stages.get("inference"),
+            "watchdog_inference_cpu_ms": stages.get("inference_cpu"), "steal_ms": r.get("steal_ms"), "bus": r["bus"]}
+
+
+def _merge(base: dict, more: dict) -> dict:
+    out = {section: dict(values) for section, values in base.items()}
+    for section, values in more.items():
+        out.setdefault(section, {}).update(values)
+    return out
 
 
 def run(args) -> dict:
-    import os
-
     from firmware_sim.rig.cli import RigError, bench_cpus, prerequisites
 
     model = Path(args.model)
@@ -170,41 +199,63 @@ def run(args) -> dict:
     out = Path(args.report_dir) if args.report_dir else REPO / "reports" / "lap-bench" / f"loop-{stamp}"
     try:
         overrides = parse_overrides(args.set or [])
+        arms = [overrides]
+        if args.compare:  # the second arm: --set and then --compare
+            arms.append(_merge(overrides, parse_overrides(args.compare)))
         import tempfile
 
-        with tempfile.TemporaryDirectory() as check_dir:  # a bad --set fails before any run
-            _config_file(Path(check_dir), args.budget_ms, not args.no_refine, args.torch_threads, overrides)
+        with tempfile.TemporaryDirectory() as check_dir:  # a bad --set or --compare fails before any run
+            for arm in arms:
+                _config_file(Path(check_dir), args.budget_ms, not args.no_refine, args.torch_threads, arm)
     except ValueError as exc:  # ConfigError is one
         raise SystemExit(f"lap-bench loop: {exc}") from None
     scns = scenarios(args.scenario, args.cycles)
-    runs, planning = [], 0
-    while planning < args.cycles and len(runs) < args.max_runs:
-        scn = scns[len(runs) % len(scns)]
-        print(f"lap-bench loop: run {len(runs) + 1}: {scn.id} ({planning}/{args.cycles} planning cycles so far)", flush=True)
-        rec = run_scenario(scn, out / f"{len(runs):03d}-{scn.id}", model, args.budget_ms, args.timeout_factor,
-                           args.hub_rt_priority, refine=not args.no_refine, torch_threads=args.torch_threads,
-                           planner_cpus=args.planner_cpus, overrides=overrides)
-        wd = rec["watchdog"] or {}
-        rec["planning_cycles"] = sum(n for k, n in wd.get("outcomes", {}).items() if k != "idle")
-        planning += rec["planning_cycles"]
-        runs.append(rec)
-        if rec["outcome"] != "completed" and rec["planning_cycles"] == 0:
-            print(f"lap-bench loop: {scn.id}: {rec['outcome']} ({rec['detail']}) without a planning cycle; stopping",
-                  flush=True)
-            break
+    # With --compare the two arms alternate run by run on the same scenario, so a host that slows
+    # down for a while (steal time on a shared machine) costs both alike.
+    runs: list[list[dict]] = [[] for _ in arms]
+    planning = [0 for _ in arms]
+    stop = False
+    while min(planning) < args.cycles and sum(map(len, runs)) < args.max_runs and not stop:
+        scn = scns[len(runs[0]) % len(scns)]
+        for arm, arm_overrides in enumerate(arms):
+            n = sum(map(len, runs))
+            arm_name = "AB"[arm] if len(arms) > 1 else ""
+            print(f"lap-bench loop: run {n + 1}{' ' + arm_name if arm_name else ''}: {scn.id} "
+                  f"({planning[arm]}/{args.cycles} planning cycles so far)", flush=True)
+            rec = run_scenario(scn, out / f"{n:03d}-{scn.id}{'-' + arm_name if arm_name else ''}", model, args.budget_ms, args.timeout_factor,
+                               args.hub_rt_priority, refine=not args.no_refine, torch_threads=args.torch_threads,
+                               planner_cpus=args.planner_cpus, overrides=arm_overrides)
+            wd = rec["watchdog"] or {}
+            rec["planning_cycles"] = sum(n for k, n in wd.get("outcomes", {}).items() if k != "idle")
+            planning[arm] += rec["planning_cycles"]
+            runs[arm].append(rec)
+            if rec["outcome"] != "completed" and rec["planning_cycles"] == 0:
+                print(f"lap-bench loop: {scn.id}: {rec['outcome']} ({rec['detail']}) without a planning cycle; stopping",
+                      flush=True)
+                stop = True
+                break
+    res = {"report_dir": str(out), "model": str(model), "budget_ms": args.budget_ms, "scenario": args.scenario,
+           "refine": not args.no_refine,
+           "lap_vehicle_torch_threads": args.torch_threads or 1,  # 1: the runtime's default
+           "planner_cpus": args.planner_cpus, "cpus": runs[0][0].get("cpus") if runs[0] else None,
+           "cycles_requested": args.cycles, "hub_rt_priority": args.hub_rt_priority,
+           **_figures(runs[0], args.budget_ms), "vehicle_config_overrides": overrides}
+    if len(arms) > 1:
+        res["compare"] = {"vehicle_config_overrides": arms[1], **_figures(runs[1], args.budget_ms)}
+    return res
+
+
+def _figures(runs: list[dict], budget_ms: float) -> dict:
+    """The summed figures of one arm's runs, and its targets."""
     errors = [e for r in runs for e in r["bus"].pop("period_errors_s")]
     status = [c for r in runs for c in r["bus"].pop("status_cycle_times_s")]
     wds = [r["watchdog"] for r in runs if r["watchdog"]]
+    planning = sum(r["planning_cycles"] for r in runs)
     res = {
-        "report_dir": str(out), "model": str(model), "budget_ms": args.budget_ms, "scenario": args.scenario,
-        "refine": not args.no_refine,
-        "lap_vehicle_torch_threads": args.torch_threads or 1,  # 1: the runtime's default
-        "planner_cpus": args.planner_cpus, "cpus": runs[0].get("cpus") if runs else None,
         "refine_skipped_cycles": sum((w.get("refine") or {}).get("skipped_late_cycles", 0) for w in wds),
         "refine_cost_probes": sum((w.get("refine") or {}).get("cost_probes", 0) for w in wds),
         "refine_abandoned_cycles": sum((w.get("refine") or {}).get("abandoned", 0) for w in wds),
-        "vehicle_config_overrides": overrides,
-        "runs": len(runs), "cycles_requested": args.cycles, "hub_rt_priority": args.hub_rt_priority,
+        "runs": len(runs),
         "cycles": sum(w["cycles"] for w in wds), "planning_cycles": planning,
         "deadline_misses": sum(w["deadline_misses"] for w in wds),
         # On time, but the plan was unusable (model error, or the smoother found no trajectory
@@ -217,24 +268,37 @@ def run(args) -> dict:
         "setpoint_jitter_ms": percentiles_ms(errors),
         "setpoint_frames": sum(r["bus"]["setpoint_frames"] for r in runs),
         "setpoint_late_ticks": sum(r["bus"]["late_ticks"] for r in runs),
+        "steal_ms": {cpu: round(sum((r.get("steal_ms") or {}).get(cpu, 0.0) for r in runs), 1)
+                     for cpu in sorted({c for r in runs for c in (r.get("steal_ms") or {})})},
         "per_run": [_run_row(r) for r in runs],
     }
-    res["targets"] = {f"0 deadline misses over >= 3000 planning cycles, budget {args.budget_ms:.0f} ms":
-                      res["deadline_misses"] == 0 and planning >= 3000 and args.budget_ms <= 60.0,
+    res["targets"] = {f"0 deadline misses over >= 3000 planning cycles, budget {budget_ms:.0f} ms":
+                      res["deadline_misses"] == 0 and planning >= 3000 and budget_ms <= 60.0,
                       "setpoint jitter p99 <= 2 ms": res["setpoint_jitter_ms"]["p99"] <= 2.0}
     return res
 
 
 def table(res: dict) -> str:
-    c, j = res["cycle_ms"], res["setpoint_jitter_ms"]
     lines = [f"lap-bench loop: {res['runs']} run(s) of {res['scenario']}, budget {res['budget_ms']:.0f} ms, "
-             f"report in {res['report_dir']}",
-             f"{'scenario':34s} {'outcome':10s} {'planning':>8s} {'misses':>6s} {'reject':>6s} {'wd p50':>7s} {'wd p99':>7s} {'wd max':>7s}"]
+             f"report in {res['report_dir']}"]
+    arms = [("", res)] + ([("B", res["compare"])] if "compare" in res else [])
+    for name, arm in arms:
+        if "compare" in res:
+            lines.append(f"arm {name or 'A'}: config overrides {arm.get('vehicle_config_overrides') or 'none'}")
+        lines += _arm_lines(arm)
+    return "\n".join(lines)
+
+
+def _arm_lines(res: dict) -> list[str]:
+    c, j = res["cycle_ms"], res["setpoint_jitter_ms"]
+    lines = [f"{'scenario':34s} {'outcome':10s} {'planning':>8s} {'misses':>6s} {'reject':>6s} {'wd p50':>7s} "
+             f"{'wd p99':>7s} {'wd max':>7s} {'steal ms':>9s}"]
     for r in res["per_run"]:
         w = {k: (r["watchdog_cycle_ms"] or {}).get(k, float("nan")) for k in ("p50_ms", "p99_ms", "max_ms")}
+        steal = max((r.get("steal_ms") or {}).values(), default=float("nan"))
         lines.append(f"{r['scenario']:34.34s} {r['outcome']:10s} {r['planning_cycles']:8d} {r['deadline_misses'] or 0:6d} "
                      f"{r.get('rejected_plans') or 0:6d} "
-                     f"{w['p50_ms']:7.2f} {w['p99_ms']:7.2f} {w['max_ms']:7.2f}")
+                     f"{w['p50_ms']:7.2f} {w['p99_ms']:7.2f} {w['max_ms']:7.2f} {steal:9.0f}")
     lines += [f"planning cycles {res['planning_cycles']} (of {res['cycles']} watchdog cycles), deadline misses "
               f"{res['deadline_misses']}, rejected plans {res.get('rejected_plans', 0)}, longest streak without a "
               f"fresh plan {res['longest_miss_streak']}"
@@ -243,8 +307,11 @@ def table(res: dict) -> str:
               f"max {c['max']:.2f} ms; watchdog max {res['cycle_max_ms_watchdog']:.2f} ms",
               f"setpoint jitter |dt - 20 ms| over {res['setpoint_frames']} PLANNER_COMMAND frames: p50 {j['p50']:.3f} ms, "
               f"p99 {j['p99']:.3f} ms, max {j['max']:.3f} ms; {res['setpoint_late_ticks']} gaps > 30 ms",
+              f"refinement: {res['refine_skipped_cycles']} cycles skipped it, {res.get('refine_abandoned_cycles', 0)} "
+              f"stopped it (stage guard), {res['refine_cost_probes']} probes; host steal time "
+              f"{res.get('steal_ms') or 'not recorded'} ms",
               "targets (issue 8): " + "; ".join(f"{k}: {'met' if v else 'not met'}" for k, v in res["targets"].items())]
-    return "\n".join(lines)
+    return lines
 
 
 def add_args(p) -> None:
@@ -262,6 +329,9 @@ def add_args(p) -> None:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="one more lap-vehicle config value for every run (repeatable; TOML value), e.g. "
                         "--set loop.refine_stage_guard=false --set runtime.gil_switch_interval_ms=0.25")
+    p.add_argument("--compare", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="a second arm with these config values on top of --set (repeatable): the two arms "
+                        "alternate run by run until each has --cycles planning cycles; JSON 'compare' holds B")
     p.add_argument("--report-dir", default=None, metavar="DIR", help="default reports/lap-bench/loop-<UTC time>")
     p.add_argument("--max-runs", type=int, default=200, help="stop after this many scenario runs in any case")
     p.add_argument("--timeout-factor", type=float, default=3.0, help="as lap-rig --timeout-factor")

@@ -63,15 +63,31 @@ def _placement(res: dict) -> str:
     return "not pinned to CPUs" + (" (`--planner-cpus none`)" if cpus == "not pinned" else " (before `--planner-cpus`)")
 
 
+def _refined(res: dict) -> str:
+    """Cycles that refined: planning cycles less those that only picked (skipped or stopped)."""
+    if not res.get("refine", True):
+        return "off"
+    if "refine_skipped_cycles" not in res:  # a file from before the figure existed
+        return "not recorded"
+    return str(res["planning_cycles"] - res["refine_skipped_cycles"] - res.get("refine_abandoned_cycles", 0))
+
+
+def _configuration(res: dict) -> str:
+    overrides = res.get("vehicle_config_overrides") or {}
+    given = ", ".join(f"`[{section}] {key} = {value}`" for section, values in overrides.items()
+                      for key, value in values.items())
+    return f"its default configuration{' but ' + given if given else ''}"
+
+
 def _loop(res: dict, path: Path) -> list[str]:
     c, j = res["cycle_ms"], res["setpoint_jitter_ms"]
     return [f"#### The runtime on the rig (`lap-bench loop`)", "", _provenance(res, path, threads=False) + ".", "",
-            "| planning cycles | deadline misses | cycle p50 ms | p99 ms | max ms | setpoint jitter p50 ms | p99 ms | max ms | late ticks |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-            f"| {res['planning_cycles']} | {res['deadline_misses']} | {c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.1f} | "
+            "| planning cycles | refined | deadline misses | cycle p50 ms | p99 ms | max ms | setpoint jitter p50 ms | p99 ms | max ms | late ticks |",
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            f"| {res['planning_cycles']} | {_refined(res)} | {res['deadline_misses']} | {c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.1f} | "
             f"{j['p50']:.3f} | {j['p99']:.3f} | {j['max']:.3f} | {res['setpoint_late_ticks']} |", "",
-            f"{res['runs']} run(s) of `{res['scenario']}`, budget {res['budget_ms']:.0f} ms; lap-vehicle with its "
-            f"default configuration ({res.get('lap_vehicle_torch_threads', 1)} torch thread), the hub, the ECU and "
+            f"{res['runs']} run(s) of `{res['scenario']}`, budget {res['budget_ms']:.0f} ms; lap-vehicle with "
+            f"{_configuration(res)} ({res.get('lap_vehicle_torch_threads', 1)} torch thread), the hub, the ECU and "
             f"the world simulator all on these cores, {_placement(res)}; "
             f"the hub {'under SCHED_FIFO ' + str(res['hub_rt_priority']) if res.get('hub_rt_priority') else 'at normal priority'}. "
             f"Rejected plans (on time, but not usable: {res.get('rejected_plans', 'not recorded')}) are not deadline misses.", ""] + _targets(res) + [""]
