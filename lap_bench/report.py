@@ -74,20 +74,41 @@ def _refined(res: dict) -> str:
 
 def _configuration(res: dict) -> str:
     overrides = res.get("vehicle_config_overrides") or {}
-    given = ", ".join(f"`[{section}] {key} = {value}`" for section, values in overrides.items()
+    def literal(value) -> str:
+        return "true" if value is True else "false" if value is False else json.dumps(value)
+
+    given = ", ".join(f"`[{section}] {key} = {literal(value)}`" for section, values in overrides.items()
                       for key, value in values.items())
     return f"its default configuration{' but ' + given if given else ''}"
 
 
-def _loop(res: dict, path: Path) -> list[str]:
+def _steal(res: dict) -> str:
+    steal = res.get("steal_ms")
+    if not steal:
+        return "not recorded"
+    wall_s = sum(r.get("wall_s") or 0.0 for r in res["per_run"])
+    return ", ".join(f"{cpu} {ms / 1e3:.1f} s ({100 * ms / 1e3 / wall_s:.1f} %)" if wall_s else f"{cpu} {ms / 1e3:.1f} s"
+                     for cpu, ms in steal.items())
+
+
+def _loop_row(name: str, res: dict) -> str:
     c, j = res["cycle_ms"], res["setpoint_jitter_ms"]
+    return (f"| {name} | {res['planning_cycles']} | {_refined(res)} | {res['deadline_misses']} | {c['p50']:.1f} | {c['p99']:.1f} | "
+            f"{c['max']:.1f} | {j['p50']:.3f} | {j['p99']:.3f} | {j['max']:.3f} | {res['setpoint_late_ticks']} | {_steal(res)} |")
+
+
+def _loop(res: dict, path: Path) -> list[str]:
+    arms = [("A" if "compare" in res else "", res)] + ([("B", res["compare"])] if "compare" in res else [])
+    compared = ""
+    if "compare" in res:
+        compared = (f" Two arms alternate run by run on the same scenarios: A, lap-vehicle with {_configuration(res)}; "
+                    f"B, with {_configuration(res['compare'])}.")
     return [f"#### The runtime on the rig (`lap-bench loop`)", "", _provenance(res, path, threads=False) + ".", "",
-            "| planning cycles | refined | deadline misses | cycle p50 ms | p99 ms | max ms | setpoint jitter p50 ms | p99 ms | max ms | late ticks |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-            f"| {res['planning_cycles']} | {_refined(res)} | {res['deadline_misses']} | {c['p50']:.1f} | {c['p99']:.1f} | {c['max']:.1f} | "
-            f"{j['p50']:.3f} | {j['p99']:.3f} | {j['max']:.3f} | {res['setpoint_late_ticks']} |", "",
-            f"{res['runs']} run(s) of `{res['scenario']}`, budget {res['budget_ms']:.0f} ms; lap-vehicle with "
-            f"{_configuration(res)} ({res.get('lap_vehicle_torch_threads', 1)} torch thread), the hub, the ECU and "
+            "| arm | planning cycles | refined | deadline misses | cycle p50 ms | p99 ms | max ms | setpoint jitter p50 ms | p99 ms | max ms | late ticks | host steal time |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"] + [_loop_row(n, a) for n, a in arms] + ["",
+            f"{res['runs']} run(s) of `{res['scenario']}`{' per arm' if compared else ''}, budget {res['budget_ms']:.0f} ms."
+            f"{compared or ' lap-vehicle with ' + _configuration(res) + '.'} lap-vehicle ran "
+            f"{res.get('lap_vehicle_torch_threads', 1)} torch thread; the hub, the ECU and "
             f"the world simulator all on these cores, {_placement(res)}; "
             f"the hub {'under SCHED_FIFO ' + str(res['hub_rt_priority']) if res.get('hub_rt_priority') else 'at normal priority'}. "
             f"Rejected plans (on time, but not usable: {res.get('rejected_plans', 'not recorded')}) are not deadline misses.", ""] + _targets(res) + [""]
