@@ -245,14 +245,18 @@ def keep_on_road(xy: np.ndarray, drivable: DrivableIndex, ego_xy, ego_heading: f
     points = ego_to_map(xy, ego_xy, ego_heading).reshape(-1, 2)
     shift = np.zeros_like(points)
     reach = EGO_WIDTH / 2 + ROAD_MARGIN  # [m] from the centre of the ego to what must stay inside
+    todo = np.arange(len(points))
     for _ in range(2):  # a second pass settles points whose nearest lane changed with the first
-        moved = points + shift
+        moved = points[todo] + shift[todo]
         _, normal, _ = drivable.lateral_outside(moved)
         # both edges in one query: each is offset from `moved`, not from the shifted points
         out, _, _ = drivable.lateral_outside(np.concatenate([moved + reach * normal, moved - reach * normal]))
         out = np.maximum(out, 0.0).reshape(2, -1)
-        shift -= out[0][:, None] * normal  # the left edge out: move right
-        shift += out[1][:, None] * normal  # the right edge out: move left
+        shift[todo] -= out[0][:, None] * normal  # the left edge out: move right
+        shift[todo] += out[1][:, None] * normal  # the right edge out: move left
+        # A point the first pass left where it was meets the same lane again in the second, so
+        # only the moved ones can change there (in most cycles none is moved).
+        todo = todo[np.any(shift[todo] != 0.0, axis=1)]
     shift = shift.reshape(k, steps, 2)
     # Smooth along time (a 0.7 s moving average) and ramp in from the ego's current position.
     width = 7
