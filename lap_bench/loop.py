@@ -79,19 +79,27 @@ def _config_file(run_dir: Path, budget_ms: float, refine: bool = True, torch_thr
     sections: dict[str, dict] = {"loop": {"budget_ms": float(budget_ms), "refine": bool(refine)}}
     if torch_threads is not None:  # otherwise the runtime's default (default_config.toml)
         sections["runtime"] = {"torch_threads": int(torch_threads)}
-    for section, values in (overrides or {}).items():
-        sections.setdefault(section, {}).update(values)
-
-    def literal(value) -> str:
-        return "true" if value is True else "false" if value is False else json.dumps(value)
-
+    sections = _merge(sections, overrides or {})
     text = "# written by lap-bench loop\n" + "".join(
-        f"[{section}]\n" + "".join(f"{key} = {literal(v)}\n" for key, v in values.items())
+        f"[{section}]\n" + "".join(f"{key} = {toml_literal(v)}\n" for key, v in values.items())
         for section, values in sections.items())
     path = run_dir / "lap-vehicle.toml"
     path.write_text(text)
     load_config(path)  # an unknown key or a wrong type fails here, naming the field
     return path
+
+
+def toml_literal(value) -> str:
+    """A config value as TOML writes it (true, 0.25, "text")."""
+    return "true" if value is True else "false" if value is False else json.dumps(value)
+
+
+def _merge(base: dict, more: dict) -> dict:
+    """{section: {key: value}} of `base` with `more`'s values over it (neither is changed)."""
+    out = {section: dict(values) for section, values in base.items()}
+    for section, values in more.items():
+        out.setdefault(section, {}).update(values)
+    return out
 
 
 def cpu_steal_s(stat_text: str | None = None) -> dict[str, float]:
@@ -112,6 +120,12 @@ def cpu_steal_s(stat_text: str | None = None) -> dict[str, float]:
     return out
 
 
+def steal_since(before: dict[str, float]) -> dict[str, float]:
+    """{cpu name: seconds} of steal time since `before` (a cpu_steal_s() reading)."""
+    now = cpu_steal_s()
+    return {cpu: now[cpu] - t for cpu, t in before.items() if cpu in now}
+
+
 def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_factor: float,
                  hub_rt_priority: int = 0, refine: bool = True, torch_threads: int | None = None,
                  planner_cpus: str = "auto", overrides: dict[str, dict] | None = None) -> dict:
@@ -128,9 +142,7 @@ def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_fact
     report = run_dir / "watchdog" / "report.json"
     record["watchdog"] = json.loads(report.read_text()) if report.is_file() else None
     record["bus"] = bus_figures(run_dir / "bus.log")
-    steal_after = cpu_steal_s()
-    record["steal_ms"] = {cpu: round((steal_after[cpu] - t) * 1e3, 1) for cpu, t in steal_before.items()
-                          if cpu in steal_after}
+    record["steal_ms"] = {cpu: round(s * 1e3, 1) for cpu, s in steal_since(steal_before).items()}
     return record
 
 
@@ -175,13 +187,6 @@ def _run_row(r: dict) -> dict:
             "miss_causes": wd.get("miss_causes", {}), "outcomes": wd.get("outcomes"),
             "watchdog_cycle_ms": stages.get("cycle"), "watchdog_inference_ms": stages.get("inference"),
             "watchdog_inference_cpu_ms": stages.get("inference_cpu"), "steal_ms": r.get("steal_ms"), "bus": r["bus"]}
-
-
-def _merge(base: dict, more: dict) -> dict:
-    out = {section: dict(values) for section, values in base.items()}
-    for section, values in more.items():
-        out.setdefault(section, {}).update(values)
-    return out
 
 
 def run(args) -> dict:

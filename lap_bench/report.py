@@ -73,11 +73,10 @@ def _refined(res: dict) -> str:
 
 
 def _configuration(res: dict) -> str:
-    overrides = res.get("vehicle_config_overrides") or {}
-    def literal(value) -> str:
-        return "true" if value is True else "false" if value is False else json.dumps(value)
+    from .loop import toml_literal
 
-    given = ", ".join(f"`[{section}] {key} = {literal(value)}`" for section, values in overrides.items()
+    overrides = res.get("vehicle_config_overrides") or {}
+    given = ", ".join(f"`[{section}] {key} = {toml_literal(value)}`" for section, values in overrides.items()
                       for key, value in values.items())
     return f"its default configuration{' but ' + given if given else ''}"
 

@@ -281,17 +281,19 @@ class PlanningLoop:
         cfg, costs = self.config, self.stage_costs[stage]
         if len(costs) < cfg.refine_cost_samples:
             return True
-        after = self.pick_reserve()
-        if stage == REFINE_STAGES[-1] and len(self.smooth_costs) >= cfg.refine_cost_samples:
-            after = cfg.refine_reserve_margin * max(self.smooth_costs)
+        after = self._learned(self.smooth_costs, self.pick_reserve()) if stage == REFINE_STAGES[-1] \
+            else self.pick_reserve()
         return self.clock.now() - cycle_start + cfg.refine_reserve_margin * max(costs) + after <= cfg.budget_s
 
     def pick_reserve(self) -> float:
         """[s] the budget a cycle keeps to pick a proposal and smooth it (LoopConfig.pick_reserve_s)."""
+        return self._learned(self.pick_costs, self.config.pick_reserve_s)
+
+    def _learned(self, costs: deque, fallback: float) -> float:
+        """[s] refine_reserve_margin x the longest of `costs` once refine_cost_samples are on
+        record; `fallback` before that."""
         cfg = self.config
-        if len(self.pick_costs) < cfg.refine_cost_samples:
-            return cfg.pick_reserve_s
-        return cfg.refine_reserve_margin * max(self.pick_costs)
+        return cfg.refine_reserve_margin * max(costs) if len(costs) >= cfg.refine_cost_samples else fallback
 
     def _probe_refinement(self, cycle_start: float, smoothing_s: float) -> None:
         """Time the refinement this cycle skipped, after its plan went out, if the time to the next

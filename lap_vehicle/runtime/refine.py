@@ -505,7 +505,7 @@ def refine_stages(proposals: np.ndarray, agents: list[AgentHistory], drivable: D
     """`refine`, one stage at a time: a generator that yields the name of each stage of
     REFINE_STAGES before running it and returns the RefinedChoice (StopIteration.value). The
     planning loop times each stage and stops (closes the generator) before one that would not
-    leave it time to fall back to picking a proposal (PlanningLoop._refine_in_budget); every
+    leave it time to fall back to picking a proposal (PlanningLoop._run_stages); every
     other caller runs it to the end through `refine`. No clock in here: where it stops is the
     caller's decision."""
     yield "candidates"

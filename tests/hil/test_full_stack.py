@@ -292,7 +292,7 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
     until 2026-12-16: python-can's socketcand client parsed every flood frame before filtering,
     and under CPU load the planner's inputs went stale; lap_vehicle/bus/socketcand_client.py
     filters before parsing, as kernel filters do on SocketCAN.)"""
-    from lap_bench.loop import cpu_steal_s
+    from lap_bench.loop import cpu_steal_s, steal_since
 
     rate = 500_000 / 114.0  # [frames/s] 8-byte standard frames at the DBC's Baudrate (see test_bus_faults)
     scn, path = _scenario("curvy_road", tmp_path)
@@ -306,8 +306,7 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
     assert r.counts.ecu["unknown"] == frames
     _engaged_throughout(r.log, _scenario_end(r.log))
     watchdog = json.loads((tmp_path / "watchdog" / "report.json").read_text())
-    steal_after = cpu_steal_s()
-    stolen = max((steal_after[cpu] - t for cpu, t in steal_before.items() if cpu in steal_after), default=0.0)
+    stolen = max(steal_since(steal_before).values(), default=0.0)
     if watchdog["deadline_misses"] and stolen > HOST_STEAL_VOIDS_TIMING_S:
         # On a shared virtual machine the hypervisor can take the CPU from the planning thread;
         # what that costs is the host's, not the runtime's (docs/performance.md, 2026-12-19).
