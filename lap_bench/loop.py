@@ -178,6 +178,15 @@ def _sum_causes(watchdogs: list[dict]) -> dict[str, int]:
     return total
 
 
+def _sum_attribution(watchdogs: list[dict]) -> dict[str, int]:
+    """The watchdogs' overrun attribution summed: waited for a core / computed too long / unknown."""
+    total = {"waited": 0, "work": 0, "unknown": 0}
+    for w in watchdogs:
+        for kind, n in (w.get("overrun_attribution") or {}).items():
+            total[kind] = total.get(kind, 0) + n
+    return total
+
+
 def _run_row(r: dict) -> dict:
     wd = r["watchdog"] or {}
     stages = wd.get("stages", {})
@@ -186,7 +195,8 @@ def _run_row(r: dict) -> dict:
             "deadline_misses": wd.get("deadline_misses"), "rejected_plans": wd.get("rejected_plans", 0),
             "miss_causes": wd.get("miss_causes", {}), "outcomes": wd.get("outcomes"),
             "watchdog_cycle_ms": stages.get("cycle"), "watchdog_inference_ms": stages.get("inference"),
-            "watchdog_inference_cpu_ms": stages.get("inference_cpu"), "steal_ms": r.get("steal_ms"), "bus": r["bus"]}
+            "watchdog_inference_cpu_ms": stages.get("inference_cpu"), "steal_ms": r.get("steal_ms"),
+            "overrun_attribution": wd.get("overrun_attribution"), "overruns": wd.get("overruns", []), "bus": r["bus"]}
 
 
 def run(args) -> dict:
@@ -267,6 +277,7 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         # within the limits): not a timing figure, but a cycle without a fresh plan all the same.
         "rejected_plans": sum(w.get("rejected_plans", 0) for w in wds),
         "miss_causes": _sum_causes(wds),
+        "overrun_attribution": _sum_attribution(wds),
         "longest_miss_streak": max((w["longest_miss_streak"] for w in wds), default=0),
         "cycle_ms": percentiles_ms(status),
         "cycle_max_ms_watchdog": max((w["stages"]["cycle"]["max_ms"] for w in wds), default=float("nan")),
@@ -308,6 +319,7 @@ def _arm_lines(res: dict) -> list[str]:
               f"{res['deadline_misses']}, rejected plans {res.get('rejected_plans', 0)}, longest streak without a "
               f"fresh plan {res['longest_miss_streak']}"
               + (f"; causes: {'; '.join(f'{k}: {v}' for k, v in res['miss_causes'].items())}" if res.get('miss_causes') else ""),
+              "deadline misses by the planning thread's CPU time: " + _attribution_text(res.get("overrun_attribution")),
               f"planning-cycle time (PLANNER_STATUS, inputs valid, n={c['n']}): p50 {c['p50']:.2f} ms, p99 {c['p99']:.2f} ms, "
               f"max {c['max']:.2f} ms; watchdog max {res['cycle_max_ms_watchdog']:.2f} ms",
               f"setpoint jitter |dt - 20 ms| over {res['setpoint_frames']} PLANNER_COMMAND frames: p50 {j['p50']:.3f} ms, "
@@ -317,6 +329,14 @@ def _arm_lines(res: dict) -> list[str]:
               f"{res.get('steal_ms') or 'not recorded'} ms",
               "targets (issue 8): " + "; ".join(f"{k}: {'met' if v else 'not met'}" for k, v in res["targets"].items())]
     return lines
+
+
+def _attribution_text(attribution: dict | None) -> str:
+    if not attribution:
+        return "not recorded"
+    return (f"{attribution.get('waited', 0)} waited for a core (its work fit the budget), "
+            f"{attribution.get('work', 0)} computed for longer than the budget"
+            + (f", {attribution['unknown']} unknown" if attribution.get("unknown") else ""))
 
 
 def add_args(p) -> None:

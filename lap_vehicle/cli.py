@@ -166,8 +166,15 @@ def _components(config: dict, clock, bus, plan, map_context):
                    refine_stage_guard=loop_cfg["refine_stage_guard"], pick_reserve_s=loop_cfg["pick_reserve_ms"] / 1e3,
                    stitch=loop_cfg["stitch"]),
         tracker=MultiObjectTracker(TrackerConfig(**tracker_cfg)),
-        smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])))
+        smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])),
+        # On simulated time (--lockstep) a cycle's CPU time against its simulated duration means
+        # nothing: no reading, so the watchdog attributes no miss ("unknown").
+        cpu_clock=_no_cpu_reading if isinstance(clock, FakeClock) else time.thread_time)
     return inputs, stream, watchdog, loop
+
+
+def _no_cpu_reading() -> float:
+    return float("nan")
 
 
 def _receive_counters(bus) -> dict:

@@ -135,8 +135,13 @@ class PlanningLoop:
                  stream: SetpointStream, watchdog: LatencyWatchdog, config: LoopConfig | None = None,
                  tracker: MultiObjectTracker | None = None,
                  smoother: TrajectorySmoother | None = None,
-                 features: Callable[[SceneSnapshot], dict] | None = None):
+                 features: Callable[[SceneSnapshot], dict] | None = None,
+                 cpu_clock: Callable[[], float] = time.thread_time):
         self.clock = clock
+        # [s] the planning thread's own CPU time: a cycle's wall time minus it is the time the
+        # thread waited for a core (preempted, or the hypervisor ran something else). Injectable
+        # so the attribution is tested deterministically.
+        self.cpu_clock = cpu_clock
         self.inputs = inputs
         self.planner = planner
         self.map = map_context
@@ -163,6 +168,7 @@ class PlanningLoop:
         self.smooth_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] a refined plan's smoothing
         self.refine_abandoned = 0  # refinements stopped by the stage guard; those cycles picked
         self._pick_s = 0.0  # [s] this cycle's pick, when it picked
+        self._cycle_refine: dict[str, float] = {}  # [s] this cycle's refinement stages, for its record
         self.signal_cycles = 0  # cycles that had at least one fresh SIGNAL_STATE
         self.stitched = 0  # plans started from the commanded state (config.stitch)
         self.stitch_fallbacks = 0  # plans started from the measured state: it was too far from the command
@@ -235,7 +241,8 @@ class PlanningLoop:
                                        static_objects=snapshot.static_objects, route=self.route, signals=signals)
         cfg = self.config
         if cfg.refine and in_time:
-            choice = self._run_stages(stages_now(), cycle_start if cfg.refine_stage_guard else None)
+            choice = self._run_stages(stages_now(), cycle_start if cfg.refine_stage_guard else None,
+                                      self._cycle_refine)
             if choice is not None:
                 self.last_refined = choice
                 return choice.candidates[choice.index], True
@@ -252,11 +259,12 @@ class PlanningLoop:
         self._pick_s = self.clock.now() - t
         return proposals[choice.index, :, :2], False
 
-    def _run_stages(self, stages, cycle_start: float | None) -> RefinedChoice | None:
-        """Run a refinement (refine_stages) stage by stage, recording each stage's cost. With
-        `cycle_start`, stop before a stage that may not leave the budget's pick reserve (the
-        stage guard) and return None."""
+    def _run_stages(self, stages, cycle_start: float | None, spent: dict | None = None) -> RefinedChoice | None:
+        """Run a refinement (refine_stages) stage by stage, recording each stage's cost (also into
+        `spent`, by stage name, when given). With `cycle_start`, stop before a stage that may not
+        leave the budget's pick reserve (the stage guard) and return None."""
         clock = self.clock
+        spent = {} if spent is None else spent
         try:
             stage = next(stages)
             while True:
@@ -266,9 +274,11 @@ class PlanningLoop:
                 try:
                     following = next(stages)
                 except StopIteration as done:
-                    self.stage_costs[stage].append(clock.now() - t)
+                    spent[stage] = clock.now() - t
+                    self.stage_costs[stage].append(spent[stage])
                     return done.value
-                self.stage_costs[stage].append(clock.now() - t)
+                spent[stage] = clock.now() - t
+                self.stage_costs[stage].append(spent[stage])
                 stage = following
         finally:
             stages.close()
@@ -369,6 +379,8 @@ class PlanningLoop:
     def step(self) -> CycleRecord:
         clock = self.clock
         start = clock.now()
+        self._cycle_cpu_start = self.cpu_clock()
+        self._cycle_refine = {}
         stages: dict[str, float] = {}
         ages = [self.inputs.age(name) for name in REQUIRED_INPUTS]
         stages["input_age"] = max(a for a in ages) if all(math.isfinite(a) for a in ages) else float("nan")
@@ -392,7 +404,7 @@ class PlanningLoop:
         feats = self.features(snapshot)
         stages["features"] = clock.now() - t
         t = clock.now()
-        cpu = time.thread_time()
+        cpu = self.cpu_clock()
         try:
             proposals = np.asarray(self.planner(feats), dtype=float)
             valid_output = proposals.ndim == 3 and proposals.shape[-1] >= 2 and np.all(np.isfinite(proposals))
@@ -402,13 +414,16 @@ class PlanningLoop:
         # The planning thread's own CPU time in it, on any clock: wall minus this is the time it
         # waited for a core (preempted), and this against `lap-bench latency` is what sharing
         # the core's caches with other work cost.
-        stages["inference_cpu"] = time.thread_time() - cpu
+        stages["inference_cpu"] = self.cpu_clock() - cpu
         smoothed, status = None, SmoothStatus.INVALID_PLAN
         if valid_output:
             t = clock.now()
             plan_start = self._plan_start(start, vehicle)
             chosen, refined = self._choose(proposals, snapshot, plan_start, start)
             stages["selection"] = clock.now() - t
+            # The refinement's share of the selection, stage by stage (a miss's record says which
+            # stage ran long; a stage the guard stopped before is absent).
+            stages.update({f"refine_{name}": cost for name, cost in self._cycle_refine.items()})
             t = clock.now()
             plan = np.concatenate([np.zeros((1, 2)), chosen], axis=0)
             status, smoothed = self.smoother.smooth(plan, PLAN_DT, plan_start)
@@ -461,7 +476,7 @@ class PlanningLoop:
         age = stages.get("input_age", float("nan"))
         record = CycleRecord(index=self.index, start=start, stages=stages, total=end - start,
                              missed=bool(cause), end_to_end_age=age + (end - start), outcome=outcome,
-                             cause=cause)
+                             cause=cause, cpu=self.cpu_clock() - self._cycle_cpu_start)
         self.watchdog.record(record)
         self.index += 1
         return record

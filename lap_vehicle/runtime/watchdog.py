@@ -12,7 +12,18 @@ what the loop's safe-stop rule sees.
 
 - `report.json`: {"cycles", "deadline_misses", "rejected_plans", "miss_causes": {CAUSE: n},
   "longest_miss_streak", "budget_ms",
-  "stages": {NAME: {"p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms", "mean_ms"}}, ...}
+  "stages": {NAME: {"p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms", "mean_ms"}},
+  "overruns": [{"index", "total_ms", "cpu_ms", "waited_ms", "stages_ms": {NAME: ms}, "outcome"}],
+  "overrun_attribution": {"waited": n, "work": n, "unknown": n}, ...}
+  Each deadline miss is kept whole (the first MAX_OVERRUN_RECORDS of them), so a miss can be
+  attributed: the planning thread's own CPU time in the cycle (`cpu_ms`) against its wall time.
+  *waited*: the thread's work fit the budget (cpu <= budget) and the overrun was time it waited for
+  a core (another task ran, or the hypervisor did: with CONFIG_PARAVIRT_TIME_ACCOUNTING, as on
+  this project's VMs, steal is not counted as the thread's CPU time). *work*: the thread itself
+  computed for longer than the budget (a long stage, or a slow one: shared caches and the host's
+  clock speed still show here). *unknown*: no CPU clock. The CPU time is the planning thread's
+  alone, so the split holds for `torch_threads = 1` (the default): with more intra-op threads
+  their work is not in it and a miss reads as *waited*.
 - `report.html` with two PNGs (matplotlib): a histogram of cycle time and a timeline of cycle
   time against the budget.
 
@@ -32,6 +43,9 @@ from pathlib import Path
 import numpy as np
 
 STAGES = ("input_age", "tracking", "features", "inference", "inference_cpu", "selection", "smoothing", "transmit")
+# Deadline misses kept in full in the report; at 10 Hz the first 200 are 20 s of missing, and a
+# loop that misses more than that has a problem the first ones already show.
+MAX_OVERRUN_RECORDS = 200
 
 
 @dataclass
@@ -44,6 +58,7 @@ class CycleRecord:
     end_to_end_age: float = float("nan")  # [s] oldest input age when the plan went out
     outcome: str = "planned"  # planned / reused / safe_stop / idle
     cause: str = ""  # why it missed: MISS_OVERRUN, MISS_MODEL_ERROR or "smoother <status>: <limits>"
+    cpu: float = float("nan")  # [s] the planning thread's own CPU time in the cycle (nan: not measured)
 
 
 MISS_OVERRUN = "overrun"  # the cycle took longer than the budget: a deadline miss
@@ -89,9 +104,11 @@ class LatencyWatchdog:
 
     def summary(self) -> dict:
         totals = np.array([r.total for r in self.records])
+        # The fixed stages first, then any a loop adds (the refinement's, refine_<stage>).
+        extra = sorted({name for r in self.records for name in r.stages} - set(STAGES))
         stages = {name: _percentiles(np.array([r.stages[name] for r in self.records
                                                if name in r.stages and math.isfinite(r.stages[name])]))
-                  for name in STAGES}
+                  for name in (*STAGES, *extra)}
         stages["cycle"] = _percentiles(totals)
         ages = np.array([r.end_to_end_age for r in self.records if math.isfinite(r.end_to_end_age)])
         outcomes: dict[str, int] = {}
@@ -101,7 +118,24 @@ class LatencyWatchdog:
                 "rejected_plans": self.rejected_plans, "miss_causes": dict(self.miss_causes),
                 "longest_miss_streak": self.longest_miss_streak,
                 "budget_ms": self.budget_s * 1e3, "stages": stages,
-                "end_to_end_age": _percentiles(ages), "outcomes": outcomes}
+                "end_to_end_age": _percentiles(ages), "outcomes": outcomes, **self._overruns()}
+
+    def _overruns(self) -> dict:
+        """Every deadline miss as its record (the first MAX_OVERRUN_RECORDS), and how many
+        waited for a core against how many computed for longer than the budget (module docstring)."""
+        attribution = {"waited": 0, "work": 0, "unknown": 0}
+        kept = []
+        for r in self.records:
+            if not r.missed or (r.cause or MISS_OVERRUN) != MISS_OVERRUN:
+                continue
+            kind = "unknown" if not math.isfinite(r.cpu) else "waited" if r.cpu <= self.budget_s else "work"
+            attribution[kind] += 1
+            if len(kept) < MAX_OVERRUN_RECORDS:
+                kept.append({"index": r.index, "total_ms": r.total * 1e3, "cpu_ms": r.cpu * 1e3,
+                             "waited_ms": (r.total - r.cpu) * 1e3, "attribution": kind,
+                             "stages_ms": {k: v * 1e3 for k, v in r.stages.items() if k != "input_age"},
+                             "outcome": r.outcome})
+        return {"overruns": kept, "overrun_attribution": attribution}
 
     def console_line(self) -> str:
         if not self.records:
@@ -173,6 +207,11 @@ class LatencyWatchdog:
         outcomes = ", ".join(f"{k}: {v}" for k, v in summary["outcomes"].items())
         causes = "; ".join(f"{html.escape(k)}: {v}" for k, v in summary.get("miss_causes", {}).items())
         causes = f" Causes of cycles without a fresh plan: {causes}." if causes else ""
+        split = summary.get("overrun_attribution", {})
+        if summary["deadline_misses"]:
+            causes += (f" Deadline misses by the planning thread's CPU time: {split.get('waited', 0)} waited for a "
+                       f"core (their work fit the budget), {split.get('work', 0)} computed for longer than the budget, "
+                       f"{split.get('unknown', 0)} unknown; each is in report.json's overruns.")
         mode = ""
         if summary.get("mode") == "lock-step":
             wi, wc = summary.get("wall_inference", {}), summary.get("wall_cycle", {})

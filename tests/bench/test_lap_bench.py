@@ -222,3 +222,15 @@ def test_steal_time_is_read_per_cpu_from_proc_stat():
     hz = os.sysconf("SC_CLK_TCK")
     assert cpu_steal_s(stat) == {"cpu0": 10 / hz, "cpu1": 20 / hz}  # the total line is not a CPU
     assert set(cpu_steal_s()) >= {"cpu0"}  # this machine's own, as lap-bench loop reads it
+
+
+def test_loop_sums_each_runs_overrun_attribution_and_says_it():
+    from lap_bench.loop import _attribution_text, _sum_attribution
+
+    watchdogs = [{"overrun_attribution": {"waited": 2, "work": 1, "unknown": 0}},
+                 {"overrun_attribution": {"waited": 0, "work": 3, "unknown": 1}},
+                 {}]  # a watchdog from before the attribution
+    total = _sum_attribution(watchdogs)
+    assert total == {"waited": 2, "work": 4, "unknown": 1}
+    assert _attribution_text(total).startswith("2 waited for a core") and "1 unknown" in _attribution_text(total)
+    assert _attribution_text(None) == "not recorded"

@@ -1,4 +1,6 @@
 """The planning loop in lock-step with a fake clock: miss → reuse → safe stop → recovery."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -44,7 +46,8 @@ def _straight_lane():
 class Rig:
     """Feeds the input cache with valid frames at the fake time, as the ECU and sensor would."""
 
-    def __init__(self, planner_slow=(), nan_on=(), config=None, object_timeout_s=None, map_context=None):
+    def __init__(self, planner_slow=(), nan_on=(), config=None, object_timeout_s=None, map_context=None,
+                 cpu_clock=None):
         self.clock = FakeClock()
         self.encoder = Encoder()
         timeouts = {"OBJECT_LIST_HEADER": object_timeout_s} if object_timeout_s else None
@@ -54,7 +57,8 @@ class Rig:
         self.planner = SleepyPlanner(self.clock, planner_slow, nan_on=nan_on)
         self.loop = PlanningLoop(self.clock, self.inputs, self.planner,
                                  map_context or MapContext(lanes=[_straight_lane()], route_lane_ids=[1]),
-                                 self.stream, self.watchdog, config or LoopConfig())
+                                 self.stream, self.watchdog, config or LoopConfig(),
+                                 **({"cpu_clock": cpu_clock} if cpu_clock else {}))
         self.x = 0.0
         self.feed_vehicle = True
         self.feed_objects = True
@@ -128,6 +132,38 @@ def test_reused_plan_is_time_shifted():
     assert record.outcome == "reused"
     assert rig.loop.trajectory.start_time == first_plan_start  # same plan, sampled later
     assert rig.stream.status.plan_reused
+
+
+def test_each_deadline_miss_is_kept_with_its_stages_and_attributed_by_the_threads_cpu_time(tmp_path):
+    """Two cycles with an 80 ms inference overrun the 60 ms budget. In one the planning thread
+    computed for all 80 ms (work); in the other it computed for 5 ms and waited for a core for the
+    rest (waited). The report keeps both misses whole, with the refinement's stages of a refined
+    cycle beside the others; a cycle without a CPU clock reading is unknown."""
+    import json
+
+    cpu = {"s": 0.0}  # [s] the planning thread's CPU time, on the test's own clock
+    rig = Rig(planner_slow=[2, 4], cpu_clock=lambda: cpu["s"])
+    planner, cpu_per_call = rig.planner, {2: 0.080, 4: 0.005}
+
+    def planner_using_cpu(features):
+        cpu["s"] += cpu_per_call.get(planner.calls, 0.001)
+        return planner(features)
+
+    rig.loop.planner = planner_using_cpu
+    records = [rig.cycle()[0] for _ in range(6)]
+    assert [r.missed for r in records] == [False, False, True, False, True, False]
+    assert records[2].cpu == pytest.approx(0.080) and records[4].cpu == pytest.approx(0.005)
+    assert {f"refine_{stage}" for stage in ("candidates", "agents", "road", "score")} <= set(records[0].stages)
+    report = json.loads(rig.watchdog.write_report(tmp_path).read_text())
+    assert report["overrun_attribution"] == {"waited": 1, "work": 1, "unknown": 0}
+    work, waited = report["overruns"]
+    assert (work["index"], work["attribution"], waited["index"], waited["attribution"]) == (2, "work", 4, "waited")
+    assert waited["cpu_ms"] == pytest.approx(5.0) and waited["waited_ms"] == pytest.approx(waited["total_ms"] - 5.0)
+    assert work["stages_ms"]["inference"] == pytest.approx(80.0) and "input_age" not in work["stages_ms"]
+    assert {"p50_ms", "max_ms"} <= set(report["stages"]["refine_candidates"])  # the loop's own stages too
+    rig.watchdog.record(replace(records[2], index=6))  # a record from a loop without a CPU clock
+    rig.watchdog.records[-1].cpu = float("nan")
+    assert rig.watchdog.summary()["overrun_attribution"] == {"waited": 1, "work": 1, "unknown": 1}
 
 
 def test_invalid_model_output_is_never_executed():
