@@ -6,6 +6,7 @@
     lap-model train-all     --config small --data data/ --out checkpoints/small   (all three + export)
     lap-model export        --ckpt checkpoints/small --artifacts model/artifacts
     lap-model unpack        --out checkpoints/unpacked   (checkpoints from the shipped artifacts)
+    lap-model whiten-vae    --ckpt checkpoints/v6/vae --data data/ --out checkpoints/v6w/vae
     lap-model results       --set test60 --val-data data/val4k   (model/RESULTS.md)
 
 Stages resume from <out>/<stage>.ckpt when it exists. Under `torchrun --nproc_per_node N` the
@@ -249,8 +250,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ckpt", required=True, help="directory with lap.pt, vae.pt (and teacher.pt)")
     p.add_argument("--val-data", required=True, help="validation shards")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p = sub.add_parser("whiten-vae", help="DIR/vae.pt with unit-variance latent dimensions (same reconstructions), "
+                                          "for a LAP trained on its latents")
+    p.add_argument("--ckpt", required=True, help="directory with vae.pt")
+    p.add_argument("--data", required=True, help="training shards (the statistics)")
+    p.add_argument("--out", required=True, help="directory to write vae.pt into")
     sub.add_parser("results", help="model/RESULTS.md from a real closed-loop run (lap-model results --help)")
     args = ap.parse_args(argv)
+
+    if args.cmd == "whiten-vae":
+        from .train import whiten_vae
+
+        try:
+            stats = whiten_vae(Path(args.ckpt), Path(args.data), Path(args.out))
+        except (ValueError, FileNotFoundError) as exc:
+            raise SystemExit(f"lap-model whiten-vae: {exc}") from exc
+        print("latent std per dimension before: " + " ".join(f"{v:.3f}" for v in stats["std_before"]))
+        print("after (other training batches): " + " ".join(f"{v:.3f}" for v in stats["std_after"]))
+        print(f"wrote {Path(args.out) / 'vae.pt'}")
+        return 0
 
     if args.cmd == "validate":
         import torch

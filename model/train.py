@@ -323,6 +323,36 @@ def pca_init(vae: TrajectoryVAE, loader_iter, n_batches: int) -> float:
     return float(singular[:L].pow(2).sum() / singular.pow(2).sum())
 
 
+@torch.no_grad()
+def whiten_vae(vae_dir: str | Path, data_dir: str | Path, out_dir: str | Path, n_batches: int = 64) -> dict:
+    """DIR/vae.pt with its latent dimensions re-expressed to zero mean and unit std over the
+    training trajectories (TrajectoryVAE.whiten_latents): the same reconstructions, a latent
+    space whose dimensions all have the diffusion prior's scale. Writes out_dir/vae.pt (its
+    history records the step) and returns the per-dimension std before and after."""
+    vae, cfg, ck = load_stage(Path(vae_dir), "vae")
+    loader = iter(ShardLoader(data_dir, cfg.train.batch_size, "train", seed=2))
+
+    def posterior_means(batches: int) -> torch.Tensor:
+        mus = []
+        for _ in range(batches):
+            traj, w, pose = vae_batch(next(loader), "cpu")
+            mus.append(vae.encode_trajectories(traj[w > 0], pose[w > 0])[0])
+        return torch.cat(mus)
+
+    mu = posterior_means(n_batches)
+    mean, std = mu.mean(0), mu.std(0)
+    if float(std.min()) <= 0.0:
+        raise ValueError(f"{vae_dir}/vae.pt: latent dimension {int(std.argmin())} does not vary over the data; "
+                         "it cannot be whitened (a VAE whose latent collapsed needs retraining)")
+    vae.whiten_latents(mean, std)
+    after = posterior_means(8).std(0)  # batches the statistics did not come from
+    record = {"whitened": {"from": str(vae_dir), "std_before": std.tolist(), "mean_before": mean.tolist()}}
+    out = {**ck, "model": vae.state_dict(), "history": list(ck.get("history", [])) + [record]}
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    atomic_save(out, Path(out_dir) / "vae.pt")
+    return {"std_before": std.tolist(), "std_after": after.tolist()}
+
+
 def alignment_head_trained(ck: dict) -> bool:
     """False for a LAP checkpoint unpacked from an artifact that carried no alignment head
     (model/from_artifact.py unpack): its head is random until training runs."""

@@ -156,6 +156,28 @@ class TrajectoryVAE(nn.Module):
             traj = traj + self.skip_dec(z).reshape(N, self.horizon, 4)
         return traj
 
+    @torch.no_grad()
+    def whiten_latents(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Re-express the latent space per dimension, z' = (z - mean) / std, in the layers that
+        produce and consume it: the encoder's mu rows are shifted and divided, its log-variance
+        shifted by -2 log std, the decoder's input weights multiplied by std (its bias takes the
+        mean). The VAE maps every trajectory to the same reconstruction as before; only the
+        coordinates change. Why: LAP diffuses in the latents over one global std (the paper's
+        scaling), so a latent space whose dimensions differ in spread by orders of magnitude (a
+        PCA-started one, `pca_init`) gives some dimensions a scale far above the diffusion's unit
+        prior and drowns others in its noise (benchmarks/vae_latent_geometry.py)."""
+        L = self.cfg.latent_dim
+        mean, std = mean.to(self.traj_mean), std.to(self.traj_mean)
+        encoders = [self.to_stats] + ([self.skip_enc] if self.linear_skip else [])
+        for i, layer in enumerate(encoders):
+            layer.weight[:L] /= std[:, None]
+            layer.bias[:L] = (layer.bias[:L] - (mean if i == 0 else 0.0)) / std
+        self.to_stats.bias[L:] -= 2.0 * std.log()  # the posterior's variance in the new units
+        decoders = [self.from_z] + ([self.skip_dec] if self.linear_skip else [])
+        for layer in decoders:  # each is linear in z: W (mean + std z') + b
+            layer.bias += layer.weight @ mean
+            layer.weight *= std[None, :]
+
     def forward(self, traj_n: torch.Tensor, sample: bool = True):
         mu, logvar = self.encode(traj_n)
         z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar) if sample else mu

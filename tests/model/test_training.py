@@ -337,3 +337,42 @@ def test_a_linear_skip_from_scratch_starts_at_the_pca_code(scene_batch):
         assert torch.all(logvar == PCA_INIT_LOGVAR)
         ones = torch.ones(len(traj))
         assert float(vae.ade(traj, ones, pose)) < 0.5 * float(plain.ade(traj, ones, pose))
+
+
+def test_whitening_a_pca_started_vae_keeps_its_reconstructions_and_evens_its_latents(shards, tmp_path):
+    """whiten-vae: a PCA-started VAE (dimension spreads as the principal components') re-expressed
+    to unit-variance dimensions decodes every trajectory as before, the encoder's posterior means
+    have mean 0 and std 1 per dimension on the data, and its posterior variance follows."""
+    from dataclasses import replace
+
+    from model.cli import main
+    from model.configs import get_config
+    from model.train import atomic_save, config_to_dict, load_stage, pca_init, vae_batch
+    from model.vae import TrajectoryVAE
+    from model.data import ShardLoader
+
+    cfg = get_config("tiny")
+    cfg = replace(cfg, vae=replace(cfg.vae, linear_skip=True))
+    torch.manual_seed(0)
+    vae = TrajectoryVAE(cfg.vae)
+    with torch.no_grad():
+        pca_init(vae, iter(ShardLoader(shards, 8, "train", seed=2)), 4)
+        vae.to_stats.weight.normal_(0.0, 0.01)  # a trained encoder's transformer share, non-zero
+        vae.out.weight.normal_(0.0, 0.01)
+    (tmp_path / "vae").mkdir()
+    atomic_save({"stage": "vae", "config": config_to_dict(cfg), "model": vae.state_dict(), "step": 0,
+                 "metrics": {}, "history": []}, tmp_path / "vae" / "vae.pt")
+    assert main(["whiten-vae", "--ckpt", str(tmp_path / "vae"), "--data", str(shards),
+                 "--out", str(tmp_path / "white")]) == 0
+    white, _, ck = load_stage(tmp_path / "white", "vae")
+    assert "whitened" in ck["history"][-1]
+    traj, w, pose = vae_batch(next(iter(ShardLoader(shards, 32, "all", seed=5))), "cpu")
+    traj, pose = traj[w > 0], pose[w > 0]
+    with torch.no_grad():
+        mu, logvar = vae.encode_trajectories(traj, pose)
+        mu_w, logvar_w = white.encode_trajectories(traj, pose)
+        std_before = torch.tensor(ck["history"][-1]["whitened"]["std_before"])
+        assert float(std_before.max() / std_before.min()) > 5.0  # the PCA start's spread
+        torch.testing.assert_close(white.decode(mu_w), vae.decode(mu), atol=1e-4, rtol=0)
+        torch.testing.assert_close(logvar_w, logvar - 2.0 * std_before.log(), atol=1e-4, rtol=0)
+    assert float(mu_w.std(0).max() / mu_w.std(0).min()) < 3.0  # close to one spread on other data
