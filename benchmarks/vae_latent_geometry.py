@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import torch
@@ -108,7 +109,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {key:24s} " + "  ".join(f"{k} {v:.3f}" for k, v in row[key].items()))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"val_trajectories": len(traj), "noise": args.noise, "vae": results}, indent=1))
+        command = "python benchmarks/vae_latent_geometry.py " + " ".join(sys.argv[1:] if argv is None else argv)
+        args.json.write_text(json.dumps({"command": command, "val_trajectories": len(traj), "noise": args.noise,
+                                         "vae": results}, indent=1))
     return 0
 
 
