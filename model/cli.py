@@ -37,13 +37,17 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vae-frame", choices=("ego", "agent"), default=None,
                    help="VAE trajectories in each agent's own frame (default of small/paper) or in the ego frame")
     p.add_argument("--vae-per-step", action=argparse.BooleanOptionalAction, default=None,
-                   help="VAE normalisation statistics per waypoint (default of small/paper) or per channel")
+                   help="VAE normalisation statistics per waypoint (default of paper; the shipped r2 VAE's) or "
+                        "per channel (default of small)")
     p.add_argument("--vae-heading-norm", type=float, default=None, metavar="S",
                    help="VAE statistics per channel, x and y on one shared scale, cos and sin divided by S "
-                        "(VAEConfig.heading_norm; needs --no-vae-per-step)")
+                        "(VAEConfig.heading_norm; needs --no-vae-per-step; small: 2)")
     p.add_argument("--vae-linear-skip", action=argparse.BooleanOptionalAction, default=None,
                    help="a linear path beside the VAE's transformers, both ways, zero at the start "
-                        "(VAEConfig.linear_skip)")
+                        "(VAEConfig.linear_skip; on in small)")
+    p.add_argument("--vae-whiten", action=argparse.BooleanOptionalAction, default=None,
+                   help="after train-vae, latent dimensions to unit variance, as lap-model whiten-vae does "
+                        "(VAEConfig.whiten; on in small)")
     p.add_argument("--init-from", default=None,
                    help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
     p.add_argument("--state-perturbation", type=float, default=None, metavar="P",
@@ -102,10 +106,14 @@ def _cfg(args):
         cfg.vae.frame = args.vae_frame
     if args.vae_per_step is not None:
         cfg.vae.per_step = args.vae_per_step
+        if args.vae_per_step and args.vae_heading_norm is None:
+            cfg.vae.heading_norm = 0.0  # per-waypoint statistics replace the pooled scale
     if args.vae_heading_norm is not None:
         cfg.vae.heading_norm = args.vae_heading_norm
     if args.vae_linear_skip is not None:
         cfg.vae.linear_skip = args.vae_linear_skip
+    if args.vae_whiten is not None:
+        cfg.vae.whiten = args.vae_whiten
     if args.state_perturbation is not None:
         cfg.train.state_perturbation = args.state_perturbation
     if getattr(args, "vae_decoder_only", False):

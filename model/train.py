@@ -583,6 +583,9 @@ def train_stage(stage: str, cfg: Config, data_dir: str | Path, out_dir: str | Pa
         if rank == 0:
             history.append({"step": step, "wall_s": 0.0, **metrics})
         save(final=True, metrics=metrics)
+    if stage == "vae" and cfg.vae.whiten and not (decoder_only or encoder_only) and rank == 0:
+        spread = whiten_vae(out_dir, data_dir, out_dir)["std_before"]
+        log(f"[vae] latent dimensions whitened (their std was {min(spread):.3f} to {max(spread):.3f})")
     result = {"stage": stage, "step": step, "metrics": metrics, "out": str(out_dir), "world_size": world}
     if distributed:
         # the ranks must hold identical weights after every step; prove it at the end

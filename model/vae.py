@@ -51,6 +51,11 @@ class VAEConfig:
     # attention layers alone took 3,000 steps to get to half a metre. The transformers learn what
     # is left. A warm start from a VAE without it begins exactly where that VAE was.
     linear_skip: bool = False
+    # After training (train-vae, train-all): re-express the latent dimensions to zero mean and unit
+    # std over the training data (TrajectoryVAE.whiten_latents, `lap-model whiten-vae`), so that
+    # LAP's one global latent scale fits every dimension. Not after a decoder- or encoder-only fit,
+    # which must keep the latent space they fit to.
+    whiten: bool = False
     # z-normalisation of (x, y, cos, sin); overwritten from data statistics before training
     traj_mean: list = field(default_factory=lambda: [10.0, 0.0, 0.0, 0.0])
     traj_std: list = field(default_factory=lambda: [20.0, 20.0, 1.0, 1.0])

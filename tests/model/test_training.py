@@ -376,3 +376,29 @@ def test_whitening_a_pca_started_vae_keeps_its_reconstructions_and_evens_its_lat
         torch.testing.assert_close(white.decode(mu_w), vae.decode(mu), atol=1e-4, rtol=0)
         torch.testing.assert_close(logvar_w, logvar - 2.0 * std_before.log(), atol=1e-4, rtol=0)
     assert float(mu_w.std(0).max() / mu_w.std(0).min()) < 3.0  # close to one spread on other data
+
+
+def test_train_all_with_the_small_vae_recipe_whitens_its_latents_before_lap(shards, tmp_path):
+    """VAEConfig.whiten (on in `small`): train-all's VAE stage ends whitened, so LAP measures a
+    latent scale of about 1 and the PCA start's spread is gone; the recipe's flags reach the config."""
+    from model.data import ShardLoader
+    from model.train import load_stage, vae_batch
+
+    out = tmp_path / "ck"
+    args = ["--config", "tiny", "--data", str(shards), "--out", str(out), "--no-progress",
+            "--vae-linear-skip", "--vae-whiten", "--vae-heading-norm", "2.0"]
+    assert main(["train-all", *args, "--artifacts", str(tmp_path / "art")]) == 0
+    vae, cfg, ck = load_stage(out, "vae")
+    assert cfg.vae.whiten and cfg.vae.linear_skip and cfg.vae.heading_norm == 2.0
+    assert "whitened" in ck["history"][-1]
+    std_before = torch.tensor(ck["history"][-1]["whitened"]["std_before"])
+    traj, w, pose = vae_batch(next(iter(ShardLoader(shards, 8, "train", seed=2))), "cpu")
+    with torch.no_grad():
+        std_after = vae.encode_trajectories(traj[w > 0], pose[w > 0])[0].std(0)
+    assert float(std_before.max() / std_before.min()) > 3.0 > float(std_after.max() / std_after.min())
+    lap = torch.load(out / "lap.pt", weights_only=False)
+    assert 0.7 < lap["config"]["lap"]["latent_std"] < 1.3
+    from model.configs import get_config
+
+    small = get_config("small").vae
+    assert (small.whiten, small.linear_skip, small.per_step, small.heading_norm) == (True, True, False, 2.0)
