@@ -331,21 +331,13 @@ def whiten_vae(vae_dir: str | Path, data_dir: str | Path, out_dir: str | Path, n
     history records the step) and returns the per-dimension std before and after."""
     vae, cfg, ck = load_stage(Path(vae_dir), "vae")
     loader = iter(ShardLoader(data_dir, cfg.train.batch_size, "train", seed=2))
-
-    def posterior_means(batches: int) -> torch.Tensor:
-        mus = []
-        for _ in range(batches):
-            traj, w, pose = vae_batch(next(loader), "cpu")
-            mus.append(vae.encode_trajectories(traj[w > 0], pose[w > 0])[0])
-        return torch.cat(mus)
-
-    mu = posterior_means(n_batches)
+    mu = posterior_means(vae, loader, n_batches)
     mean, std = mu.mean(0), mu.std(0)
     if float(std.min()) <= 0.0:
         raise ValueError(f"{vae_dir}/vae.pt: latent dimension {int(std.argmin())} does not vary over the data; "
                          "it cannot be whitened (a VAE whose latent collapsed needs retraining)")
     vae.whiten_latents(mean, std)
-    after = posterior_means(8).std(0)  # batches the statistics did not come from
+    after = posterior_means(vae, loader, 8).std(0)  # batches the statistics did not come from
     record = {"whitened": {"from": str(vae_dir), "std_before": std.tolist(), "mean_before": mean.tolist()}}
     out = {**ck, "model": vae.state_dict(), "history": list(ck.get("history", [])) + [record]}
     Path(out_dir).mkdir(parents=True, exist_ok=True)
@@ -394,13 +386,17 @@ def revalidate(ckpt_dir: str | Path, val_dir: str | Path, device: str = "cpu") -
 
 
 @torch.no_grad()
-def latent_std(vae: TrajectoryVAE, loader_iter, n_batches: int) -> float:
+def posterior_means(vae: TrajectoryVAE, loader_iter, n_batches: int) -> torch.Tensor:
+    """[N, L] the VAE's posterior means of the fully valid trajectories of n_batches batches."""
     mus = []
     for _ in range(n_batches):
         traj, w, pose = vae_batch(next(loader_iter), "cpu")
-        mu, _ = vae.encode_trajectories(traj[w > 0], pose[w > 0])
-        mus.append(mu)
-    return float(torch.cat(mus).std())
+        mus.append(vae.encode_trajectories(traj[w > 0], pose[w > 0])[0])
+    return torch.cat(mus)
+
+
+def latent_std(vae: TrajectoryVAE, loader_iter, n_batches: int) -> float:
+    return float(posterior_means(vae, loader_iter, n_batches).std())
 
 
 # ----------------------------------------------------------------------------- the loop
