@@ -357,6 +357,37 @@ def run(args) -> int:
     return 0
 
 
+def drive_log(frames, clock: FakeClock, inputs: InputCache, stream: SetpointStream, loop: PlanningLoop,
+              on_setpoint=None, on_plan=None) -> None:
+    """Feed recorded frames to the runtime on their own timestamps, running the 20 ms setpoint
+    ticks and the 100 ms planning cycles due between them on `clock`. `on_setpoint(t, frame)`
+    after each tick, `on_plan(t, record)` after each cycle."""
+    next_plan = frames[0].timestamp + PLANNING_PERIOD_S
+    next_tick = frames[0].timestamp + CONTROL_PERIOD_S
+
+    def advance(until: float) -> None:
+        nonlocal next_plan, next_tick
+        while min(next_plan, next_tick) <= until:
+            if next_tick <= next_plan:
+                clock.sleep_until(next_tick)
+                command = stream.tick()
+                if on_setpoint:
+                    on_setpoint(next_tick, command)
+                next_tick += CONTROL_PERIOD_S
+            else:
+                clock.sleep_until(next_plan)
+                record = loop.step()
+                if on_plan:
+                    on_plan(next_plan, record)
+                next_plan += PLANNING_PERIOD_S
+
+    for msg in frames:
+        advance(msg.timestamp)
+        clock.sleep_until(msg.timestamp)
+        inputs.on_message_received(msg)
+    advance(frames[-1].timestamp)
+
+
 def replay(args) -> int:
     """Run the planner offline on a candump log, on the log's clock: deterministic."""
     config = load_config(args.config)
@@ -369,31 +400,15 @@ def replay(args) -> int:
     inputs, stream, watchdog, loop = _components(config, clock, None, plan, map_context)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    next_plan = frames[0].timestamp + PLANNING_PERIOD_S
-    next_tick = frames[0].timestamp + CONTROL_PERIOD_S
     rows = []
 
-    def advance(until: float) -> None:
-        nonlocal next_plan, next_tick
-        while min(next_plan, next_tick) <= until:
-            if next_tick <= next_plan:
-                clock.sleep_until(next_tick)
-                command = stream.tick()
-                a, k, v = stream.last_command
-                status = stream.status
-                rows.append((f"{next_tick:.3f}", int(status.engage_request), status.mode,
-                             f"{a:.4f}", f"{k:.6f}", f"{v:.3f}", status.state, command.data.hex()))
-                next_tick += CONTROL_PERIOD_S
-            else:
-                clock.sleep_until(next_plan)
-                loop.step()
-                next_plan += PLANNING_PERIOD_S
+    def setpoint(t: float, command: can.Message) -> None:
+        a, k, v = stream.last_command
+        status = stream.status
+        rows.append((f"{t:.3f}", int(status.engage_request), status.mode,
+                     f"{a:.4f}", f"{k:.6f}", f"{v:.3f}", status.state, command.data.hex()))
 
-    for msg in frames:
-        advance(msg.timestamp)
-        clock.sleep_until(msg.timestamp)
-        inputs.on_message_received(msg)
-    advance(frames[-1].timestamp)
+    drive_log(frames, clock, inputs, stream, loop, on_setpoint=setpoint)
     with open(out / "setpoints.csv", "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["t_s", "engage_request", "mode", "accel_mps2", "curvature_1pm", "speed_mps",

@@ -97,6 +97,9 @@ class RefinedChoice:
     # chosen one's is carried on to the next cycle (FOLLOW_TAU's comment)
     brake_anchors: dict = None
     stop_lines: int = 0  # signal stop lines the candidates were checked against (RoutePath.signal_stops)
+    # {term: [N] array} what each candidate's score is made of (refine_stages' last lines): why one won, for
+    # the trace of a recorded drive (benchmarks/refine_trace.py); references, nothing copied
+    terms: dict = None
 
     @property
     def trajectory(self) -> np.ndarray:
@@ -595,4 +598,6 @@ def refine_stages(proposals: np.ndarray, agents: list[AgentHistory], drivable: D
     if previous is not None:
         scores = scores + (scores > 0) * SAME_SPEED_BONUS * (np.array(names) == previous.speed[previous.index])
     index = int(np.argmax(scores)) if scores.max() > 0.0 else least_bad(arc, first_hit, worst_outside, collision, valid)
-    return RefinedChoice(index, cands, heading, source, on_road, names, scores, anchors, len(stop_lines))
+    terms = {"collision": collision, "offroad": offroad, "too_close": too_close, "ttc_bad": ttc_bad,
+             "progress": progress, "speed_ok": speed_ok, "comfort": comfort}
+    return RefinedChoice(index, cands, heading, source, on_road, names, scores, anchors, len(stop_lines), terms)

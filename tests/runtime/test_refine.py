@@ -366,3 +366,20 @@ def test_at_a_red_a_model_that_brakes_early_still_rolls_up_to_the_line():
     # with no line ahead, the limit profile follows the model's braking as before
     free = R.refine(early, [], index, (0.0, 0.0), 0.0, ego_speed=6.0, route=route, signals={})
     assert free.candidates[free.index][-1, 0] < 20.0  # short of where the line would be
+
+
+def test_the_terms_recompose_every_candidates_score():
+    """RefinedChoice.terms say why a candidate won (benchmarks/refine_trace.py reads them): with
+    a stopped car ahead, the cruising candidates collide and score 0, and every score is the
+    metric's weighted sum of its terms."""
+    index = DrivableIndex([_lane()])
+    cruise = np.stack([_with_heading(np.stack([10 * T, 0 * T], -1))] * 2)
+    choice = R.refine(cruise, [_stopped_car(35.0)], index, (0.0, 0.0), 0.0, ego_speed=10.0)
+    t = choice.terms
+    allowed = ~t["collision"] & ~t["offroad"]
+    if (allowed & ~t["too_close"]).any():
+        allowed &= ~t["too_close"]
+    expected = allowed * (5 * t["progress"] + 5 * ~t["ttc_bad"] + 4 * t["speed_ok"] + 2 * t["comfort"]) / 16
+    np.testing.assert_allclose(choice.scores, expected, atol=1e-12)
+    model = np.array(choice.speed) == "model"
+    assert t["collision"][model].all() and not t["collision"][choice.index]
