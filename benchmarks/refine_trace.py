@@ -12,9 +12,10 @@ another `--model` the choices differ while the drive does not.
     python benchmarks/refine_trace.py /tmp/hil/test_driving_scenario_hub_stop0 [--model FILE] \
         [--from 1.0 --to 3.0] [--every 5]
 
-This is how the v6w candidate's rig failures were found (2026-12-20): on the green turn every
-model profile failed the comfort term (-20 to -50 m/s^2 at 7 s, the re-timed path held at its
-end), so brake1.5 won; toward the red every profile followed the model's early braking.
+This is how the v6w candidate's rig failures were traced (2026-12-20, RESULTS.md's fourth
+addendum): on the green turn (left_turn-4000002) every model profile failed the comfort term
+(-20 to -50 m/s^2 at 7 s, where the re-timed path is held at its end), so brake1.5 won; toward
+the red every profile followed the model's early braking.
 """
 from __future__ import annotations
 

@@ -37,17 +37,16 @@ def _train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vae-frame", choices=("ego", "agent"), default=None,
                    help="VAE trajectories in each agent's own frame (default of small/paper) or in the ego frame")
     p.add_argument("--vae-per-step", action=argparse.BooleanOptionalAction, default=None,
-                   help="VAE normalisation statistics per waypoint (default of paper; the shipped r2 VAE's) or "
-                        "per channel (default of small)")
+                   help="VAE normalisation statistics per waypoint (default of small/paper) or per channel")
     p.add_argument("--vae-heading-norm", type=float, default=None, metavar="S",
                    help="VAE statistics per channel, x and y on one shared scale, cos and sin divided by S "
-                        "(VAEConfig.heading_norm; needs --no-vae-per-step; small: 2)")
+                        "(VAEConfig.heading_norm; needs --no-vae-per-step)")
     p.add_argument("--vae-linear-skip", action=argparse.BooleanOptionalAction, default=None,
                    help="a linear path beside the VAE's transformers, both ways, zero at the start "
-                        "(VAEConfig.linear_skip; on in small)")
+                        "(VAEConfig.linear_skip)")
     p.add_argument("--vae-whiten", action=argparse.BooleanOptionalAction, default=None,
                    help="after train-vae, latent dimensions to unit variance, as lap-model whiten-vae does "
-                        "(VAEConfig.whiten; on in small)")
+                        "(VAEConfig.whiten)")
     p.add_argument("--init-from", default=None,
                    help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
     p.add_argument("--state-perturbation", type=float, default=None, metavar="P",

@@ -81,12 +81,11 @@ def get_config(name: str) -> Config:
     if name == "small":
         # VAE: the paper's 3 blocks x 128 x 4 heads, but 4 waypoints per token (20 tokens, not 80)
         # so it trains on 2 CPU cores; the paper config keeps one token per waypoint.
-        # VAE in each agent's frame, one pooled position scale and the headings weighed down, a
-        # linear path started at the PCA, latents whitened: the shipped lap.pt's VAE since
-        # 2026-12-19 (model/README.md: 0.101 m validation ADE, against 0.476 m per waypoint).
-        return _make("small", 128, 4, 3, 64, 2, VAEConfig(patch=4, frame="agent", per_step=False, heading_norm=2.0,
-                                                          linear_skip=True, whiten=True), TrainConfig(
-            batch_size=32, steps=1000, vae_steps=200, teacher_steps=1000, lap_steps=700, warmup_steps=50,
+        # VAE in each agent's frame with per-waypoint statistics: the shipped planners' VAE
+        # (model/README.md). The 0.101 m recipe (--no-vae-per-step --vae-heading-norm 2
+        # --vae-linear-skip --vae-whiten) is a candidate that does not ship yet (model/README.md, step 13).
+        return _make("small", 128, 4, 3, 64, 2, VAEConfig(patch=4, frame="agent", per_step=True), TrainConfig(
+            batch_size=32, steps=1000, vae_steps=1500, teacher_steps=1000, lap_steps=700, warmup_steps=50,
             val_every=100, ckpt_every=100, lr=1e-3, state_perturbation=0.5))
     if name == "tiny":
         return _make("tiny", 32, 2, 2, 16, 1, VAEConfig(n_embd=32, n_head=2, n_layer=1, patch=4), TrainConfig(

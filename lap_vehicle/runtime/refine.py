@@ -76,12 +76,6 @@ STOP_LINE_DEPTH = 1.0  # [m] along the lane: the stop line's standing obstacle
 STOP_MARGIN = 1.0  # [m]
 STOP_BRAKE_START = 1.0  # [m/s^2]
 STOP_HOLD = 2.0  # [m] this close to its stop a profile does not speed up
-# Toward a holding line the `limit` profile keeps its pace (the current speed, or the model's
-# where it is faster; never over the limit) until the constant-rate stop takes over, as a driver
-# rolls up to a red. The `model` profile keeps the model's own braking. A learned plan brakes
-# early and hard for a red and stops short; re-planned every cycle that compounds: on the rig
-# (left_turn-4000000, 2026-12-20) every profile followed the model's braking, -2 to -3 m/s^2
-# 16 m out, and the ego stood 10 m short of the line, then crept on.
 
 
 @dataclass(frozen=True)
@@ -97,8 +91,8 @@ class RefinedChoice:
     # chosen one's is carried on to the next cycle (FOLLOW_TAU's comment)
     brake_anchors: dict = None
     stop_lines: int = 0  # signal stop lines the candidates were checked against (RoutePath.signal_stops)
-    # {term: [N] array} what each candidate's score is made of (refine_stages' last lines): why one won, for
-    # the trace of a recorded drive (benchmarks/refine_trace.py); references, nothing copied
+    # {term: [N] array} what each candidate's score is made of (refine_stages' last lines): why one
+    # won, for the trace of a recorded drive (benchmarks/refine_trace.py); references, nothing copied
     terms: dict = None
 
     @property
@@ -280,27 +274,12 @@ def keep_on_road(xy: np.ndarray, drivable: DrivableIndex, ego_xy, ego_heading: f
 
 
 def retime(xy: np.ndarray, heading: np.ndarray, speeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The path of `xy` [T, 2] (from the origin) driven at each of `speeds` [P, T] m/s instead:
-    positions [P, T, 2] and headings [P, T] [rad], interpolated along the path.
-
-    A profile that travels further than the path reaches drives on past its end, straight along
-    its last heading. Held at the end instead, it stood there from one step to the next: the
-    follower lags a decelerating model profile (FOLLOW_TAU) and so outruns the model's own path
-    by a few metres, and the jump to a standstill 7 s out read as -20 to -50 m/s^2, failed the
-    comfort term and handed the cycle to a braking profile. On the rig's left_turn-4000002
-    (2026-12-20) that kept the ego braking for 3.5 s on a green approach, 3 m short of the turn.
-    """
+    """The path of `xy` [T, 2] (from the origin) driven at each of `speeds` [P, T] m/s instead,
+    held at its end: positions [P, T, 2] and headings [P, T] [rad], interpolated along the path."""
     path = np.concatenate([np.zeros((1, 2)), xy], 0)
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-    arc = (np.cumsum(speeds, axis=-1) * DT).ravel()
+    arc = np.minimum(np.cumsum(speeds, axis=-1) * DT, cum[-1]).ravel()
     hd = np.unwrap(np.concatenate([[0.0], heading]))
-    beyond = float(arc.max(initial=0.0)) - cum[-1]  # [m] the longest travel past the path's end
-    if beyond > 0.0:
-        reach = beyond + 1.0
-        end = path[-1] + reach * np.array([np.cos(hd[-1]), np.sin(hd[-1])])
-        path = np.concatenate([path, end[None]], 0)
-        cum = np.concatenate([cum, [cum[-1] + reach]])
-        hd = np.concatenate([hd, [hd[-1]]])
     shape = np.shape(speeds)
     return (np.stack([np.interp(arc, cum, path[:, 0]), np.interp(arc, cum, path[:, 1])], -1).reshape(*shape, 2),
             np.interp(arc, cum, hd).reshape(shape))
@@ -344,18 +323,16 @@ def follow(targets: np.ndarray, ego_speed: float, ego_accel: float, floor: np.nd
 
 
 def speed_targets(xy: np.ndarray, limit: np.ndarray, ego_speed: float, anchors: dict | None = None,
-                  model: np.ndarray | None = None, keep_pace: bool = False) -> np.ndarray:
+                  model: np.ndarray | None = None) -> np.ndarray:
     """[len(SPEEDS), T] target speeds [m/s] along one path: the model's own (`model`, or the
     path's own spacing), capped at the limit, and the braking profiles (never faster than the
     model). `anchors`: {profile name: (speed [m/s], age [s])} where a braking profile's target
-    falls from (default: the current speed, now). `keep_pace`: a stop line holds the ego ahead,
-    and the limit profile does not slow below the current speed (the comment at STOP_HOLD)."""
+    falls from (default: the current speed, now)."""
     if model is None:
         seg, _ = path_segments(xy[None])
         model = np.linalg.norm(seg[0], axis=-1) / DT
     t = DT * np.arange(1, len(model) + 1)
-    paced = np.maximum(model, float(ego_speed)) if keep_pace else model
-    targets = [model, np.minimum(paced, limit)]
+    targets = [model, np.minimum(model, limit)]
     for name, decel in zip(SPEEDS[2:], BRAKES):
         speed, age = (anchors or {}).get(name, (ego_speed, 0.0))
         targets.append(np.minimum(model, np.maximum(0.0, speed - decel * (age + t))))
@@ -410,8 +387,7 @@ def candidates(proposals: np.ndarray, drivable: DrivableIndex | None, ego_xy, eg
     model_speed = [None] * (len(geometries) - (lane is not None))
     if lane is not None:
         model_speed.append(np.median((np.linalg.norm(path_segments(xy)[0], axis=-1) / DT)[finite], axis=0))
-    keep_pace = bool(np.isfinite(stop_gap))
-    targets = np.concatenate([speed_targets(g, lim, ego_speed, anchors, model=m, keep_pace=keep_pace)
+    targets = np.concatenate([speed_targets(g, lim, ego_speed, anchors, model=m)
                               for g, lim, m in zip(geometries, limit, model_speed)])
     stop_at = np.where([name in ("model", "limit") for name in SPEEDS], stop_gap - STOP_MARGIN, np.inf)
     speeds = follow(targets, ego_speed, ego_accel, floor=np.tile(PROFILE_FLOOR, len(geometries)),

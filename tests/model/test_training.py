@@ -379,7 +379,7 @@ def test_whitening_a_pca_started_vae_keeps_its_reconstructions_and_evens_its_lat
 
 
 def test_train_all_with_the_small_vae_recipe_whitens_its_latents_before_lap(shards, tmp_path):
-    """VAEConfig.whiten (on in `small`): train-all's VAE stage ends whitened, so LAP measures a
+    """VAEConfig.whiten (--vae-whiten): train-all's VAE stage ends whitened, so LAP measures a
     latent scale of about 1 and the PCA start's spread is gone; the recipe's flags reach the config."""
     from model.data import ShardLoader
     from model.train import load_stage, vae_batch
@@ -398,7 +398,3 @@ def test_train_all_with_the_small_vae_recipe_whitens_its_latents_before_lap(shar
     assert float(std_before.max() / std_before.min()) > 3.0 > float(std_after.max() / std_after.min())
     lap = torch.load(out / "lap.pt", weights_only=False)
     assert 0.7 < lap["config"]["lap"]["latent_std"] < 1.3
-    from model.configs import get_config
-
-    small = get_config("small").vae
-    assert (small.whiten, small.linear_skip, small.per_step, small.heading_norm) == (True, True, False, 2.0)

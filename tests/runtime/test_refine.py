@@ -332,42 +332,6 @@ def test_at_a_red_the_plan_stops_close_to_the_line_not_where_a_brake_profile_end
     assert choice.speed[choice.index] in ("model", "limit")  # not brake1.5, which stands 16 m short
 
 
-def test_a_profile_that_outruns_its_path_drives_on_and_stays_comfortable():
-    """A model slowing from 9 to 4 m/s ahead of a turn, followed from 9 m/s: the follower lags
-    the model's deceleration (FOLLOW_TAU) and reaches the path's end before 8 s. It drives on
-    along the last heading; held at the end, it stood there from one step to the next (about
-    -20 m/s^2), failed the comfort term and lost the cycle to a braking profile (the rig's
-    left_turn-4000002, 2026-12-20)."""
-    index = DrivableIndex([_lane()])
-    speed = 4.0 + 5.0 * np.exp(-T / 2.5)  # [m/s] the model's own timing
-    slowing = _with_heading(np.stack([np.cumsum(speed) * DT, 0 * T], -1))
-    choice = R.refine(slowing[None], [], index, (0.0, 0.0), 0.0, ego_speed=9.0)
-    chosen = choice.candidates[choice.index]
-    v = np.linalg.norm(np.diff(np.concatenate([[[0.0, 0.0]], chosen]), axis=0), axis=1) / DT
-    assert chosen[-1, 0] > np.sum(speed) * DT  # past the end of the model's path
-    assert np.diff(v).min() / DT > -4.05  # no standstill jump at the end
-    assert choice.speed[choice.index] == "model"  # the model's timing, not a brake for nothing
-    assert np.abs(choice.headings[choice.index][-5:]).max() < 1e-6  # straight on along the last heading
-
-
-def test_at_a_red_a_model_that_brakes_early_still_rolls_up_to_the_line():
-    """The model slows from 6 m/s to a stand 14 m short of a red 30 m out (its braking front-loaded,
-    as the learned plans brake for a red). The limit profile keeps the pace and stops at the line;
-    the model's own timing stays a candidate beside it (rig, left_turn-4000000, 2026-12-20)."""
-    lanes, index, route = _approach_and_connector(30.0)
-    speed = 6.0 * np.exp(-T / 1.2)  # [m/s] stands after about 7 m
-    early = np.stack([_with_heading(np.stack([np.cumsum(speed) * DT, 0 * T], -1))] * 3)
-    choice = R.refine(early, [], index, (0.0, 0.0), 0.0, ego_speed=6.0, route=route, signals={2: R.LIGHT_RED})
-    front = choice.candidates[choice.index][:, 0] + R.EGO_LENGTH / 2
-    assert 30.0 - R.STOP_MARGIN - 1.0 < front.max() < 30.0, (choice.speed[choice.index], front.max())
-    assert choice.speed[choice.index] == "limit"
-    model = [i for i, name in enumerate(choice.speed) if name == "model" and choice.proposal[i] == 0]
-    assert choice.candidates[model[0]][-1, 0] < 12.0  # the model's own profile kept its early stop
-    # with no line ahead, the limit profile follows the model's braking as before
-    free = R.refine(early, [], index, (0.0, 0.0), 0.0, ego_speed=6.0, route=route, signals={})
-    assert free.candidates[free.index][-1, 0] < 20.0  # short of where the line would be
-
-
 def test_the_terms_recompose_every_candidates_score():
     """RefinedChoice.terms say why a candidate won (benchmarks/refine_trace.py reads them): with
     a stopped car ahead, the cruising candidates collide and score 0, and every score is the
