@@ -319,7 +319,7 @@ def _arm_lines(res: dict) -> list[str]:
               f"{res['deadline_misses']}, rejected plans {res.get('rejected_plans', 0)}, longest streak without a "
               f"fresh plan {res['longest_miss_streak']}"
               + (f"; causes: {'; '.join(f'{k}: {v}' for k, v in res['miss_causes'].items())}" if res.get('miss_causes') else ""),
-              "deadline misses by the planning thread's CPU time: " + _attribution_text(res.get("overrun_attribution")),
+              "deadline misses by the planning thread's CPU time: " + attribution_text(res.get("overrun_attribution")),
               f"planning-cycle time (PLANNER_STATUS, inputs valid, n={c['n']}): p50 {c['p50']:.2f} ms, p99 {c['p99']:.2f} ms, "
               f"max {c['max']:.2f} ms; watchdog max {res['cycle_max_ms_watchdog']:.2f} ms",
               f"setpoint jitter |dt - 20 ms| over {res['setpoint_frames']} PLANNER_COMMAND frames: p50 {j['p50']:.3f} ms, "
@@ -331,7 +331,7 @@ def _arm_lines(res: dict) -> list[str]:
     return lines
 
 
-def _attribution_text(attribution: dict | None) -> str:
+def attribution_text(attribution: dict | None) -> str:
     if not attribution:
         return "not recorded"
     return (f"{attribution.get('waited', 0)} waited for a core (its work fit the budget), "

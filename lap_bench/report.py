@@ -110,7 +110,20 @@ def _loop(res: dict, path: Path) -> list[str]:
             f"{res.get('lap_vehicle_torch_threads', 1)} torch thread; the hub, the ECU and "
             f"the world simulator all on these cores, {_placement(res)}; "
             f"the hub {'under SCHED_FIFO ' + str(res['hub_rt_priority']) if res.get('hub_rt_priority') else 'at normal priority'}. "
-            f"Rejected plans (on time, but not usable: {res.get('rejected_plans', 'not recorded')}) are not deadline misses.", ""] + _targets(res) + [""]
+            f"Rejected plans (on time, but not usable: {res.get('rejected_plans', 'not recorded')}) are not deadline misses."
+            + _attribution(arms), ""] + _targets(res) + [""]
+
+
+def _attribution(arms: list) -> str:
+    """The watchdog's split of the misses by the planning thread's own CPU time, per arm (runs
+    before 2026-12-19 did not record it)."""
+    from .loop import attribution_text
+
+    recorded = [(name, a["overrun_attribution"]) for name, a in arms if a.get("overrun_attribution")]
+    if not recorded:
+        return ""
+    return " Deadline misses by the planning thread's own CPU time: " + "; ".join(
+        (f"{name}, " if name else "") + attribution_text(split) for name, split in recorded) + "."
 
 
 def _bus(res: dict, path: Path) -> list[str]:

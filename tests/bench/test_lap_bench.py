@@ -225,12 +225,26 @@ def test_steal_time_is_read_per_cpu_from_proc_stat():
 
 
 def test_loop_sums_each_runs_overrun_attribution_and_says_it():
-    from lap_bench.loop import _attribution_text, _sum_attribution
+    from lap_bench.loop import attribution_text, _sum_attribution
 
     watchdogs = [{"overrun_attribution": {"waited": 2, "work": 1, "unknown": 0}},
                  {"overrun_attribution": {"waited": 0, "work": 3, "unknown": 1}},
                  {}]  # a watchdog from before the attribution
     total = _sum_attribution(watchdogs)
     assert total == {"waited": 2, "work": 4, "unknown": 1}
-    assert _attribution_text(total).startswith("2 waited for a core") and "1 unknown" in _attribution_text(total)
-    assert _attribution_text(None) == "not recorded"
+    assert attribution_text(total).startswith("2 waited for a core") and "1 unknown" in attribution_text(total)
+    assert attribution_text(None) == "not recorded"
+
+
+def test_the_readme_section_says_how_the_loops_misses_split():
+    """`lap-bench report` renders a loop run's miss attribution beside its table (a run from
+    before the attribution renders without it)."""
+    from lap_bench.report import _loop
+
+    run = json.loads((Path(__file__).resolve().parents[2] / "benchmarks/results/lap-bench/loop-s18-attribution.json").read_text())
+    text = "\n".join(_loop(run, Path("loop.json")))
+    split = run["overrun_attribution"]
+    assert (f"Deadline misses by the planning thread's own CPU time: {split['waited']} waited for a core "
+            f"(its work fit the budget), {split['work']} computed for longer than the budget.") in text
+    old = {k: v for k, v in run.items() if k != "overrun_attribution"}
+    assert "own CPU time" not in "\n".join(_loop(old, Path("loop.json")))
