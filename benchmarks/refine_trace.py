@@ -34,7 +34,7 @@ from lap_vehicle.cli import _components, _load_planner, drive_log  # noqa: E402
 from lap_vehicle.config import load_config  # noqa: E402
 from lap_vehicle.mapfile import load_map  # noqa: E402
 from lap_vehicle.runtime.refine import LANE_PROPOSAL, SPEEDS  # noqa: E402
-from lap_vehicle.runtime.selection import DT  # noqa: E402
+from lap_vehicle.runtime.selection import DT, path_segments  # noqa: E402
 from lap_vehicle.runtime.timing import FakeClock  # noqa: E402
 
 SPEED_SAMPLES_S = (0.1, 0.5, 1.0, 2.0, 3.0, 5.0)  # [s] where a candidate's speed is shown
@@ -42,17 +42,18 @@ SPEED_SAMPLES_S = (0.1, 0.5, 1.0, 2.0, 3.0, 5.0)  # [s] where a candidate's spee
 
 def speeds_at(xy: np.ndarray) -> np.ndarray:
     """[m/s] a candidate's speed at SPEED_SAMPLES_S, from its [T, 2] ego-frame positions."""
-    v = np.linalg.norm(np.diff(np.concatenate([np.zeros((1, 2)), xy]), axis=0), axis=1) / DT
+    seg, _ = path_segments(xy[None])
+    v = np.linalg.norm(seg[0], axis=-1) / DT
     return v[[int(round(t / DT)) - 1 for t in SPEED_SAMPLES_S]]
 
 
 def describe(choice, i: int) -> str:
-    terms = choice.terms or {}
+    terms = choice.terms  # always set by refine_stages
     flags = " ".join(f"{name}={int(terms[name][i])}" for name in ("collision", "offroad", "too_close", "ttc_bad",
-                                                                   "comfort") if name in terms)
+                                                                   "comfort"))
     source = "lane" if choice.proposal[i] == LANE_PROPOSAL else f"p{choice.proposal[i]}"
     return (f"{source:>4} {choice.speed[i]:<8} score {choice.scores[i]:.3f} progress "
-            f"{terms.get('progress', np.full(i + 1, np.nan))[i]:.2f} {flags} "
+            f"{terms['progress'][i]:.2f} {flags} "
             f"v {np.array2string(speeds_at(choice.candidates[i]), precision=2)}")
 
 
