@@ -109,10 +109,7 @@ class Bench:
         self.watch = _Watch()
         self.counts = SenderCounts()
         self._stopped = False
-        self._sync_sock: socket.socket | None = None
-        self._sync_buf = b""
-        self._sync_n = 0
-        self.syncs = 0
+        self._barrier: HubBarrier | None = None
 
     # ------------------------------------------------------------------ bring-up
     def start(self) -> "Bench":
@@ -153,34 +150,13 @@ class Bench:
         """Return once every frame sent so far is in every receiver's socket (see module doc)."""
         if not self.needs_sync:
             return  # SocketCAN: the kernel delivered during send()
-        try:
-            if self._sync_sock is None:
-                m = _SOCKETCAND.match(self.spec)
-                host = m.group(1).strip("[]")
-                self._sync_sock = socket.create_connection((host, int(m.group(2))), timeout=SYNC_TIMEOUT_S)
-                self._sync_sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                self._read_reply(b"< hi >")
-            self._sync_n += 1
-            token = b"%d" % self._sync_n
-            self._sync_sock.sendall(b"< sync " + token + b" >")
-            self._read_reply(b"< synced " + token + b" >")
-        except OSError as exc:
-            raise BenchError(f"lost the hub's barrier connection: {exc}") from None
-        self.syncs += 1
+        if self._barrier is None:
+            self._barrier = HubBarrier(self.spec)
+        self._barrier.sync()
 
-    def _read_reply(self, want: bytes) -> None:
-        while want not in self._sync_buf:
-            if b"< error" in self._sync_buf:
-                raise BenchError(f"the hub refused a barrier: {self._sync_buf[-200:].decode(errors='replace')} "
-                                 "(is this a socketcand server without `sync`? use lap-vcan)")
-            try:
-                chunk = self._sync_sock.recv(4096)
-            except socket.timeout:
-                raise BenchError(f"the hub did not answer a barrier within {SYNC_TIMEOUT_S:.0f} s") from None
-            if not chunk:
-                raise BenchError("the hub closed the barrier connection")
-            self._sync_buf += chunk
-        self._sync_buf = self._sync_buf.split(want, 1)[1]
+    @property
+    def syncs(self) -> int:
+        return 0 if self._barrier is None else self._barrier.syncs
 
     def wait_for(self, predicate, timeout_s: float, what: str, child: Child | None = None):
         """Poll `predicate` until true; a crashed child or the timeout raises BenchError."""
@@ -215,9 +191,9 @@ class Bench:
             rest = [c for c in reversed(self.group.children) if c is not self.hub and c not in named]
             for child in named + rest:
                 self.group.stop(child.name, timeout_s)
-            if self._sync_sock is not None:
-                self._sync_sock.close()
-                self._sync_sock = None
+            if self._barrier is not None:
+                self._barrier.close()
+                self._barrier = None
             if self._recorder is not None:
                 self._drain()
                 self._recorder.stop()
@@ -266,3 +242,55 @@ class Bench:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+class HubBarrier:
+    """The `< sync N >` barrier of one loopback hub, over a control connection of its own.
+
+    `sync()` returns once the hub answers `< synced N >`: every frame any of its clients had sent
+    is then in every receiver's socket. A bench has one for its own hub; a lock-step run with a
+    second segment (a relay between two hubs) uses one per hub.
+    """
+
+    def __init__(self, spec: str):
+        m = _SOCKETCAND.match(spec)
+        if m is None:
+            raise BenchError(f"a hub barrier needs a socketcand://HOST:PORT/CHANNEL spec, not {spec!r}")
+        self.host, self.port = m.group(1).strip("[]"), int(m.group(2))
+        self._sock: socket.socket | None = None
+        self._buf = b""
+        self._n = 0
+        self.syncs = 0
+
+    def sync(self) -> None:
+        try:
+            if self._sock is None:
+                self._sock = socket.create_connection((self.host, self.port), timeout=SYNC_TIMEOUT_S)
+                self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self._read_reply(b"< hi >")
+            self._n += 1
+            token = b"%d" % self._n
+            self._sock.sendall(b"< sync " + token + b" >")
+            self._read_reply(b"< synced " + token + b" >")
+        except OSError as exc:
+            raise BenchError(f"lost the hub's barrier connection: {exc}") from None
+        self.syncs += 1
+
+    def _read_reply(self, want: bytes) -> None:
+        while want not in self._buf:
+            if b"< error" in self._buf:
+                raise BenchError(f"the hub refused a barrier: {self._buf[-200:].decode(errors='replace')} "
+                                 "(is this a socketcand server without `sync`? use lap-vcan)")
+            try:
+                chunk = self._sock.recv(4096)
+            except socket.timeout:
+                raise BenchError(f"the hub did not answer a barrier within {SYNC_TIMEOUT_S:.0f} s") from None
+            if not chunk:
+                raise BenchError("the hub closed the barrier connection")
+            self._buf += chunk
+        self._buf = self._buf.split(want, 1)[1]
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None

@@ -20,6 +20,11 @@ it runs as fast as the three processes compute.
 
 On SocketCAN (`--can vcan0`) the kernel delivers each frame to every socket during send(), so
 the barriers are skipped (`Bench.sync` returns at once); that path is not tested on this machine.
+
+`barrier(t_us)` replaces the hub barrier where the rig has more than one bus segment (a gateway
+between two hubs, as in the HIL fault tests): it must return once every frame sent so far has
+crossed the gateway and reached every receiver (t_us: the tick's simulated time). It is then also called after the ECU's step
+(4.), because the world may sit behind the gateway and waits for the step's EGO_POSE.
 """
 from __future__ import annotations
 
@@ -55,8 +60,10 @@ class LockstepResult:
 
 class LockstepMaster:
     def __init__(self, bench: Bench, vehicle: Child, ecu: Child, world: Child, stop: threading.Event | None = None,
-                 limit_s: float = float("inf"), answer_timeout_s: float = ANSWER_TIMEOUT_S):
+                 limit_s: float = float("inf"), answer_timeout_s: float = ANSWER_TIMEOUT_S, barrier=None):
         self.bench, self.vehicle, self.ecu, self.world = bench, vehicle, ecu, world
+        self.barrier = barrier or (lambda _t_us: bench.sync())
+        self.barrier_after_ecu = barrier is not None
         self.stop = stop or threading.Event()
         self.limit_s = limit_s
         self.answer_timeout_s = answer_timeout_s
@@ -83,15 +90,17 @@ class LockstepMaster:
     def step(self) -> None:
         """One 20 ms tick of the whole rig (module doc, 1-5)."""
         t_us = self.tick * TICK_US
-        self.bench.sync()
+        self.barrier(t_us)
         self.vehicle.send(f"tick {t_us}")
         m = self.vehicle.expect(_DONE, self.answer_timeout_s, self._world_alive)
         if int(m.group(1)) != t_us:
             raise ChildGone(self.vehicle, f"lap-vehicle answered {m.group(0)!r} to tick {t_us}")
-        self.bench.sync()
+        self.barrier(t_us)
         self.ecu.send(f"step {ECU_STEPS_PER_TICK}")
         m = self.ecu.expect(_ECU_LINE, self.answer_timeout_s, self._world_alive)
         self.ecu_state = m.group(2)
+        if self.barrier_after_ecu:
+            self.barrier(t_us)
         m = self.world.expect(_POSE, self.answer_timeout_s, self._alive)  # the world may end here
         if int(m.group(1)) != self.tick:
             raise ChildGone(self.world, f"lap-sim run acknowledged {m.group(0)!r}, expected pose {self.tick}")

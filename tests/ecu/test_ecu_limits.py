@@ -77,7 +77,7 @@ def test_jerk_limit_dense_engaged(step_scale, sign):
     before = ecu.counters().jerk_clamps
     planner.send_command = False
     planner.send_cmd_now(TARGET_ACCEL=on_grid(step, ACCEL_RES))
-    ecu.run_ms(20)  # the step at the frame's arrival time runs first, the next one applies it
+    ecu.run_ms(10)  # one step: the frame is received before the step at its arrival time, which applies it
     applied = ecu.snapshot().accel_request
     assert abs(applied) <= JERK_MAX * DT + 1e-12
     expect = max(-JERK_MAX * DT, min(JERK_MAX * DT, on_grid(step, ACCEL_RES)))
@@ -151,7 +151,7 @@ def test_curvature_rate_limit_dense_engaged(speed, offset):
     before = ecu.counters().curvature_rate_clamps
     planner.send_command = False
     planner.send_cmd_now(TARGET_CURVATURE=sent)
-    ecu.run_ms(20)
+    ecu.run_ms(10)  # one step: the frame is received before the step at its arrival time, which applies it
     applied = ecu.snapshot().curvature_request
     assert abs(applied) <= per_period + 1e-15
     assert applied == pytest.approx(min(sent, per_period), abs=1e-15)

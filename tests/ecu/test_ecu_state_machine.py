@@ -153,7 +153,7 @@ def test_engaged_to_safe_stop_on_implausible_command(ecu, planner):
 def test_engaged_to_safe_stop_on_disengage_request(ecu, planner):
     planner.engage()
     planner.command.update(ENGAGE_REQUEST=0)
-    planner.run_ms(20)
+    planner.run_ms(10)  # the step that receives the request (at a standstill the next one settles in STANDBY)
     assert ecu.state == STATE["SAFE_STOP"] and ecu.reason == REASON["DISENGAGE_REQUESTED"]
 
 
@@ -279,6 +279,24 @@ def _lose_commands(planner: PlannerSim, ms: int) -> None:
     planner.lose_commands = True
     planner.run_ms(ms)
     planner.lose_commands = False
+
+
+@pytest.mark.parametrize("lost, times_out", [(2, False), (3, True)])
+def test_command_timeout_takes_three_lost_frames_not_two(lost, times_out):
+    """docs/ecu.md: "no applied command for 3 x 20 ms". After two lost frames the next one arrives
+    exactly at a period's deadline; it is received before that period's step, as a controller's RX
+    interrupt would have stored it. (Until 2026-12-20 the step ran first, so two lost frames timed
+    out in lock-step, and in real time whenever the closing frame came a little late.)"""
+    ecu = Ecu(speed=10.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    before = ecu.counters().timeouts
+    _lose_commands(planner, 20 * lost)
+    planner.run_ms(10)  # the period of the first frame after the gap
+    assert (ecu.state == STATE["SAFE_STOP"]) == times_out, (ecu.state, ecu.reason)
+    assert (ecu.counters().timeouts > before) == times_out
+    if times_out:
+        assert ecu.reason == REASON["COMMAND_TIMEOUT"]
 
 
 def test_transient_command_loss_resumes_once_the_stream_requalifies():

@@ -57,11 +57,11 @@ class Result:
 class HilBench(Bench):
     """A Bench with the test nodes of tests/hil/nodes.py and a checked shut-down."""
 
-    def node(self, role: str, *args: str, name: str | None = None, spec: str | None = None):
+    def node(self, role: str, *args: str, name: str | None = None, spec: str | None = None, control: bool = False):
         name = name or role
         out = self.run_dir / f"{name}.json"
         return self.start_node(name, [sys.executable, str(NODES), role, "--can", spec or self.spec, "--out", str(out),
-                                      *args])
+                                      *args], control=control)
 
     def second_hub(self, name: str = "lap-vcan-a") -> str:
         """Another loopback hub (a second bus segment); returns its spec."""

@@ -4,7 +4,7 @@
     python tests/hil/nodes.py rogue   --can SPEC --out FILE [--crc-frames N] [--frozen-frames N]
     python tests/hil/nodes.py spoof   --can SPEC --out FILE [--frames N]
     python tests/hil/nodes.py flood   --can SPEC --out FILE [--frames N]
-    python tests/hil/nodes.py relay   --can SPEC_A --can-b SPEC_B --out FILE [--drop 0.1] [--seed N]
+    python tests/hil/nodes.py relay   --can SPEC_A --can-b SPEC_B --out FILE [--drop 0.1] [--seed N] [--lockstep]
 
 These are not product parts. `planner` plays the legitimate planner side (a 50 Hz command stream
 and a 10 Hz heartbeat, on absolute deadlines, with the runtime's own E2E encoder) so the ECU can
@@ -338,6 +338,11 @@ def run_relay(node: Node) -> None:
     Test equipment for "N % frame loss on the command stream". On a single shared bus there is no
     place to lose one node's frames for another, so the ECU sits on segment B behind this relay.
     `sent` counts frames sent into B (what B's recorder must hold); `sent_a` those sent into A.
+
+    --lockstep: the relay forwards only when the lock-step master says so, on its stdin
+    (`flush T_US` -> drains both sides, forwards, answers `flushed T_US` on stdout), and
+    --drop-window counts simulated time (T_US) instead of the wall clock; with the master's hub
+    barriers around each flush, a lossy run is the same on a loaded machine as on an idle one.
     """
     import random
     import select
@@ -348,48 +353,81 @@ def run_relay(node: Node) -> None:
     node.closers += [side_a.close, side_b.close]
     buffers = {side_a.sock: b"", side_b.sock: b""}
     sent_a: dict[int, int] = {}
-    dropped, seen, drops = 0, 0, []
-    t_first = None  # monotonic time of the first --drop-id frame: --drop-window counts from it
-    node.mark("relay_start")
-    while not node.stop.is_set():
-        ready, _, _ = select.select([side_a.sock, side_b.sock], [], [], 0.05)
-        for sock in ready:
-            chunk = sock.recv(65536)
-            if not chunk:
-                node.stop.set()
+    stats = {"dropped": 0, "seen": 0}
+    drops: list[int] = []
+    t_first = [None]  # [s] time of the first --drop-id frame: --drop-window counts from it
+
+    def forward(sock, chunk: bytes, now_s: float) -> None:
+        buf = buffers[sock] + chunk
+        out = []
+        while True:
+            lt = buf.find(b"<")
+            gt = buf.find(b">", lt)
+            if lt < 0 or gt < 0:
                 break
-            buf = buffers[sock] + chunk
-            out = []
-            while True:
-                lt = buf.find(b"<")
-                gt = buf.find(b">", lt)
-                if lt < 0 or gt < 0:
+            parts = buf[lt + 1:gt].split()
+            buf = buf[gt + 1:]
+            if len(parts) == 4 and parts[0] == b"frame":
+                can_id, data = int(parts[1], 16), bytes.fromhex(parts[3].decode())
+                if sock is side_a.sock and can_id in a.drop_id:
+                    stats["seen"] += 1
+                    if t_first[0] is None:
+                        t_first[0] = now_s
+                    if a.drop_window is not None:
+                        lose = a.drop_window[0] <= now_s - t_first[0] < a.drop_window[1]
+                    else:
+                        lose = rng.random() < a.drop
+                    if lose:
+                        stats["dropped"] += 1
+                        drops.append(stats["seen"] - 1)
+                        continue
+                out.append((can_id, data))
+        buffers[sock] = buf
+        target = side_b if sock is side_a.sock else side_a
+        counts = node.sent if target is side_b else sent_a
+        for can_id, data in out:
+            target.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+            counts[can_id] = counts.get(can_id, 0) + 1
+
+    node.mark("relay_start")
+    if a.lockstep:
+        for sock in buffers:
+            sock.setblocking(False)
+        print("relay: lock-step", flush=True)
+        while not node.stop.is_set():
+            ready, _, _ = select.select([sys.stdin], [], [], 0.1)
+            if not ready:
+                continue
+            line = sys.stdin.readline()
+            if not line or line.strip() == "quit":
+                break
+            verb, _, t_us = line.strip().partition(" ")
+            if verb != "flush" or not t_us.isdigit():
+                print(f"relay: unknown command {line.strip()!r} (expected: flush T_US, quit)", flush=True)
+                continue
+            # After the master's hub barriers every frame sent so far is in these sockets: read
+            # until there is nothing left, so the flush forwards all of them.
+            for sock in (side_a.sock, side_b.sock):
+                while True:
+                    try:
+                        chunk = sock.recv(65536)
+                    except BlockingIOError:
+                        break
+                    if not chunk:
+                        node.stop.set()
+                        break
+                    forward(sock, chunk, int(t_us) / 1e6)
+            print(f"flushed {t_us}", flush=True)
+    else:
+        while not node.stop.is_set():
+            ready, _, _ = select.select([side_a.sock, side_b.sock], [], [], 0.05)
+            for sock in ready:
+                chunk = sock.recv(65536)
+                if not chunk:
+                    node.stop.set()
                     break
-                parts = buf[lt + 1:gt].split()
-                buf = buf[gt + 1:]
-                if len(parts) == 4 and parts[0] == b"frame":
-                    can_id, data = int(parts[1], 16), bytes.fromhex(parts[3].decode())
-                    if sock is side_a.sock and can_id in a.drop_id:
-                        seen += 1
-                        if t_first is None:
-                            t_first = time.monotonic()
-                        if a.drop_window is not None:
-                            lose = a.drop_window[0] <= time.monotonic() - t_first < a.drop_window[1]
-                        else:
-                            lose = rng.random() < a.drop
-                        if lose:
-                            dropped += 1
-                            drops.append(seen - 1)
-                            continue
-                    out.append((can_id, data))
-            buffers[sock] = buf
-            target = side_b if sock is side_a.sock else side_a
-            counts = node.sent if target is side_b else sent_a
-            for can_id, data in out:
-                target.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-                counts[can_id] = counts.get(can_id, 0) + 1
-    node.events.update({"dropped": dropped, "seen": seen, "drop_indices": drops,
-                        "sent_a": {str(k): v for k, v in sent_a.items()}})
+                forward(sock, chunk, time.monotonic())
+    node.events.update({**stats, "drop_indices": drops, "sent_a": {str(k): v for k, v in sent_a.items()}})
 
 
 ROLES = {"relay": run_relay, "planner": run_planner, "rogue": run_rogue, "spoof": run_spoof, "flood": run_flood}
@@ -413,6 +451,8 @@ def main(argv=None) -> int:
     p.add_argument("--drop-window", type=float, nargs=2, default=None, metavar=("START", "END"),
                    help="relay: lose every --drop-id frame in this window [s] instead of a random share")
     p.add_argument("--seed", type=int, default=1, help="relay: loss pattern seed")
+    p.add_argument("--lockstep", action="store_true",
+                   help="relay: forward on the lock-step master's `flush T_US` (stdin) only, on simulated time")
     p.add_argument("--python-can", action="store_true", help="flood: one python-can send() per frame")
     p.add_argument("--rate", type=float, default=0.0, help="flood (python-can): frames/s, 0 = unpaced")
     p.add_argument("--delay", type=float, default=0.0, help="attackers: [s] to wait after the ECU is first seen ENGAGED")

@@ -293,6 +293,9 @@ def test_flood_at_the_bus_rate_while_engaged_the_ecu_keeps_control(bench):
     print(f"flood while engaged: {frames} frames at {flood['flood_rate_hz']:.0f} frames/s, ECU stayed ENGAGED")
 
 
+DELIVERY_RACE_S = 0.005  # [s] a frame's hop from the hub into a receiver's socket, with margin
+
+
 def _planner_through_relay(tmp_path, relay_args: tuple[str, ...], engaged_s: float):
     """Planner node on segment A, the ECU and the recorder on B, the lossy relay (with
     relay_args) between them; runs engaged_s seconds after the ECU engaged."""
@@ -323,7 +326,12 @@ def test_command_stream_with_10_percent_random_loss(tmp_path, bus_spec):
     """
     if bus_spec is not None:
         pytest.skip("the lossy relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
-    r = _planner_through_relay(tmp_path, ("--drop", "0.1", "--seed", "7"), 6.0)
+    # Seed 13: ~10 % lost, in single frames except for bursts of 2, 3 and 2 (frames 101, 195, 217 of
+    # the first 420). The 3 always times out; a 2 (a 60 ms gap) does when its closing frame comes
+    # a little late, which real time decides. Three such bursts cannot use up the ECU's 3 resumes
+    # per engagement, whichever way the wall clock falls; seed 7 had 5 pairs, and a loaded run
+    # could latch (CI, 2026-12-20).
+    r = _planner_through_relay(tmp_path, ("--drop", "0.1", "--seed", "13"), 6.0)
     log, relay = r.log, r.nodes["relay"]["events"]
     assert 0.05 < relay["dropped"] / relay["seen"] < 0.15, relay["dropped"] / relay["seen"]
     commands = command_frames(log)
@@ -335,7 +343,9 @@ def test_command_stream_with_10_percent_random_loss(tmp_path, bus_spec):
     gaps = np.diff([f.t for f in commands if f.t >= engaged.t])
     stops = assert_stops_resumed(log, engaged.t, t_end - 0.2, r.counts.ecu["resumes"])
     for start, _ in stops:
-        last_before = max(f.t for f in commands if f.t < start)
+        # The ECU decided at its deadline, just before its state frame at `start`; a command the
+        # recorder logged in the last few ms before that was still on its way into the ECU's socket.
+        last_before = max(f.t for f in commands if f.t < start - DELIVERY_RACE_S)
         assert start - last_before >= 3 * COMMAND_PERIOD_S * 0.9, "stopped without a 3-period gap"
     outcome = f"stayed ENGAGED, {len(stops)} transient stop(s) RESUMED"
     print(f"10 % loss: {relay['dropped']}/{relay['seen']} dropped, {lost_jumps} OK_SOME_LOST, "

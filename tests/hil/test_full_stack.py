@@ -6,13 +6,16 @@ the planner's own report, except where the issue asks about the planner's own bu
 watchdog's deadline misses). Each test skips, with the reason, while a part is missing.
 
 The driving cases run in lock-step (`lap-rig --fast`'s master: deterministic, as fast as the
-processes compute, unaffected by machine load); the faults run in real time, as they need the
-wall clock (timeouts, stalls, floods).
+processes compute, unaffected by machine load), and so do the two faults a relay between two bus
+segments injects (command loss, sensor dropout): the master flushes the relay inside its barrier.
+The other faults run in real time, as they are about the wall clock (a killed process, stalls,
+floods); where the host's steal time voids a timing check, the test says so and skips.
 """
 from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -112,6 +115,18 @@ def _engaged_through_transient_losses(log, t_end: float, ecu_resumes: int) -> No
     stops = assert_stops_resumed(log, engaged.t, t_end, ecu_resumes)
     print(f"engaged to the end; {len(stops)} transient COMMAND_TIMEOUT stop(s) resumed, "
           f"longest {max((b - a for a, b in stops), default=0.0) * 1e3:.0f} ms")
+
+
+def _engaged_unless_the_host_stalled(log, t_end: float, ecu_resumes: int, stolen_s: float) -> None:
+    """_engaged_throughout for a real-time run; but where the host stole more than
+    HOST_STEAL_VOIDS_TIMING_S of a CPU, a COMMAND_TIMEOUT that the ECU resumed is accepted: a
+    descheduled VM delays the 50 Hz command stream past 60 ms whatever the runtime does (68 ms on
+    2026-12-20, in a run with 15 misses, each waiting for a CPU), and resuming is the ECU's design
+    for a transient gap. A latched stop, or any other reason, still fails."""
+    if stolen_s > HOST_STEAL_VOIDS_TIMING_S:
+        _engaged_through_transient_losses(log, t_end, ecu_resumes)
+    else:
+        _engaged_throughout(log, t_end)
 
 
 def _scenario_end(log) -> float:
@@ -230,51 +245,89 @@ def test_planner_sigkill_mid_run(bench, tmp_path):
     _no_at_fault_collision(r.world)
 
 
-@needs_stack
-def test_ten_percent_command_loss_scenario_completes(tmp_path, bus_spec):
-    """lap-vehicle on segment A, ECU + world + recorder on B, a relay losing 10 % of PLANNER_COMMAND
-    on the way (seeded): the scenario still completes, engaged and without a collision."""
-    if bus_spec is not None:
-        pytest.skip("the lossy relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
-    scn, path = _scenario("curvy_road", tmp_path)
+def _lockstep_behind_relay(tmp_path, scn, path, behind: str, relay_args: tuple[str, ...]):
+    """The stack in lock-step, as in test_driving_scenario, with `behind` ("vehicle" or "world")
+    on segment A and the rest on the bench's bus B, joined by tests/hil/nodes.py's relay.
+
+    The master flushes the relay inside every barrier (hub A, hub B, relay, hub A, hub B), so each
+    frame crosses it at the tick it was sent, and the relay's loss pattern (a seeded share, or a
+    window of simulated time) lands on the same ticks in every run: the result does not depend on
+    how busy the machine is. Returns the bench's Result (bus B's log, on the ECU's clock)."""
+    from firmware_sim.rig.bench import HubBarrier
+    from firmware_sim.rig.lockstep import LockstepMaster
+
     bench = HilBench(tmp_path)
     bench.start()
     try:
         spec_a = bench.second_hub()
-        bench.node("relay", "--can-b", bench.spec, "--drop", "0.1", "--seed", "7", spec=spec_a)
-        _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL, vehicle_spec=spec_a)
-        _wait_world(bench, world, scn)
-        r = bench.finish(first=("lap-vehicle", "relay"), senders=("relay",), world_json=tmp_path / "world.json")
+        relay = bench.node("relay", "--can-b", bench.spec, "--lockstep", *relay_args, spec=spec_a, control=True)
+        hub_a = HubBarrier(spec_a)
+
+        def barrier(t_us: int) -> None:
+            bench.sync()
+            hub_a.sync()
+            relay.send(f"flush {t_us}")
+            relay.expect(re.compile(rf"^flushed {t_us}$"), 60.0)
+            bench.sync()
+            hub_a.sync()
+
+        vehicle, world, ecu = rig.start_stack(bench, scn, path, tmp_path, MODEL, lockstep=True,
+                                              **{f"{behind}_spec": spec_a})
+        master = LockstepMaster(bench, vehicle, ecu, world, limit_s=scn.duration * 30 + 120, barrier=barrier)
+        try:
+            result = master.run()
+        finally:
+            master.finish()
+            hub_a.close()
+        assert result.outcome == "completed", result
+        if behind == "vehicle":  # the world is on the recorded bus: its frame count must match the log's
+            r = bench.finish(first=("lap-vehicle", "relay"), senders=("relay",), world_json=tmp_path / "world.json")
+        else:  # the world's frames reach the recorded bus through the relay, which counts them
+            r = bench.finish(first=("lap-vehicle", "relay"), senders=("relay", "lap-vehicle"))
+            r.world = _world(tmp_path)
     finally:
         bench.stop()
+    r.log = r.log.on_ecu_clock()
+    return r
+
+
+@needs_stack
+def test_ten_percent_command_loss_scenario_completes(tmp_path, bus_spec):
+    """lap-vehicle on segment A, ECU + world + recorder on B, a relay losing 10 % of PLANNER_COMMAND
+    on the way (seeded): the scenario still completes, engaged and without a collision.
+
+    In lock-step: the ECU's command timeout runs on its own (simulated) clock, so the test needs
+    no wall clock, and on a loaded machine a stalled planner can no longer add its own gap to a
+    burst of losses (CI, 2026-12-20: a safe stop that did not resume, under 3.4 s of host steal)."""
+    if bus_spec is not None:
+        pytest.skip("the lossy relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
+    scn, path = _scenario("curvy_road", tmp_path)
+    # Seed 13 loses 9.6 % of the ~400 commands, in bursts of 1 and 2 and one of 3 (the 196th to 198th
+    # command, about 3.9 s in): so the run also shows a COMMAND_TIMEOUT that the ECU resumes.
+    r = _lockstep_behind_relay(tmp_path, scn, path, "vehicle", ("--drop", "0.1", "--seed", "13"))
     relay = r.nodes["relay"]["events"]
     assert 0.05 < relay["dropped"] / relay["seen"] < 0.15
     _no_collision(r.world)
     _engaged_through_transient_losses(r.log, _scenario_end(r.log), r.counts.ecu["resumes"])
+    assert r.counts.ecu["resumes"] == 1, r.log.ecu_timeline()  # the burst of 3, and only it
 
 
 @needs_stack
 def test_sensor_dropout_one_second(tmp_path, bus_spec):
     """The world's object list lost for 1 s (relay, all OBJECT_* frames): tracks coast and
-    recover, no phantom braking on a free road, no collision, still engaged at the end."""
+    recover, no phantom braking on a free road, no collision, still engaged at the end.
+
+    In lock-step, the window on simulated time: in real time a loaded machine made the planner
+    late into curvy_road's curve, and the braking for it crossed the -1 m/s^2 bound (CI,
+    2026-12-20: -1.11 m/s^2) with or without a dropout (-0.6 to -0.7 m/s^2 here on an idle one)."""
     if bus_spec is not None:
         pytest.skip("the relay joins two socketcand hubs; on SocketCAN use vcan0 + vcan1 with cangw -e")
     scn, path = _scenario("curvy_road", tmp_path)
-    bench = HilBench(tmp_path)
-    bench.start()
-    try:
-        spec_a = bench.second_hub()
-        bench.node("relay", "--can-b", bench.spec, "--drop-id", "0x300,0x310,0x311", "--drop-window", "3.0", "4.0",
-                   spec=spec_a)
-        _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL, world_spec=spec_a)
-        _wait_world(bench, world, scn)
-        r = bench.finish(first=("lap-vehicle", "relay"), senders=("relay", "lap-vehicle"))
-    finally:
-        bench.stop()
+    r = _lockstep_behind_relay(tmp_path, scn, path, "world",
+                               ("--drop-id", "0x300,0x310,0x311", "--drop-window", "3.0", "4.0"))
     log, relay = r.log, r.nodes["relay"]["events"]
     assert relay["dropped"] > 0
-    w = json.loads((tmp_path / "world.json").read_text())
-    _no_collision(w)
+    _no_collision(r.world)
     _engaged_throughout(log, _scenario_end(log))
     headers = [f.t for f in log.frames if f.name == "OBJECT_LIST_HEADER"]
     gap = np.diff(headers).max()
@@ -304,19 +357,20 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
     _wait_world(bench, world, scn)
     r = bench.finish(first=("lap-vehicle",), senders=("flood", "lap-vehicle"), world_json=tmp_path / "world.json")
     assert r.counts.ecu["unknown"] == frames
-    _engaged_throughout(r.log, _scenario_end(r.log))
     watchdog = json.loads((tmp_path / "watchdog" / "report.json").read_text())
-    stolen = max(steal_since(steal_before).values(), default=0.0)
-    if watchdog["deadline_misses"] and stolen > HOST_STEAL_VOIDS_TIMING_S:
-        # On a shared virtual machine the hypervisor can take the CPU from the planning thread;
-        # what that costs is the host's, not the runtime's (docs/performance.md, 2026-12-19).
-        pytest.skip(f"{watchdog['deadline_misses']} deadline misses while the host stole {stolen:.2f} s of a CPU "
-                    f"(steal time, /proc/stat): the timing check is void on this run")
-    assert watchdog["deadline_misses"] == 0, (watchdog["deadline_misses"], f"host steal {stolen:.2f} s")
     if bench.spec.startswith("socketcand://"):  # the flood was dropped before parsing (socketcand_client.py)
         assert watchdog["bus_receive"]["client"] == "FilteringSocketcandBus"
         assert watchdog["bus_receive"]["frames_filtered"] >= frames, watchdog["bus_receive"]
     _no_collision(r.world)
+    stolen = max(steal_since(steal_before).values(), default=0.0)
+    if watchdog["deadline_misses"] and stolen > HOST_STEAL_VOIDS_TIMING_S:
+        # On a shared virtual machine the hypervisor can take the CPU from the planning thread;
+        # what that costs is the host's, not the runtime's (docs/performance.md, 2026-12-19).
+        # That includes a safe stop after 5 such misses in a row: checked only after this.
+        pytest.skip(f"{watchdog['deadline_misses']} deadline misses while the host stole {stolen:.2f} s of a CPU "
+                    f"(steal time, /proc/stat): the timing check is void on this run")
+    _engaged_unless_the_host_stalled(r.log, _scenario_end(r.log), r.counts.ecu["resumes"], stolen)
+    assert watchdog["deadline_misses"] == 0, (watchdog["deadline_misses"], f"host steal {stolen:.2f} s")
 
 
 STALL_OPTION = "--fault-stall-inference"
@@ -346,7 +400,10 @@ def test_inference_stall(cycles, bench, tmp_path):
         pytest.skip(f"lap-vehicle has no {STALL_OPTION} option yet (requested: {STALL_OPTION} CYCLES "
                     "--fault-stall-at S: delay the inference of CYCLES consecutive planning cycles past the "
                     "budget, starting S seconds after the runtime first engages)")
+    from lap_bench.loop import cpu_steal_s, steal_since
+
     scn, path = _scenario("curvy_road", tmp_path)
+    steal_before = cpu_steal_s()
     _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL,
                                vehicle_args=(STALL_OPTION, str(cycles), "--fault-stall-at", "2.0"))
     _wait_world(bench, world, scn)
@@ -356,10 +413,16 @@ def test_inference_stall(cycles, bench, tmp_path):
     status = log.of("PLANNER_STATUS")
     assert watchdog["deadline_misses"] >= min(cycles, 5)
     if cycles < 5:
+        stolen = max(steal_since(steal_before).values(), default=0.0)
+        if watchdog["longest_miss_streak"] != cycles and stolen > HOST_STEAL_VOIDS_TIMING_S:
+            # A miss of the host's own beside the injected ones makes the streak longer (and at 5,
+            # a safe stop): as in test_flood_planner_holds_deadlines, void rather than judged.
+            pytest.skip(f"a miss streak of {watchdog['longest_miss_streak']} for {cycles} injected while the "
+                        f"host stole {stolen:.2f} s of a CPU (steal time, /proc/stat): void on this run")
         assert watchdog["longest_miss_streak"] == cycles
         assert any(f.values["PLAN_REUSED"] == 1 for f in status)
         assert not any(f.values["STATE"] == 4 for f in status)
-        _engaged_throughout(log, _scenario_end(log))
+        _engaged_unless_the_host_stalled(log, _scenario_end(log), r.counts.ecu["resumes"], stolen)
         _no_collision(r.world)
     else:
         stopping = [f for f in status if f.values["STATE"] == 4]

@@ -12,6 +12,9 @@
 #define US_PER_MS (1000u)
 #define US_PER_S (1000000.0)
 #define ECU_CATCHUP_PERIODS (5u) /* a late loop replays up to this many periods, then skips */
+/* Frames taken from the bus right before a period's step, at most: a flood cannot delay the step
+ * by more than this many frames' work; what is left is received after it, as before. */
+#define ECU_RX_BEFORE_STEP_MAX (64u)
 
 _Static_assert((LAP_E2E_CYCLE_MS_VEHICLE_DYNAMICS % ECU_PERIOD_MS) == 0u, "TX cycle not a multiple");
 _Static_assert((LAP_E2E_CYCLE_MS_EGO_POSE % ECU_PERIOD_MS) == 0u, "TX cycle not a multiple");
@@ -703,6 +706,23 @@ int ecu_run_until(ecu_t *e, uint64_t t_end_us)
     while ((rc != HAL_ERROR) && (now < t_end_us)) {
         tx_flush(e, now);
         if (now >= e->next_deadline_us) {
+            /* Whatever reached the bus before the deadline is received first, as a controller's
+             * RX interrupt has already stored it when the periodic task runs. Otherwise a command
+             * that arrives exactly at the deadline (always, in lock-step) counts one period late:
+             * two lost 20 ms frames then looked like three, and timed out (docs/ecu.md). */
+            hal_frame_t f;
+            for (uint32_t n = 0u; n < ECU_RX_BEFORE_STEP_MAX; n++) {
+                rc = e->hal->recv(e->hal->ctx, &f, 0u);
+                if (rc != HAL_OK) {
+                    break;
+                }
+                ecu_rx(e, &f, e->hal->now_us(e->hal->ctx));
+            }
+            if (rc == HAL_ERROR) {
+                break;
+            }
+            rc = HAL_OK;
+            now = e->hal->now_us(e->hal->ctx);
             ecu_step(e, now);
             e->next_deadline_us += e->period_us;
             /* Deadlines already past: next_deadline_us and `behind` more periods after it. */
