@@ -49,6 +49,9 @@ def _train_args(p: argparse.ArgumentParser) -> None:
                         "(VAEConfig.whiten)")
     p.add_argument("--init-from", default=None,
                    help="warm start: a checkpoint directory whose <stage>.pt seeds the weights (inputs may have grown)")
+    p.add_argument("--state-dropout", type=float, default=None, metavar="P",
+                   help="share of training samples whose ego velocity ISI hides (LAPConfig.p_state_drop, and the "
+                        "teacher's; default 0.3)")
     p.add_argument("--state-perturbation", type=float, default=None, metavar="P",
                    help="share of moving samples (every stage, the VAE's included) started off the expert's state "
                         "(model/augment.py)")
@@ -115,6 +118,11 @@ def _cfg(args):
         cfg.vae.whiten = args.vae_whiten
     if args.state_perturbation is not None:
         cfg.train.state_perturbation = args.state_perturbation
+    if getattr(args, "state_dropout", None) is not None:
+        if not 0.0 <= args.state_dropout <= 1.0:
+            raise SystemExit(f"--state-dropout {args.state_dropout}: a probability, 0 to 1")
+        cfg.lap.p_state_drop = args.state_dropout
+        cfg.teacher.p_state_drop = args.state_dropout
     if getattr(args, "vae_decoder_only", False):
         cfg.train.vae_decoder_only = True
     if getattr(args, "vae_encoder_only", False):

@@ -139,6 +139,20 @@ def test_state_perturbation_trains_every_stage(shards, tmp_path, monkeypatch):
         assert all(np.isfinite([h["train_loss"] for h in ck["history"]]))
 
 
+def test_state_dropout_sets_the_isi_velocity_dropout_of_lap_and_teacher(shards, tmp_path):
+    """--state-dropout P reaches both diffusion stages' configs (and so their checkpoints); a value
+    that is not a probability is refused by name."""
+    out = tmp_path / "dropout"
+    args = ["--config", "tiny", "--data", str(shards), "--out", str(out), "--no-progress", "--steps", "2"]
+    for stage in ("train-vae", "train-teacher", "train"):
+        assert main([stage, *args, "--state-dropout", "0.05"]) == 0
+    for st in ("teacher", "lap"):
+        ck = torch.load(out / f"{st}.ckpt", weights_only=False)
+        assert ck["config"]["lap"]["p_state_drop"] == 0.05 and ck["config"]["teacher"]["p_state_drop"] == 0.05, st
+    with pytest.raises(SystemExit, match="a probability"):
+        main(["train", *args, "--state-dropout", "1.5"])
+
+
 def test_vae_decoder_only_refinement_keeps_the_latent_space(shards, tmp_path):
     base, refined = tmp_path / "base", tmp_path / "refined"
     args = ["--config", "tiny", "--data", str(shards), "--no-progress"]
