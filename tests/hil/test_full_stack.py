@@ -227,15 +227,27 @@ def test_planner_sigkill_mid_run(bench, tmp_path):
     # on curvy_road, killed at the curve's exit, the held 0.008..0.018 1/m carried the ego 2.5-5.6 m
     # left over its 4 s stop, into the oncoming lane (2026-12-17); a fallback that holds the wheel
     # cannot follow a road it does not know.
+    from lap_bench.loop import cpu_steal_s, steal_since
+
     scn, path = _scenario("follow_lead", tmp_path, duration_s=12)  # engage, 2 s of driving, a ~4 s stop
+    steal_before = cpu_steal_s()
     vehicle, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
     bench.wait_for(lambda: bench.ecu_state() == ENGAGED, 30, "the planner to engage")
     time.sleep(2.0)
+    t_kill = time.time()  # the hub's clock, which stamps the log
     bench.group.kill("lap-vehicle", signal.SIGKILL)
     bench.wait_for(lambda: (bench.watch.get("VEHICLE_STATE") or {}).get("STANDSTILL") == 1, 30, "standstill")
     _wait_world(bench, world, scn)
     r = bench.finish(killed_ids=(0x100, 0x110), world_json=tmp_path / "world.json")
     log = r.log
+    first_stop = log.first_state("SAFE_STOP")
+    stolen = max(steal_since(steal_before).values(), default=0.0)
+    if first_stop is not None and first_stop.reason == "PLANNER_SAFE_STOP" and first_stop.t < t_kill \
+            and stolen > HOST_STEAL_VOIDS_TIMING_S:
+        # Five deadline misses in a row while the host took the CPU: the planner stopped on its
+        # own before the kill (its design), so there was no running planner left to kill.
+        pytest.skip(f"the planner safe-stopped before the kill while the host stole {stolen:.2f} s of a CPU "
+                    "(steal time, /proc/stat): void on this run")
     t_last = max(f.t for f in log.frames if f.name == "PLANNER_COMMAND")
     fault = log.first_vehicle_fault_after(t_last)
     periods = log.ecu_periods_between(t_last, fault.t)
