@@ -353,11 +353,11 @@ def run_relay(node: Node) -> None:
     node.closers += [side_a.close, side_b.close]
     buffers = {side_a.sock: b"", side_b.sock: b""}
     sent_a: dict[int, int] = {}
-    stats = {"dropped": 0, "seen": 0}
-    drops: list[int] = []
-    t_first = [None]  # [s] time of the first --drop-id frame: --drop-window counts from it
+    dropped, seen, drops = 0, 0, []
+    t_first = None  # [s] time of the first --drop-id frame: --drop-window counts from it
 
     def forward(sock, chunk: bytes, now_s: float) -> None:
+        nonlocal dropped, seen, t_first
         buf = buffers[sock] + chunk
         out = []
         while True:
@@ -370,16 +370,16 @@ def run_relay(node: Node) -> None:
             if len(parts) == 4 and parts[0] == b"frame":
                 can_id, data = int(parts[1], 16), bytes.fromhex(parts[3].decode())
                 if sock is side_a.sock and can_id in a.drop_id:
-                    stats["seen"] += 1
-                    if t_first[0] is None:
-                        t_first[0] = now_s
+                    seen += 1
+                    if t_first is None:
+                        t_first = now_s
                     if a.drop_window is not None:
-                        lose = a.drop_window[0] <= now_s - t_first[0] < a.drop_window[1]
+                        lose = a.drop_window[0] <= now_s - t_first < a.drop_window[1]
                     else:
                         lose = rng.random() < a.drop
                     if lose:
-                        stats["dropped"] += 1
-                        drops.append(stats["seen"] - 1)
+                        dropped += 1
+                        drops.append(seen - 1)
                         continue
                 out.append((can_id, data))
         buffers[sock] = buf
@@ -427,7 +427,8 @@ def run_relay(node: Node) -> None:
                     node.stop.set()
                     break
                 forward(sock, chunk, time.monotonic())
-    node.events.update({**stats, "drop_indices": drops, "sent_a": {str(k): v for k, v in sent_a.items()}})
+    node.events.update({"dropped": dropped, "seen": seen, "drop_indices": drops,
+                        "sent_a": {str(k): v for k, v in sent_a.items()}})
 
 
 ROLES = {"relay": run_relay, "planner": run_planner, "rogue": run_rogue, "spoof": run_spoof, "flood": run_flood}

@@ -227,10 +227,8 @@ def test_planner_sigkill_mid_run(bench, tmp_path):
     # on curvy_road, killed at the curve's exit, the held 0.008..0.018 1/m carried the ego 2.5-5.6 m
     # left over its 4 s stop, into the oncoming lane (2026-12-17); a fallback that holds the wheel
     # cannot follow a road it does not know.
-    from lap_bench.loop import cpu_steal_s, steal_since
-
     scn, path = _scenario("follow_lead", tmp_path, duration_s=12)  # engage, 2 s of driving, a ~4 s stop
-    steal_before = cpu_steal_s()
+    steal_before = _steal_now()
     vehicle, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
     bench.wait_for(lambda: bench.ecu_state() == ENGAGED, 30, "the planner to engage")
     time.sleep(2.0)
@@ -241,7 +239,7 @@ def test_planner_sigkill_mid_run(bench, tmp_path):
     r = bench.finish(killed_ids=(0x100, 0x110), world_json=tmp_path / "world.json")
     log = r.log
     first_stop = log.first_state("SAFE_STOP")
-    stolen = max(steal_since(steal_before).values(), default=0.0)
+    stolen = _stolen_since(steal_before)
     if first_stop is not None and first_stop.reason == "PLANNER_SAFE_STOP" and first_stop.t < t_kill \
             and stolen > HOST_STEAL_VOIDS_TIMING_S:
         # Five deadline misses in a row while the host took the CPU: the planner stopped on its
@@ -357,11 +355,9 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
     until 2026-12-16: python-can's socketcand client parsed every flood frame before filtering,
     and under CPU load the planner's inputs went stale; lap_vehicle/bus/socketcand_client.py
     filters before parsing, as kernel filters do on SocketCAN.)"""
-    from lap_bench.loop import cpu_steal_s, steal_since
-
     rate = 500_000 / 114.0  # [frames/s] 8-byte standard frames at the DBC's Baudrate (see test_bus_faults)
     scn, path = _scenario("curvy_road", tmp_path)
-    steal_before = cpu_steal_s()
+    steal_before = _steal_now()
     _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
     frames = int(3.0 * rate)
     bench.node("flood", "--frames", str(frames), "--wait-engaged", "--python-can", "--rate", f"{rate:.0f}",
@@ -374,7 +370,7 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
         assert watchdog["bus_receive"]["client"] == "FilteringSocketcandBus"
         assert watchdog["bus_receive"]["frames_filtered"] >= frames, watchdog["bus_receive"]
     _no_collision(r.world)
-    stolen = max(steal_since(steal_before).values(), default=0.0)
+    stolen = _stolen_since(steal_before)
     if watchdog["deadline_misses"] and stolen > HOST_STEAL_VOIDS_TIMING_S:
         # On a shared virtual machine the hypervisor can take the CPU from the planning thread;
         # what that costs is the host's, not the runtime's (docs/performance.md, 2026-12-19).
@@ -390,6 +386,19 @@ STALL_OPTION = "--fault-stall-inference"
 # runtime: in the 60 ms bench runs of 2026-12-19, runs with less than 0.3 s of steal had 1 miss in
 # 1,599 cycles, and every run with 4 or more misses had at least 0.9 s.
 HOST_STEAL_VOIDS_TIMING_S = 0.3
+
+
+def _steal_now() -> dict[str, float]:
+    from lap_bench.loop import cpu_steal_s
+
+    return cpu_steal_s()
+
+
+def _stolen_since(before: dict[str, float]) -> float:
+    """[s] the most steal time any one CPU had since `before` (_steal_now())."""
+    from lap_bench.loop import steal_since
+
+    return max(steal_since(before).values(), default=0.0)
 
 
 def _vehicle_has_option(option: str) -> bool:
@@ -412,10 +421,8 @@ def test_inference_stall(cycles, bench, tmp_path):
         pytest.skip(f"lap-vehicle has no {STALL_OPTION} option yet (requested: {STALL_OPTION} CYCLES "
                     "--fault-stall-at S: delay the inference of CYCLES consecutive planning cycles past the "
                     "budget, starting S seconds after the runtime first engages)")
-    from lap_bench.loop import cpu_steal_s, steal_since
-
     scn, path = _scenario("curvy_road", tmp_path)
-    steal_before = cpu_steal_s()
+    steal_before = _steal_now()
     _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL,
                                vehicle_args=(STALL_OPTION, str(cycles), "--fault-stall-at", "2.0"))
     _wait_world(bench, world, scn)
@@ -425,7 +432,7 @@ def test_inference_stall(cycles, bench, tmp_path):
     status = log.of("PLANNER_STATUS")
     assert watchdog["deadline_misses"] >= min(cycles, 5)
     if cycles < 5:
-        stolen = max(steal_since(steal_before).values(), default=0.0)
+        stolen = _stolen_since(steal_before)
         if watchdog["longest_miss_streak"] != cycles and stolen > HOST_STEAL_VOIDS_TIMING_S:
             # A miss of the host's own beside the injected ones makes the streak longer (and at 5,
             # a safe stop): as in test_flood_planner_holds_deadlines, void rather than judged.
