@@ -260,10 +260,25 @@ def run(args) -> dict:
     return res
 
 
+# [s] of host steal on a CPU within one run above which that run's timing is the host's, not the
+# code's: the HIL tests' HOST_STEAL_VOIDS_TIMING_S. At 0.3 s in a run of about 17 s (2 %) the
+# misses of session 18 had begun (every run with 4 or more misses had at least 0.9 s).
+QUIET_HOST_STEAL_S = 0.3
+
+
+def _quiet(run: dict) -> bool:
+    steal = run.get("steal_ms")
+    return bool(steal) and max(steal.values()) < QUIET_HOST_STEAL_S * 1e3
+
+
 def _figures(runs: list[dict], budget_ms: float) -> dict:
-    """The summed figures of one arm's runs, and its targets."""
-    errors = [e for r in runs for e in r["bus"].pop("period_errors_s")]
-    status = [c for r in runs for c in r["bus"].pop("status_cycle_times_s")]
+    """The summed figures of one arm's runs, its targets, and the same figures over the runs the
+    host left alone (`quiet_host`: steal under QUIET_HOST_STEAL_S on every CPU). The targets are
+    judged on all runs; the quiet subset says what is left once the host's share is taken out."""
+    errors_by_run = [r["bus"].pop("period_errors_s") for r in runs]
+    status_by_run = [r["bus"].pop("status_cycle_times_s") for r in runs]
+    errors = [e for run_errors in errors_by_run for e in run_errors]
+    status = [c for run_status in status_by_run for c in run_status]
     wds = [r["watchdog"] for r in runs if r["watchdog"]]
     planning = sum(r["planning_cycles"] for r in runs)
     res = {
@@ -291,7 +306,28 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
     res["targets"] = {f"0 deadline misses over >= 3000 planning cycles, budget {budget_ms:.0f} ms":
                       res["deadline_misses"] == 0 and planning >= 3000 and budget_ms <= 60.0,
                       "setpoint jitter p99 <= 2 ms": res["setpoint_jitter_ms"]["p99"] <= 2.0}
+    quiet = [i for i, r in enumerate(runs) if _quiet(r)]
+    res["quiet_host"] = {
+        "steal_below_s": QUIET_HOST_STEAL_S, "runs": len(quiet),
+        "planning_cycles": sum(runs[i]["planning_cycles"] for i in quiet),
+        "deadline_misses": sum((runs[i]["watchdog"] or {}).get("deadline_misses", 0) for i in quiet),
+        "cycle_ms": percentiles_ms([c for i in quiet for c in status_by_run[i]]),
+        "setpoint_jitter_ms": percentiles_ms([e for i in quiet for e in errors_by_run[i]]),
+    }
     return res
+
+
+def quiet_host_text(res: dict) -> str:
+    """One line on the runs the host left alone (`_figures`' quiet_host), or '' if not recorded."""
+    q = res.get("quiet_host")
+    if not q:
+        return ""
+    if not q["runs"]:
+        return f"no run had under {q['steal_below_s']:g} s of host steal on every CPU"
+    c, j = q["cycle_ms"], q["setpoint_jitter_ms"]
+    return (f"the {q['runs']} of {res['runs']} runs with under {q['steal_below_s']:g} s of host steal on every CPU: "
+            f"{q['planning_cycles']} planning cycles, {q['deadline_misses']} deadline misses, planning-cycle time "
+            f"p99 {c['p99']:.1f} ms and max {c['max']:.1f} ms, setpoint jitter p99 {j['p99']:.3f} ms")
 
 
 def table(res: dict) -> str:
@@ -328,6 +364,8 @@ def _arm_lines(res: dict) -> list[str]:
               f"stopped it (stage guard), {res['refine_cost_probes']} probes; host steal time "
               f"{res.get('steal_ms') or 'not recorded'} ms",
               "targets (issue 8): " + "; ".join(f"{k}: {'met' if v else 'not met'}" for k, v in res["targets"].items())]
+    if quiet_host_text(res):
+        lines.append(quiet_host_text(res))
     return lines
 
 

@@ -111,7 +111,15 @@ def _loop(res: dict, path: Path) -> list[str]:
             f"the world simulator all on these cores, {_placement(res)}; "
             f"the hub {'under SCHED_FIFO ' + str(res['hub_rt_priority']) if res.get('hub_rt_priority') else 'at normal priority'}. "
             f"Rejected plans (on time, but not usable: {res.get('rejected_plans', 'not recorded')}) are not deadline misses."
-            + _attribution(arms), ""] + _targets(res) + [""]
+            + _attribution(arms) + _quiet_host(arms), ""] + _targets(res) + [""]
+
+
+def _quiet_host(arms: list) -> str:
+    """The runs the host left alone, per arm (loop.quiet_host_text; runs before 2026-12-20 lack it)."""
+    from .loop import quiet_host_text
+
+    lines = [(f"{name}, " if name else "") + quiet_host_text(a) for name, a in arms if quiet_host_text(a)]
+    return (" Judged on all runs; " + "; ".join(lines) + ".") if lines else ""
 
 
 def _attribution(arms: list) -> str:

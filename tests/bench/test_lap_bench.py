@@ -248,3 +248,27 @@ def test_the_readme_section_says_how_the_loops_misses_split():
             f"(its work fit the budget), {split['work']} computed for longer than the budget.") in text
     old = {k: v for k, v in run.items() if k != "overrun_attribution"}
     assert "own CPU time" not in "\n".join(_loop(old, Path("loop.json")))
+
+
+def test_loop_reports_the_runs_the_host_left_alone_beside_all_runs():
+    """A run with host steal above QUIET_HOST_STEAL_S is left out of `quiet_host` (and only
+    there): the targets stay judged on every run."""
+    from lap_bench.loop import QUIET_HOST_STEAL_S, _figures, quiet_host_text
+
+    def run(steal_ms, misses, period_errors_s):
+        return {"scenario": "s", "outcome": "completed", "detail": "", "wall_s": 17.0, "planning_cycles": 1500,
+                "steal_ms": {"cpu0": steal_ms, "cpu1": 0.0},
+                "watchdog": {"cycles": 1500, "deadline_misses": misses, "longest_miss_streak": misses,
+                             "stages": {"cycle": {"max_ms": 70.0}}},
+                "bus": {"period_errors_s": period_errors_s, "status_cycle_times_s": [0.03, 0.04],
+                        "setpoint_frames": len(period_errors_s) + 1, "late_ticks": 0}}
+
+    noisy = run(QUIET_HOST_STEAL_S * 1e3 + 1.0, 40, [0.010] * 100)
+    quiet = run(QUIET_HOST_STEAL_S * 1e3 - 1.0, 0, [0.0005] * 100)
+    res = _figures([noisy, quiet], budget_ms=60.0)
+    assert res["deadline_misses"] == 40 and not any(res["targets"].values())  # judged on both
+    q = res["quiet_host"]
+    assert (q["runs"], q["planning_cycles"], q["deadline_misses"]) == (1, 1500, 0)
+    assert abs(q["setpoint_jitter_ms"]["p99"] - 0.5) < 1e-9  # the quiet run's frames only
+    assert "the 1 of 2 runs with under 0.3 s of host steal" in quiet_host_text(res)
+    assert "no run had" in quiet_host_text(_figures([run(5000.0, 3, [0.01] * 10)], budget_ms=60.0))
