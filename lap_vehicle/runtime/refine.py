@@ -273,22 +273,16 @@ def keep_on_road(xy: np.ndarray, drivable: DrivableIndex, ego_xy, ego_heading: f
     return xy + np.stack([c * shift_ego[..., 0] + s * shift_ego[..., 1], -s * shift_ego[..., 0] + c * shift_ego[..., 1]], -1)
 
 
-def retime(xy: np.ndarray, heading: np.ndarray, speeds: np.ndarray,
-           drive_on: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """The path of `xy` [T, 2] (from the origin) driven at each of `speeds` [P, T] m/s instead:
-    positions [P, T, 2] and headings [P, T] [rad], interpolated along the path. A profile that
-    reaches the path's end is held there, or with `drive_on` goes on along the last heading."""
+def retime(xy: np.ndarray, heading: np.ndarray, speeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The path of `xy` [T, 2] (from the origin) driven at each of `speeds` [P, T] m/s instead,
+    held at its end: positions [P, T, 2] and headings [P, T] [rad], interpolated along the path."""
     path = np.concatenate([np.zeros((1, 2)), xy], 0)
     cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
-    travel = (np.cumsum(speeds, axis=-1) * DT).ravel()  # [m]
-    arc = np.minimum(travel, cum[-1])
+    arc = np.minimum(np.cumsum(speeds, axis=-1) * DT, cum[-1]).ravel()
     hd = np.unwrap(np.concatenate([[0.0], heading]))
-    x, y = np.interp(arc, cum, path[:, 0]), np.interp(arc, cum, path[:, 1])
-    if drive_on:
-        past = travel - arc  # [m] beyond the end
-        x, y = x + past * np.cos(hd[-1]), y + past * np.sin(hd[-1])
     shape = np.shape(speeds)
-    return np.stack([x, y], -1).reshape(*shape, 2), np.interp(arc, cum, hd).reshape(shape)
+    return (np.stack([np.interp(arc, cum, path[:, 0]), np.interp(arc, cum, path[:, 1])], -1).reshape(*shape, 2),
+            np.interp(arc, cum, hd).reshape(shape))
 
 
 def follow(targets: np.ndarray, ego_speed: float, ego_accel: float, floor: np.ndarray | None = None,
@@ -396,17 +390,8 @@ def candidates(proposals: np.ndarray, drivable: DrivableIndex | None, ego_xy, eg
     targets = np.concatenate([speed_targets(g, lim, ego_speed, anchors, model=m)
                               for g, lim, m in zip(geometries, limit, model_speed)])
     stop_at = np.where([name in ("model", "limit") for name in SPEEDS], stop_gap - STOP_MARGIN, np.inf)
-    stop_at = np.tile(stop_at, (len(geometries), 1))  # [G, P] m
-    # Every profile lags its target (FOLLOW_TAU), so one that follows a slowing path outruns it.
-    # Where the path stands at its end (the model stops there: for a car, a line, a queue) every
-    # profile on it stops there too, braking at a constant rate as for a stop line; one that
-    # cannot is held at the end, an emergency stop that fails the comfort term. A path that ends
-    # moving just ends with the horizon, so a profile that gets there early drives on.
-    step = np.linalg.norm(path_segments(geometries)[0], axis=-1)  # [G, T] m
-    ends_standing = step[:, -1] < CREEP_SPEED * DT
-    stop_at = np.where(ends_standing[:, None], np.minimum(stop_at, step.sum(axis=1)[:, None]), stop_at)
     speeds = follow(targets, ego_speed, ego_accel, floor=np.tile(PROFILE_FLOOR, len(geometries)),
-                    stop_at=stop_at.ravel())
+                    stop_at=np.tile(stop_at, len(geometries)))
     speeds = speeds.reshape(len(geometries), len(SPEEDS), steps)
     headings = [h[i] for _, h, _ in paths for i in range(k)]
     sources = [i for _ in paths for i in range(k)]
@@ -416,9 +401,9 @@ def candidates(proposals: np.ndarray, drivable: DrivableIndex | None, ego_xy, eg
         sources.append(LANE_PROPOSAL)
         moved_flags.append(False)
     out, out_heading, source, on_road, names = [], [], [], [], []
-    for geometry, geometry_heading, geometry_speeds, src, moved_flag, stands in zip(
-            geometries, headings, speeds, sources, moved_flags, ends_standing):
-        pos, hd = retime(geometry, geometry_heading, geometry_speeds, drive_on=not stands)
+    for geometry, geometry_heading, geometry_speeds, src, moved_flag in zip(geometries, headings, speeds, sources,
+                                                                            moved_flags):
+        pos, hd = retime(geometry, geometry_heading, geometry_speeds)
         out.append(pos)
         out_heading.append(hd)
         source += [src] * len(SPEEDS)

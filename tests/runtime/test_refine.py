@@ -323,36 +323,6 @@ def test_a_profile_with_a_stop_brakes_to_stand_just_short_of_it():
     assert standing.max() == 0.0  # within STOP_HOLD of its stop a standing vehicle stays
 
 
-def _implied_accel(positions, ego_speed):
-    """[N, T] m/s^2 from [N, T, 2] positions every DT, starting at `ego_speed` (m/s)."""
-    speed = np.linalg.norm(np.diff(np.concatenate([np.zeros((len(positions), 1, 2)), positions], 1), axis=1), axis=-1) / DT
-    return np.diff(np.concatenate([np.full((len(positions), 1), ego_speed), speed], 1), axis=1) / DT
-
-
-def test_a_path_that_stands_at_its_end_is_stopped_on_not_outrun():
-    # 8 m/s, the model brakes at 2 m/s^2 to stand 15.6 m ahead: every re-timed profile lags that
-    # (FOLLOW_TAU), and held at the path's end it would stop dead there, a jump of tens of m/s^2
-    speed = np.maximum(8.0 - 2.0 * T, 0.0)
-    xy = np.stack([np.cumsum(speed) * DT, 0 * T], -1)
-    cands, _, _, _, names = R.candidates(_with_heading(xy)[None], None, (0.0, 0.0), 0.0, ego_speed=8.0)
-    assert cands[:, :, 0].max() <= xy[-1, 0] + 0.05  # none runs past where the model stands
-    assert np.all(cands[:, -1, 0] > xy[-1, 0] - 2.5)  # and the model's own profiles stand close to it
-    accel = _implied_accel(cands, 8.0)
-    assert accel.min() >= R.FOLLOW_ACCEL[0] - 0.5, (names, accel.min(axis=1))  # braked, not stopped dead
-
-
-def test_a_path_that_ends_moving_is_driven_on_past_its_end():
-    # The model slows from 10 to 2 m/s over the horizon: a lagging profile gets to the path's end
-    # early, and since the path ends only because the horizon does, it goes on along its heading.
-    speed = np.maximum(10.0 - 2.0 * T, 2.0)
-    xy = np.stack([np.cumsum(speed) * DT, 0 * T], -1)
-    cands, _, _, _, names = R.candidates(_with_heading(xy)[None], None, (0.0, 0.0), 0.0, ego_speed=10.0)
-    model = cands[list(names).index("model")]
-    assert model[-1, 0] > xy[-1, 0] + 0.5  # past the end: the follower's lag, not held
-    np.testing.assert_allclose(model[:, 1], 0.0, atol=1e-9)  # along the last heading
-    assert _implied_accel(cands, 10.0).min() >= R.FOLLOW_ACCEL[0] - 0.5
-
-
 def test_at_a_red_the_plan_stops_close_to_the_line_not_where_a_brake_profile_ends():
     lanes, index, route = _approach_and_connector(30.0)
     cruise = np.stack([_with_heading(np.stack([6 * T, 0 * T], -1))] * 3)  # the model drives on at 6 m/s
