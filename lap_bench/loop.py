@@ -262,19 +262,35 @@ def run(args) -> dict:
 
 # [s] of host steal on a CPU within one run above which that run's timing is the host's, not the
 # code's: the HIL tests' HOST_STEAL_VOIDS_TIMING_S. At 0.3 s in a run of about 17 s (2 %) the
-# misses of session 18 had begun (every run with 4 or more misses had at least 0.9 s).
-QUIET_HOST_STEAL_S = 0.3
+# misses of session 18 had begun (every run with 4 or more misses had at least 0.9 s). Under it
+# the host can still slow a run down (SLOWED_FACTOR): little steal is not a quiet host.
+LOW_STEAL_S = 0.3
+# A *work* miss (the planning thread computed for longer than the budget) whose inference took
+# more than this many times the run's median CPU time is the machine's: the network has static
+# shapes, so every inference does the same arithmetic, and its CPU time measures the CPU's speed.
+SLOWED_FACTOR = 2.0
 
 
-def _quiet(run: dict) -> bool:
+def _low_steal_run(run: dict) -> bool:
     steal = run.get("steal_ms")
-    return bool(steal) and max(steal.values()) < QUIET_HOST_STEAL_S * 1e3
+    return bool(steal) and max(steal.values()) < LOW_STEAL_S * 1e3
+
+
+def _slowed_work_misses(run: dict) -> int:
+    """The run's *work* misses whose inference CPU time exceeded SLOWED_FACTOR x its median (of
+    the misses the watchdog kept whole: `overruns`, the first 200)."""
+    wd = run["watchdog"] or {}
+    median = ((wd.get("stages") or {}).get("inference_cpu") or {}).get("p50_ms")
+    if not median:
+        return 0
+    return sum(1 for miss in wd.get("overruns", []) if miss.get("attribution") == "work"
+               and (miss.get("stages_ms") or {}).get("inference_cpu", 0.0) > SLOWED_FACTOR * median)
 
 
 def _figures(runs: list[dict], budget_ms: float) -> dict:
-    """The summed figures of one arm's runs, its targets, and the same figures over the runs the
-    host left alone (`quiet_host`: steal under QUIET_HOST_STEAL_S on every CPU). The targets are
-    judged on all runs; the quiet subset says what is left once the host's share is taken out."""
+    """The summed figures of one arm's runs, its targets, and the same figures over the runs with
+    little host steal (`low_steal`: under LOW_STEAL_S on every CPU). The targets are judged on
+    all runs."""
     errors_by_run = [r["bus"].pop("period_errors_s") for r in runs]
     status_by_run = [r["bus"].pop("status_cycle_times_s") for r in runs]
     errors = [e for run_errors in errors_by_run for e in run_errors]
@@ -293,6 +309,7 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         "rejected_plans": sum(w.get("rejected_plans", 0) for w in wds),
         "miss_causes": _sum_causes(wds),
         "overrun_attribution": _sum_attribution(wds),
+        "work_misses_slowed": sum(_slowed_work_misses(r) for r in runs),
         "longest_miss_streak": max((w["longest_miss_streak"] for w in wds), default=0),
         "cycle_ms": percentiles_ms(status),
         "cycle_max_ms_watchdog": max((w["stages"]["cycle"]["max_ms"] for w in wds), default=float("nan")),
@@ -306,20 +323,20 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
     res["targets"] = {f"0 deadline misses over >= 3000 planning cycles, budget {budget_ms:.0f} ms":
                       res["deadline_misses"] == 0 and planning >= 3000 and budget_ms <= 60.0,
                       "setpoint jitter p99 <= 2 ms": res["setpoint_jitter_ms"]["p99"] <= 2.0}
-    quiet = [i for i, r in enumerate(runs) if _quiet(r)]
-    res["quiet_host"] = {
-        "steal_below_s": QUIET_HOST_STEAL_S, "runs": len(quiet),
-        "planning_cycles": sum(runs[i]["planning_cycles"] for i in quiet),
-        "deadline_misses": sum((runs[i]["watchdog"] or {}).get("deadline_misses", 0) for i in quiet),
-        "cycle_ms": percentiles_ms([c for i in quiet for c in status_by_run[i]]),
-        "setpoint_jitter_ms": percentiles_ms([e for i in quiet for e in errors_by_run[i]]),
+    low = [i for i, r in enumerate(runs) if _low_steal_run(r)]
+    res["low_steal"] = {
+        "steal_below_s": LOW_STEAL_S, "runs": len(low),
+        "planning_cycles": sum(runs[i]["planning_cycles"] for i in low),
+        "deadline_misses": sum((runs[i]["watchdog"] or {}).get("deadline_misses", 0) for i in low),
+        "cycle_ms": percentiles_ms([c for i in low for c in status_by_run[i]]),
+        "setpoint_jitter_ms": percentiles_ms([e for i in low for e in errors_by_run[i]]),
     }
     return res
 
 
-def quiet_host_text(res: dict) -> str:
-    """One line on the runs the host left alone (`_figures`' quiet_host), or '' if not recorded."""
-    q = res.get("quiet_host")
+def low_steal_text(res: dict) -> str:
+    """One line on the runs with little host steal (`_figures`' low_steal), or '' if not recorded."""
+    q = res.get("low_steal")
     if not q:
         return ""
     if not q["runs"]:
@@ -355,7 +372,8 @@ def _arm_lines(res: dict) -> list[str]:
               f"{res['deadline_misses']}, rejected plans {res.get('rejected_plans', 0)}, longest streak without a "
               f"fresh plan {res['longest_miss_streak']}"
               + (f"; causes: {'; '.join(f'{k}: {v}' for k, v in res['miss_causes'].items())}" if res.get('miss_causes') else ""),
-              "deadline misses by the planning thread's CPU time: " + attribution_text(res.get("overrun_attribution")),
+              "deadline misses by the planning thread's CPU time: "
+              + attribution_text(res.get("overrun_attribution"), res.get("work_misses_slowed")),
               f"planning-cycle time (PLANNER_STATUS, inputs valid, n={c['n']}): p50 {c['p50']:.2f} ms, p99 {c['p99']:.2f} ms, "
               f"max {c['max']:.2f} ms; watchdog max {res['cycle_max_ms_watchdog']:.2f} ms",
               f"setpoint jitter |dt - 20 ms| over {res['setpoint_frames']} PLANNER_COMMAND frames: p50 {j['p50']:.3f} ms, "
@@ -364,16 +382,20 @@ def _arm_lines(res: dict) -> list[str]:
               f"stopped it (stage guard), {res['refine_cost_probes']} probes; host steal time "
               f"{res.get('steal_ms') or 'not recorded'} ms",
               "targets (issue 8): " + "; ".join(f"{k}: {'met' if v else 'not met'}" for k, v in res["targets"].items())]
-    if quiet_host_text(res):
-        lines.append(quiet_host_text(res))
+    if low_steal_text(res):
+        lines.append(low_steal_text(res))
     return lines
 
 
-def attribution_text(attribution: dict | None) -> str:
+def attribution_text(attribution: dict | None, slowed: int | None = None) -> str:
     if not attribution:
         return "not recorded"
+    slowed_text = ""
+    if slowed:
+        slowed_text = (f" ({slowed} of them with inference, the same arithmetic every cycle, at more than "
+                       f"{SLOWED_FACTOR:g}x the run's median CPU time: the machine ran slower)")
     return (f"{attribution.get('waited', 0)} waited for a core (its work fit the budget), "
-            f"{attribution.get('work', 0)} computed for longer than the budget"
+            f"{attribution.get('work', 0)} computed for longer than the budget" + slowed_text
             + (f", {attribution['unknown']} unknown" if attribution.get("unknown") else ""))
 
 

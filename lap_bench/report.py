@@ -111,14 +111,14 @@ def _loop(res: dict, path: Path) -> list[str]:
             f"the world simulator all on these cores, {_placement(res)}; "
             f"the hub {'under SCHED_FIFO ' + str(res['hub_rt_priority']) if res.get('hub_rt_priority') else 'at normal priority'}. "
             f"Rejected plans (on time, but not usable: {res.get('rejected_plans', 'not recorded')}) are not deadline misses."
-            + _attribution(arms) + _quiet_host(arms), ""] + _targets(res) + [""]
+            + _attribution(arms) + _low_steal(arms), ""] + _targets(res) + [""]
 
 
-def _quiet_host(arms: list) -> str:
-    """The runs the host left alone, per arm (loop.quiet_host_text; runs before 2026-12-20 lack it)."""
-    from .loop import quiet_host_text
+def _low_steal(arms: list) -> str:
+    """The runs with little host steal, per arm (loop.low_steal_text; runs before 2026-12-20 lack it)."""
+    from .loop import low_steal_text
 
-    lines = [(f"{name}, " if name else "") + quiet_host_text(a) for name, a in arms if quiet_host_text(a)]
+    lines = [(f"{name}, " if name else "") + low_steal_text(a) for name, a in arms if low_steal_text(a)]
     return (" Judged on all runs; " + "; ".join(lines) + ".") if lines else ""
 
 
@@ -127,11 +127,12 @@ def _attribution(arms: list) -> str:
     before 2026-12-19 did not record it)."""
     from .loop import attribution_text
 
-    recorded = [(name, a["overrun_attribution"]) for name, a in arms if a.get("overrun_attribution")]
+    recorded = [(name, a["overrun_attribution"], a.get("work_misses_slowed")) for name, a in arms
+                if a.get("overrun_attribution")]
     if not recorded:
         return ""
     return " Deadline misses by the planning thread's own CPU time: " + "; ".join(
-        (f"{name}, " if name else "") + attribution_text(split) for name, split in recorded) + "."
+        (f"{name}, " if name else "") + attribution_text(split, slowed) for name, split, slowed in recorded) + "."
 
 
 def _bus(res: dict, path: Path) -> list[str]:

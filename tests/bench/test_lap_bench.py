@@ -251,9 +251,9 @@ def test_the_readme_section_says_how_the_loops_misses_split():
 
 
 def test_loop_reports_the_runs_the_host_left_alone_beside_all_runs():
-    """A run with host steal above QUIET_HOST_STEAL_S is left out of `quiet_host` (and only
+    """A run with host steal above LOW_STEAL_S is left out of `low_steal` (and only
     there): the targets stay judged on every run."""
-    from lap_bench.loop import QUIET_HOST_STEAL_S, _figures, quiet_host_text
+    from lap_bench.loop import LOW_STEAL_S, _figures, low_steal_text
 
     def run(steal_ms, misses, period_errors_s):
         return {"scenario": "s", "outcome": "completed", "detail": "", "wall_s": 17.0, "planning_cycles": 1500,
@@ -263,12 +263,29 @@ def test_loop_reports_the_runs_the_host_left_alone_beside_all_runs():
                 "bus": {"period_errors_s": period_errors_s, "status_cycle_times_s": [0.03, 0.04],
                         "setpoint_frames": len(period_errors_s) + 1, "late_ticks": 0}}
 
-    noisy = run(QUIET_HOST_STEAL_S * 1e3 + 1.0, 40, [0.010] * 100)
-    quiet = run(QUIET_HOST_STEAL_S * 1e3 - 1.0, 0, [0.0005] * 100)
+    noisy = run(LOW_STEAL_S * 1e3 + 1.0, 40, [0.010] * 100)
+    quiet = run(LOW_STEAL_S * 1e3 - 1.0, 0, [0.0005] * 100)
     res = _figures([noisy, quiet], budget_ms=60.0)
     assert res["deadline_misses"] == 40 and not any(res["targets"].values())  # judged on both
-    q = res["quiet_host"]
+    q = res["low_steal"]
     assert (q["runs"], q["planning_cycles"], q["deadline_misses"]) == (1, 1500, 0)
     assert abs(q["setpoint_jitter_ms"]["p99"] - 0.5) < 1e-9  # the quiet run's frames only
-    assert "the 1 of 2 runs with under 0.3 s of host steal" in quiet_host_text(res)
-    assert "no run had" in quiet_host_text(_figures([run(5000.0, 3, [0.01] * 10)], budget_ms=60.0))
+    assert "the 1 of 2 runs with under 0.3 s of host steal" in low_steal_text(res)
+    assert "no run had" in low_steal_text(_figures([run(5000.0, 3, [0.01] * 10)], budget_ms=60.0))
+
+
+def test_a_work_miss_whose_inference_ran_at_twice_its_median_cpu_time_is_the_machines():
+    """Inference does the same arithmetic every cycle (static shapes), so a *work* miss with its
+    inference at more than SLOWED_FACTOR x the run's median CPU time says the CPU ran slower."""
+    from lap_bench.loop import SLOWED_FACTOR, _slowed_work_misses, attribution_text
+
+    median = 20.0  # [ms]
+    overruns = [{"attribution": "work", "stages_ms": {"inference_cpu": SLOWED_FACTOR * median + 1.0}},
+                {"attribution": "work", "stages_ms": {"inference_cpu": SLOWED_FACTOR * median - 1.0}},  # the code's
+                {"attribution": "waited", "stages_ms": {"inference_cpu": 5 * median}}]  # waited: not work at all
+    run = {"watchdog": {"stages": {"inference_cpu": {"p50_ms": median}}, "overruns": overruns}}
+    assert _slowed_work_misses(run) == 1
+    assert _slowed_work_misses({"watchdog": {"overruns": overruns}}) == 0  # no median recorded: none claimed
+    text = attribution_text({"waited": 1, "work": 2}, slowed=1)
+    assert "2 computed for longer than the budget (1 of them with inference" in text
+    assert "of them" not in attribution_text({"waited": 1, "work": 2}, slowed=0)
