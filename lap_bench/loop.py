@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_sim.rig.bench import HUB_RT_PRIORITY
+from lap_vehicle.runtime.watchdog import SLOWED_FACTOR
 
 from . import percentiles_ms, scenario_for_spec
 
@@ -263,28 +264,13 @@ def run(args) -> dict:
 # [s] of host steal on a CPU within one run above which that run's timing is the host's, not the
 # code's: the HIL tests' HOST_STEAL_VOIDS_TIMING_S. At 0.3 s in a run of about 17 s (2 %) the
 # misses of session 18 had begun (every run with 4 or more misses had at least 0.9 s). Under it
-# the host can still slow a run down (SLOWED_FACTOR): little steal is not a quiet host.
+# the host can still slow a run down (the watchdog's work_slowed): little steal is not a quiet host.
 LOW_STEAL_S = 0.3
-# A *work* miss (the planning thread computed for longer than the budget) whose inference took
-# more than this many times the run's median CPU time is the machine's: the network has static
-# shapes, so every inference does the same arithmetic, and its CPU time measures the CPU's speed.
-SLOWED_FACTOR = 2.0
 
 
 def _low_steal_run(run: dict) -> bool:
     steal = run.get("steal_ms")
     return bool(steal) and max(steal.values()) < LOW_STEAL_S * 1e3
-
-
-def _slowed_work_misses(run: dict) -> int:
-    """The run's *work* misses whose inference CPU time exceeded SLOWED_FACTOR x its median (of
-    the misses the watchdog kept whole: `overruns`, the first 200)."""
-    wd = run["watchdog"] or {}
-    median = ((wd.get("stages") or {}).get("inference_cpu") or {}).get("p50_ms")
-    if not median:
-        return 0
-    return sum(1 for miss in wd.get("overruns", []) if miss.get("attribution") == "work"
-               and (miss.get("stages_ms") or {}).get("inference_cpu", 0.0) > SLOWED_FACTOR * median)
 
 
 def _figures(runs: list[dict], budget_ms: float) -> dict:
@@ -309,7 +295,6 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         "rejected_plans": sum(w.get("rejected_plans", 0) for w in wds),
         "miss_causes": _sum_causes(wds),
         "overrun_attribution": _sum_attribution(wds),
-        "work_misses_slowed": sum(_slowed_work_misses(r) for r in runs),
         "longest_miss_streak": max((w["longest_miss_streak"] for w in wds), default=0),
         "cycle_ms": percentiles_ms(status),
         "cycle_max_ms_watchdog": max((w["stages"]["cycle"]["max_ms"] for w in wds), default=float("nan")),
@@ -373,7 +358,7 @@ def _arm_lines(res: dict) -> list[str]:
               f"fresh plan {res['longest_miss_streak']}"
               + (f"; causes: {'; '.join(f'{k}: {v}' for k, v in res['miss_causes'].items())}" if res.get('miss_causes') else ""),
               "deadline misses by the planning thread's CPU time: "
-              + attribution_text(res.get("overrun_attribution"), res.get("work_misses_slowed")),
+              + attribution_text(res.get("overrun_attribution")),
               f"planning-cycle time (PLANNER_STATUS, inputs valid, n={c['n']}): p50 {c['p50']:.2f} ms, p99 {c['p99']:.2f} ms, "
               f"max {c['max']:.2f} ms; watchdog max {res['cycle_max_ms_watchdog']:.2f} ms",
               f"setpoint jitter |dt - 20 ms| over {res['setpoint_frames']} PLANNER_COMMAND frames: p50 {j['p50']:.3f} ms, "
@@ -387,9 +372,10 @@ def _arm_lines(res: dict) -> list[str]:
     return lines
 
 
-def attribution_text(attribution: dict | None, slowed: int | None = None) -> str:
+def attribution_text(attribution: dict | None) -> str:
     if not attribution:
         return "not recorded"
+    slowed = attribution.get("work_slowed")
     slowed_text = ""
     if slowed:
         slowed_text = (f" ({slowed} of them with inference, the same arithmetic every cycle, at more than "

@@ -127,12 +127,11 @@ def _attribution(arms: list) -> str:
     before 2026-12-19 did not record it)."""
     from .loop import attribution_text
 
-    recorded = [(name, a["overrun_attribution"], a.get("work_misses_slowed")) for name, a in arms
-                if a.get("overrun_attribution")]
+    recorded = [(name, a["overrun_attribution"]) for name, a in arms if a.get("overrun_attribution")]
     if not recorded:
         return ""
     return " Deadline misses by the planning thread's own CPU time: " + "; ".join(
-        (f"{name}, " if name else "") + attribution_text(split, slowed) for name, split, slowed in recorded) + "."
+        (f"{name}, " if name else "") + attribution_text(split) for name, split in recorded) + "."
 
 
 def _bus(res: dict, path: Path) -> list[str]:

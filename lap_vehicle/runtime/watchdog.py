@@ -14,7 +14,7 @@ what the loop's safe-stop rule sees.
   "longest_miss_streak", "budget_ms",
   "stages": {NAME: {"p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms", "mean_ms"}},
   "overruns": [{"index", "total_ms", "cpu_ms", "waited_ms", "stages_ms": {NAME: ms}, "outcome"}],
-  "overrun_attribution": {"waited": n, "work": n, "unknown": n}, ...}
+  "overrun_attribution": {"waited": n, "work": n, "unknown": n, "work_slowed": n}, ...}
   Each deadline miss is kept whole (the first MAX_OVERRUN_RECORDS of them), so a miss can be
   attributed: the planning thread's own CPU time in the cycle (`cpu_ms`) against its wall time.
   *waited*: the thread's work fit the budget (cpu <= budget) and the overrun was time it waited for
@@ -23,7 +23,11 @@ what the loop's safe-stop rule sees.
   computed for longer than the budget (a long stage, or a slow one: shared caches and the host's
   clock speed still show here). *unknown*: no CPU clock. The CPU time is the planning thread's
   alone, so the split holds for `torch_threads = 1` (the default): with more intra-op threads
-  their work is not in it and a miss reads as *waited*.
+  their work is not in it and a miss reads as *waited*. *work_slowed* (a part of *work*): the
+  cycle's inference took more than SLOWED_FACTOR x its median CPU time over the run. The network
+  has static shapes, so every inference does the same arithmetic and its CPU time measures the
+  CPU's speed: such a miss is the machine running slower (a busy host, a throttled clock), not
+  more work.
 - `report.html` with two PNGs (matplotlib): a histogram of cycle time and a timeline of cycle
   time against the budget.
 
@@ -46,6 +50,11 @@ STAGES = ("input_age", "tracking", "features", "inference", "inference_cpu", "se
 # Deadline misses kept in full in the report; at 10 Hz the first 200 are 20 s of missing, and a
 # loop that misses more than that has a problem the first ones already show.
 MAX_OVERRUN_RECORDS = 200
+# A work miss whose inference used more than this many times the run's median inference CPU time
+# is counted as the machine's (`work_slowed`). A heuristic, not a proof: in the 18 runs without
+# steal or misses of 2026-12-20 (loop-s20.json) inference's p99 CPU time was 1.04-2.1x its median,
+# while the work misses of the slowed run after them (loop-s20b.json) ran at 0.9-9x, 2.7x at the median.
+SLOWED_FACTOR = 2.0
 
 
 @dataclass
@@ -123,13 +132,18 @@ class LatencyWatchdog:
     def _overruns(self) -> dict:
         """Every deadline miss as its record (the first MAX_OVERRUN_RECORDS), and how many
         waited for a core against how many computed for longer than the budget (module docstring)."""
-        attribution = {"waited": 0, "work": 0, "unknown": 0}
+        attribution = {"waited": 0, "work": 0, "unknown": 0, "work_slowed": 0}
+        inference_cpu = [r.stages["inference_cpu"] for r in self.records
+                         if math.isfinite(r.stages.get("inference_cpu", math.nan))]
+        slowed_above = SLOWED_FACTOR * float(np.median(inference_cpu)) if inference_cpu else math.inf  # [s]
         kept = []
         for r in self.records:
             if not r.missed or (r.cause or MISS_OVERRUN) != MISS_OVERRUN:
                 continue
             kind = "unknown" if not math.isfinite(r.cpu) else "waited" if r.cpu <= self.budget_s else "work"
             attribution[kind] += 1
+            if kind == "work" and r.stages.get("inference_cpu", 0.0) > slowed_above:
+                attribution["work_slowed"] += 1
             if len(kept) < MAX_OVERRUN_RECORDS:
                 kept.append({"index": r.index, "total_ms": r.total * 1e3, "cpu_ms": r.cpu * 1e3,
                              "waited_ms": (r.total - r.cpu) * 1e3, "attribution": kind,
@@ -210,8 +224,10 @@ class LatencyWatchdog:
         split = summary.get("overrun_attribution", {})
         if summary["deadline_misses"]:
             causes += (f" Deadline misses by the planning thread's CPU time: {split.get('waited', 0)} waited for a "
-                       f"core (their work fit the budget), {split.get('work', 0)} computed for longer than the budget, "
-                       f"{split.get('unknown', 0)} unknown; each is in report.json's overruns.")
+                       f"core (their work fit the budget), {split.get('work', 0)} computed for longer than the budget "
+                       f"({split.get('work_slowed', 0)} of them with inference at over {SLOWED_FACTOR:g}x its median "
+                       f"CPU time: the machine ran slower), {split.get('unknown', 0)} unknown; each is in "
+                       f"report.json's overruns.")
         mode = ""
         if summary.get("mode") == "lock-step":
             wi, wc = summary.get("wall_inference", {}), summary.get("wall_cycle", {})

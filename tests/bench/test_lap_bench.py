@@ -227,12 +227,14 @@ def test_steal_time_is_read_per_cpu_from_proc_stat():
 def test_loop_sums_each_runs_overrun_attribution_and_says_it():
     from lap_bench.loop import attribution_text, _sum_attribution
 
-    watchdogs = [{"overrun_attribution": {"waited": 2, "work": 1, "unknown": 0}},
-                 {"overrun_attribution": {"waited": 0, "work": 3, "unknown": 1}},
+    watchdogs = [{"overrun_attribution": {"waited": 2, "work": 1, "unknown": 0}},  # from before work_slowed
+                 {"overrun_attribution": {"waited": 0, "work": 3, "unknown": 1, "work_slowed": 2}},
                  {}]  # a watchdog from before the attribution
     total = _sum_attribution(watchdogs)
-    assert total == {"waited": 2, "work": 4, "unknown": 1}
+    assert total == {"waited": 2, "work": 4, "unknown": 1, "work_slowed": 2}
     assert attribution_text(total).startswith("2 waited for a core") and "1 unknown" in attribution_text(total)
+    assert "4 computed for longer than the budget (2 of them with inference" in attribution_text(total)
+    assert "of them" not in attribution_text({"waited": 2, "work": 1, "unknown": 0})
     assert attribution_text(None) == "not recorded"
 
 
@@ -272,20 +274,3 @@ def test_loop_reports_the_runs_the_host_left_alone_beside_all_runs():
     assert abs(q["setpoint_jitter_ms"]["p99"] - 0.5) < 1e-9  # the quiet run's frames only
     assert "the 1 of 2 runs with under 0.3 s of host steal" in low_steal_text(res)
     assert "no run had" in low_steal_text(_figures([run(5000.0, 3, [0.01] * 10)], budget_ms=60.0))
-
-
-def test_a_work_miss_whose_inference_ran_at_twice_its_median_cpu_time_is_the_machines():
-    """Inference does the same arithmetic every cycle (static shapes), so a *work* miss with its
-    inference at more than SLOWED_FACTOR x the run's median CPU time says the CPU ran slower."""
-    from lap_bench.loop import SLOWED_FACTOR, _slowed_work_misses, attribution_text
-
-    median = 20.0  # [ms]
-    overruns = [{"attribution": "work", "stages_ms": {"inference_cpu": SLOWED_FACTOR * median + 1.0}},
-                {"attribution": "work", "stages_ms": {"inference_cpu": SLOWED_FACTOR * median - 1.0}},  # the code's
-                {"attribution": "waited", "stages_ms": {"inference_cpu": 5 * median}}]  # waited: not work at all
-    run = {"watchdog": {"stages": {"inference_cpu": {"p50_ms": median}}, "overruns": overruns}}
-    assert _slowed_work_misses(run) == 1
-    assert _slowed_work_misses({"watchdog": {"overruns": overruns}}) == 0  # no median recorded: none claimed
-    text = attribution_text({"waited": 1, "work": 2}, slowed=1)
-    assert "2 computed for longer than the budget (1 of them with inference" in text
-    assert "of them" not in attribution_text({"waited": 1, "work": 2}, slowed=0)

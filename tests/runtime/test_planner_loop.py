@@ -155,7 +155,8 @@ def test_each_deadline_miss_is_kept_with_its_stages_and_attributed_by_the_thread
     assert records[2].cpu == pytest.approx(0.080) and records[4].cpu == pytest.approx(0.005)
     assert {f"refine_{stage}" for stage in ("candidates", "agents", "road", "score")} <= set(records[0].stages)
     report = json.loads(rig.watchdog.write_report(tmp_path).read_text())
-    assert report["overrun_attribution"] == {"waited": 1, "work": 1, "unknown": 0}
+    # the work miss's inference used 80x the run's median CPU time: counted as the machine's too
+    assert report["overrun_attribution"] == {"waited": 1, "work": 1, "unknown": 0, "work_slowed": 1}
     work, waited = report["overruns"]
     assert (work["index"], work["attribution"], waited["index"], waited["attribution"]) == (2, "work", 4, "waited")
     assert waited["cpu_ms"] == pytest.approx(5.0) and waited["waited_ms"] == pytest.approx(waited["total_ms"] - 5.0)
@@ -163,7 +164,28 @@ def test_each_deadline_miss_is_kept_with_its_stages_and_attributed_by_the_thread
     assert {"p50_ms", "max_ms"} <= set(report["stages"]["refine_candidates"])  # the loop's own stages too
     rig.watchdog.record(replace(records[2], index=6))  # a record from a loop without a CPU clock
     rig.watchdog.records[-1].cpu = float("nan")
-    assert rig.watchdog.summary()["overrun_attribution"] == {"waited": 1, "work": 1, "unknown": 1}
+    assert rig.watchdog.summary()["overrun_attribution"] == {"waited": 1, "work": 1, "unknown": 1, "work_slowed": 1}
+
+
+def test_a_work_miss_is_the_machines_only_where_inference_ran_at_over_twice_its_median_cpu_time():
+    """Inference does the same arithmetic every cycle (static shapes), so its CPU time measures the
+    CPU's speed: a work miss with inference at 1.5x its median is the loop's own work, one at 3x
+    is the machine running slower."""
+    from lap_vehicle.runtime.watchdog import SLOWED_FACTOR, CycleRecord, LatencyWatchdog
+
+    watchdog = LatencyWatchdog(budget_s=0.060)
+    median = 0.030  # [s] inference CPU time of an ordinary cycle
+
+    def cycle(index, inference_cpu, cpu, missed):
+        watchdog.record(CycleRecord(index=index, start=0.1 * index, stages={"inference_cpu": inference_cpu},
+                                    total=max(cpu, 0.035), missed=missed, cpu=cpu))
+
+    for i in range(10):
+        cycle(i, median, 0.035, False)
+    cycle(10, 1.5 * median, 0.065, True)  # work, the inference a little long: the loop's own
+    cycle(11, 3.0 * median, 0.095, True)  # work, the same inference at 3x: the machine's
+    assert 1.5 < SLOWED_FACTOR < 3.0
+    assert watchdog.summary()["overrun_attribution"] == {"waited": 0, "work": 2, "unknown": 0, "work_slowed": 1}
 
 
 def test_invalid_model_output_is_never_executed():
