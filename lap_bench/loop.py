@@ -103,30 +103,6 @@ def _merge(base: dict, more: dict) -> dict:
     return out
 
 
-def cpu_steal_s(stat_text: str | None = None) -> dict[str, float]:
-    """{cpu name: seconds} of steal time since boot (/proc/stat): time a virtual CPU was ready
-    but the hypervisor ran something else. A planning thread on a CPU of its own still loses
-    that time, and nothing inside the guest predicts it. {} where /proc/stat has no such column."""
-    if stat_text is None:
-        try:
-            stat_text = Path("/proc/stat").read_text()
-        except OSError:
-            return {}
-    hz = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-    out = {}
-    for line in stat_text.splitlines():
-        fields = line.split()
-        if fields and fields[0].startswith("cpu") and fields[0] != "cpu" and len(fields) > 8:
-            out[fields[0]] = int(fields[8]) / hz  # user nice system idle iowait irq softirq steal
-    return out
-
-
-def steal_since(before: dict[str, float]) -> dict[str, float]:
-    """{cpu name: seconds} of steal time since `before` (a cpu_steal_s() reading)."""
-    now = cpu_steal_s()
-    return {cpu: now[cpu] - t for cpu, t in before.items() if cpu in now}
-
-
 def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_factor: float,
                  hub_rt_priority: int = 0, refine: bool = True, torch_threads: int | None = None,
                  planner_cpus: str = "auto", overrides: dict[str, dict] | None = None) -> dict:
@@ -136,14 +112,12 @@ def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_fact
     from firmware_sim.rig.cli import Rig
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    steal_before = cpu_steal_s()
     rig = Rig(Namespace(can=None, model=model, timeout_factor=timeout_factor, hub_rt_priority=hub_rt_priority,
                         planner_cpus=planner_cpus))
     record = rig.run_scenario(scn, run_dir, vehicle_args=("--config", str(_config_file(run_dir, budget_ms, refine, torch_threads, overrides))))
     report = run_dir / "watchdog" / "report.json"
     record["watchdog"] = json.loads(report.read_text()) if report.is_file() else None
     record["bus"] = bus_figures(run_dir / "bus.log")
-    record["steal_ms"] = {cpu: round(s * 1e3, 1) for cpu, s in steal_since(steal_before).items()}
     return record
 
 

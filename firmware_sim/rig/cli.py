@@ -51,6 +51,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from .bench import HUB_RT_PRIORITY, Bench, BenchError
+from .host import cpu_steal_s, steal_since
 from .lockstep import LockstepMaster
 
 REPO = Path(__file__).resolve().parents[2]
@@ -217,6 +218,7 @@ class Rig:
                         "detail": "", "crashes": [], "started_utc": _utc()}
         bench = Bench(run_dir, a.can, hub_rt_priority=getattr(a, "hub_rt_priority", 0))
         t_start = time.monotonic()
+        steal_before = cpu_steal_s()
         master = None
         own_cpus = None
         if self.planner_cpus:
@@ -280,6 +282,7 @@ class Rig:
             record["sender_counts"] = {"hub_frames_in": counts.hub_frames_in, "hub_dropped": counts.hub_dropped,
                                        "ecu": counts.ecu}
             record["wall_s"] = round(time.monotonic() - t_start, 2)
+            record["steal_ms"] = {cpu: round(t * 1e3, 1) for cpu, t in steal_since(steal_before).items()}  # {}: none read
             (run_dir / "run.json").write_text(json.dumps(record, indent=2))
             if own_cpus is not None:
                 os.sched_setaffinity(0, own_cpus)
@@ -344,7 +347,8 @@ def main(argv: list[str] | None = None) -> int:
         record = rig.run_scenario(scn, run_dir)
         records.append(record)
         run_dirs.append(run_dir)
-        print(f"lap-rig:   {record['outcome']} ({record['detail']}) in {record['wall_s']:.1f} s", flush=True)
+        steal = f", host steal {max(record['steal_ms'].values()) / 1e3:.2f} s" if record["steal_ms"] else ""
+        print(f"lap-rig:   {record['outcome']} ({record['detail']}) in {record['wall_s']:.1f} s{steal}", flush=True)
         for crash in record["crashes"]:
             print(f"lap-rig:   {crash['name']} exited with code {crash['returncode']}; last lines:\n{crash['log_tail']}",
                   file=sys.stderr, flush=True)

@@ -213,7 +213,7 @@ def test_loop_config_overrides_reach_the_runtime_config_and_bad_ones_are_named(t
 def test_steal_time_is_read_per_cpu_from_proc_stat():
     import os
 
-    from lap_bench.loop import cpu_steal_s
+    from firmware_sim.rig.host import cpu_steal_s
 
     stat = ("cpu  10 0 5 100 1 0 2 30 0 0\n"
             "cpu0 5 0 2 50 1 0 1 10 0 0\n"
@@ -221,7 +221,7 @@ def test_steal_time_is_read_per_cpu_from_proc_stat():
             "intr 12345\n")
     hz = os.sysconf("SC_CLK_TCK")
     assert cpu_steal_s(stat) == {"cpu0": 10 / hz, "cpu1": 20 / hz}  # the total line is not a CPU
-    assert set(cpu_steal_s()) >= {"cpu0"}  # this machine's own, as lap-bench loop reads it
+    assert set(cpu_steal_s()) >= {"cpu0"}  # this machine's own, as lap-rig and lap-bench loop read it
 
 
 def test_loop_sums_each_runs_overrun_attribution_and_says_it():

@@ -389,14 +389,14 @@ HOST_STEAL_VOIDS_TIMING_S = 0.3
 
 
 def _steal_now() -> dict[str, float]:
-    from lap_bench.loop import cpu_steal_s
+    from firmware_sim.rig.host import cpu_steal_s
 
     return cpu_steal_s()
 
 
 def _stolen_since(before: dict[str, float]) -> float:
     """[s] the most steal time any one CPU had since `before` (_steal_now())."""
-    from lap_bench.loop import steal_since
+    from firmware_sim.rig.host import steal_since
 
     return max(steal_since(before).values(), default=0.0)
 

@@ -163,6 +163,9 @@ def test_lap_rig_one_scenario_end_to_end_leaves_no_process(tmp_path):
     run_dir = tmp_path / RIG_SCENARIO.rsplit("-", 1)[0]
     run = json.loads((run_dir / "run.json").read_text())
     assert run["outcome"] == "completed" and run["sender_counts"]["hub_dropped"] == 0
+    # the host's steal over the run, per CPU, beside the outcome (firmware_sim.rig.host)
+    assert set(run["steal_ms"]) >= {"cpu0"} and min(run["steal_ms"].values()) >= 0.0
+    assert ", host steal " in out
     assert seen, "the rig started no processes?"
     _assert_none_left(seen)
 
