@@ -302,7 +302,11 @@ def write_report(report_dir: Path, run_dirs: list[Path], header: dict) -> Path:
                            "yes" if comfort.get("ok") else "no", final])
         parts = [f"<h2 id='{html.escape(r['id'])}'>{html.escape(r['id'])}</h2>"]
         outcome = r["run"].get("outcome", "?")
-        parts.append(f"<p>Outcome: <b>{html.escape(outcome)}</b>. {html.escape(r['run'].get('detail', ''))}</p>")
+        steal = r["run"].get("steal_ms")  # runs before 2026-12-20 did not record it
+        steal_text = (" Host steal over the run (time the hypervisor ran something else on our CPUs): "
+                      + ", ".join(f"{cpu} {ms / 1e3:.2f} s" for cpu, ms in steal.items()) + ".") if steal else ""
+        parts.append(f"<p>Outcome: <b>{html.escape(outcome)}</b>. {html.escape(r['run'].get('detail', ''))}"
+                     f"{html.escape(steal_text)}</p>")
         for crash in r["run"].get("crashes", []):
             parts.append(f"<p class='bad'>{html.escape(crash['name'])} exited with code {crash['returncode']}:</p>"
                          f"<pre>{html.escape(crash['log_tail'])}</pre>")

@@ -166,6 +166,7 @@ def test_lap_rig_one_scenario_end_to_end_leaves_no_process(tmp_path):
     # the host's steal over the run, per CPU, beside the outcome (firmware_sim.rig.host)
     assert set(run["steal_ms"]) >= {"cpu0"} and min(run["steal_ms"].values()) >= 0.0
     assert ", host steal " in out
+    assert "Host steal over the run" in (tmp_path / "report.html").read_text()
     assert seen, "the rig started no processes?"
     _assert_none_left(seen)
 
