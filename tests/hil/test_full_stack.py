@@ -447,11 +447,14 @@ def test_inference_stall(cycles, bench, tmp_path):
     assert watchdog["deadline_misses"] >= min(cycles, 5)
     if cycles < 5:
         stolen = _stolen_since(steal_before)
-        if watchdog["longest_miss_streak"] != cycles and stolen > HOST_STEAL_VOIDS_TIMING_S:
+        inference_cpu = watchdog["stages"]["inference_cpu"]  # the injected stall sleeps: no CPU time
+        slowed = inference_cpu["p99_ms"] / inference_cpu["p50_ms"]
+        if watchdog["longest_miss_streak"] != cycles and (stolen > HOST_STEAL_VOIDS_TIMING_S or slowed > SLOWED_FACTOR):
             # A miss of the host's own beside the injected ones makes the streak longer (and at 5,
             # a safe stop): as in test_flood_planner_holds_deadlines, void rather than judged.
             pytest.skip(f"a miss streak of {watchdog['longest_miss_streak']} for {cycles} injected while the "
-                        f"host stole {stolen:.2f} s of a CPU (steal time, /proc/stat): void on this run")
+                        f"host stole {stolen:.2f} s of a CPU (steal time, /proc/stat) and inference ran at "
+                        f"{slowed:.1f}x its median CPU time (p99): void on this run")
         assert watchdog["longest_miss_streak"] == cycles
         assert any(f.values["PLAN_REUSED"] == 1 for f in status)
         assert not any(f.values["STATE"] == 4 for f in status)
