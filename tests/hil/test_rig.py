@@ -54,7 +54,10 @@ def test_report_from_a_real_bus_run(tmp_path):
     assert f"{scn.id}/run.gif" in page and f"{scn.id}/bus.log" in page and f"{scn.id}/logs/lap-ecu.log" in page
     analysis = json.loads((run_dir / "analysis.json").read_text())
     assert analysis["motion"]["max_speed_mps"] > 1.5  # ~1 m/s^2 for 2 s
-    assert [c["state"] for c in analysis["bus"]["ecu_timeline"]] == ["STANDBY", "ENGAGED", "SAFE_STOP", "STANDBY"]
+    states = [c["state"] for c in analysis["bus"]["ecu_timeline"]]
+    # Real time: on a host that slows the CPU a command gap can time out and resume in between
+    # (ENGAGED, SAFE_STOP again); that path is the lock-step tests' subject, the report's is this.
+    assert states[:2] == ["STANDBY", "ENGAGED"] and states[-2:] == ["SAFE_STOP", "STANDBY"], states
     rig = json.loads((tmp_path / "rig.json").read_text())
     assert rig["cls"] is None  # no world ran, so nothing was scored, and the report says so
     assert "no scored scenarios" in page
