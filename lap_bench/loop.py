@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_sim.rig.bench import HUB_RT_PRIORITY
+from firmware_sim.rig.host import HOST_STEAL_VOIDS_TIMING_S
 from lap_vehicle.runtime.watchdog import SLOWED_FACTOR
 
 from . import percentiles_ms, scenario_for_spec
@@ -235,11 +236,10 @@ def run(args) -> dict:
     return res
 
 
-# [s] of host steal on a CPU within one run above which that run's timing is the host's, not the
-# code's: the HIL tests' HOST_STEAL_VOIDS_TIMING_S. At 0.3 s in a run of about 17 s (2 %) the
-# misses of session 18 had begun (every run with 4 or more misses had at least 0.9 s). Under it
-# the host can still slow a run down (the watchdog's work_slowed): little steal is not a quiet host.
-LOW_STEAL_S = 0.3
+# At 0.3 s in a run of about 17 s (2 %) the misses of session 18 had begun (every run with 4 or
+# more misses had at least 0.9 s). Under it the host can still slow a run down (the watchdog's
+# work_slowed): little steal is not a quiet host.
+LOW_STEAL_S = HOST_STEAL_VOIDS_TIMING_S
 
 
 def _low_steal_run(run: dict) -> bool:

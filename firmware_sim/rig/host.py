@@ -10,6 +10,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+# [s] of steal on one CPU within a run above which that run's timing is the host's, not the code's
+# (the real-time HIL tests void their timing checks past it; lap-bench loop's low_steal subset).
+# In the 60 ms bench runs of 2026-12-19, runs under 0.3 s of steal had 1 miss in 1,599 cycles, and
+# every run with 4 or more misses had at least 0.9 s.
+HOST_STEAL_VOIDS_TIMING_S = 0.3
 
 def cpu_steal_s(stat_text: str | None = None) -> dict[str, float]:
     """{cpu name: seconds} of steal time since boot (/proc/stat): time a virtual CPU was ready

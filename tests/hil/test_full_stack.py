@@ -31,6 +31,7 @@ from firmware_sim.world.generator import SCENARIO_TYPES
 from firmware_sim.world.scenario import save_scenario
 from firmware_sim.world.cli import resolve_scenario
 from lap_vehicle.runtime.planner_loop import LoopConfig
+from firmware_sim.rig.host import HOST_STEAL_VOIDS_TIMING_S
 from lap_vehicle.runtime.watchdog import SLOWED_FACTOR
 
 from conftest import HilBench, assert_stops_resumed
@@ -396,10 +397,6 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
 
 
 STALL_OPTION = "--fault-stall-inference"
-# [s] of steal time on one CPU during a run above which a deadline miss says nothing about the
-# runtime: in the 60 ms bench runs of 2026-12-19, runs with less than 0.3 s of steal had 1 miss in
-# 1,599 cycles, and every run with 4 or more misses had at least 0.9 s.
-HOST_STEAL_VOIDS_TIMING_S = 0.3
 
 
 def _steal_now() -> dict[str, float]:
