@@ -29,6 +29,7 @@ crossed the gateway and reached every receiver (t_us: the tick's simulated time)
 from __future__ import annotations
 
 import re
+import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -70,13 +71,26 @@ class LockstepMaster:
         self.tick = 0
         self.world_done = False
         self.ecu_state: str | None = None
+        self.vehicle_killed = False  # kill_vehicle(): the rig runs on without a planner
         self._t0 = time.monotonic()
+
+    def _clocked(self) -> tuple[Child, ...]:
+        """The children that answer to the clock: the ECU, and the planner unless it was killed."""
+        return (self.ecu,) if self.vehicle_killed else (self.vehicle, self.ecu)
+
+    def kill_vehicle(self, signum: int = signal.SIGKILL, timeout_s: float = 10.0) -> None:
+        """Fault injection between two ticks: the planner process dies (SIGKILL: none of its exit
+        paths run) and the rig goes on without it, ECU and world on the same simulated clock. So a
+        test of the ECU's command timeout is the same on a loaded machine as on an idle one."""
+        self.bench.group.kill(self.vehicle.name, signum)
+        self.vehicle.process.wait(timeout_s)
+        self.vehicle_killed = True
 
     def _alive(self) -> None:
         """Called while waiting: a stop, a crash elsewhere or the wall-clock limit aborts the wait."""
         if self.stop.is_set():
             raise Stopped()
-        for child in (self.vehicle, self.ecu):
+        for child in self._clocked():
             if child.process.poll() is not None:
                 raise ChildGone(child, f"{child.name} exited with code {child.process.returncode}")
         if time.monotonic() - self._t0 > self.limit_s:
@@ -91,11 +105,12 @@ class LockstepMaster:
         """One 20 ms tick of the whole rig (module doc, 1-5)."""
         t_us = self.tick * TICK_US
         self.barrier(t_us)
-        self.vehicle.send(f"tick {t_us}")
-        m = self.vehicle.expect(_DONE, self.answer_timeout_s, self._world_alive)
-        if int(m.group(1)) != t_us:
-            raise ChildGone(self.vehicle, f"lap-vehicle answered {m.group(0)!r} to tick {t_us}")
-        self.barrier(t_us)
+        if not self.vehicle_killed:
+            self.vehicle.send(f"tick {t_us}")
+            m = self.vehicle.expect(_DONE, self.answer_timeout_s, self._world_alive)
+            if int(m.group(1)) != t_us:
+                raise ChildGone(self.vehicle, f"lap-vehicle answered {m.group(0)!r} to tick {t_us}")
+            self.barrier(t_us)
         self.ecu.send(f"step {ECU_STEPS_PER_TICK}")
         m = self.ecu.expect(_ECU_LINE, self.answer_timeout_s, self._world_alive)
         self.ecu_state = m.group(2)
@@ -142,7 +157,7 @@ class LockstepMaster:
     def finish(self, timeout_s: float = 20.0) -> None:
         """`quit` to planner and ECU, so they exit on their own (report, counters) before the bench
         stops what is left."""
-        for child in (self.vehicle, self.ecu):
+        for child in self._clocked():
             if child.process.poll() is None:
                 child.expected_exit = True
                 try:
@@ -151,7 +166,7 @@ class LockstepMaster:
                     pass
                 child.close_stdin()
         end = time.monotonic() + timeout_s
-        for child in (self.vehicle, self.ecu):
+        for child in self._clocked():
             try:
                 child.process.wait(max(0.1, end - time.monotonic()))
             except Exception:  # noqa: BLE001 - the bench's stop sends SIGTERM, then SIGKILL

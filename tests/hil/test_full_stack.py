@@ -7,19 +7,18 @@ watchdog's deadline misses). Each test skips, with the reason, while a part is m
 
 The driving cases run in lock-step (`lap-rig --fast`'s master: deterministic, as fast as the
 processes compute, unaffected by machine load), and so do the two faults a relay between two bus
-segments injects (command loss, sensor dropout): the master flushes the relay inside its barrier.
-The other faults run in real time, as they are about the wall clock (a killed process, stalls,
-floods); where the host's steal time voids a timing check, the test says so and skips.
+segments injects (command loss, sensor dropout): the master flushes the relay inside its barrier,
+and the killed planner: the master SIGKILLs it between two ticks and runs ECU and world on. The
+other faults run in real time, as they are about the planner's own wall clock (stalls, floods);
+where the host's steal time or a slowed CPU voids a timing check, the test says so and skips.
 """
 from __future__ import annotations
 
 import json
 import os
 import re
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +29,6 @@ from firmware_sim.rig.buslog import SPECS
 from firmware_sim.world.generator import SCENARIO_TYPES
 from firmware_sim.world.scenario import save_scenario
 from firmware_sim.world.cli import resolve_scenario
-from lap_vehicle.runtime.planner_loop import LoopConfig
 from firmware_sim.rig.host import HOST_STEAL_VOIDS_TIMING_S
 from lap_vehicle.runtime.watchdog import SLOWED_FACTOR
 
@@ -222,43 +220,48 @@ def _cut_in_ahead(scn, ground_truth: Path) -> None:
     assert s[0] - s[1] > (scn.ego_length + float(gt["al"][j])) / 2, "the cutter is not in front of the ego"
 
 
+KILL_AFTER_ENGAGED_S = 2.0  # [s] of engaged driving before the planner is killed
+
+
 @needs_stack
 def test_planner_sigkill_mid_run(bench, tmp_path):
     """lap-vehicle SIGKILLed while driving: SAFE_STOP within 3 command periods (ECU clock, from the
-    log), then a stop within the ECU's deceleration and jerk bounds, and no at-fault collision."""
+    log), then a stop within the ECU's deceleration and jerk bounds, and no at-fault collision.
+
+    In lock-step: the kill is a real SIGKILL of the running planner process, between two ticks,
+    2 s of simulated time after the ECU engaged; ECU and world then run on without it. What the
+    test judges (the ECU's timeout, its stop, the world's collisions) is on the ECU's clock, so
+    it needs no wall clock. In real time a slowed host could make the planner safe-stop on its own
+    deadline misses before the kill (2026-12-20), and the kill moment moved from run to run."""
+    from firmware_sim.rig.lockstep import TICK_US, LockstepMaster
+
     # On a straight road behind a lead. The ECU's safe stop holds the last curvature (docs/ecu.md):
     # on curvy_road, killed at the curve's exit, the held 0.008..0.018 1/m carried the ego 2.5-5.6 m
     # left over its 4 s stop, into the oncoming lane (2026-12-17); a fallback that holds the wheel
     # cannot follow a road it does not know.
     scn, path = _scenario("follow_lead", tmp_path, duration_s=12)  # engage, 2 s of driving, a ~4 s stop
-    steal_before = _steal_now()
-    vehicle, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
-    bench.wait_for(lambda: bench.ecu_state() == ENGAGED, 30, "the planner to engage")
-    time.sleep(2.0)
-    t_kill = time.time()  # the hub's clock, which stamps the log
-    bench.group.kill("lap-vehicle", signal.SIGKILL)
-    bench.wait_for(lambda: (bench.watch.get("VEHICLE_STATE") or {}).get("STANDSTILL") == 1, 30, "standstill")
-    _wait_world(bench, world, scn)
+    vehicle, world, ecu = rig.start_stack(bench, scn, path, tmp_path, MODEL, lockstep=True)
+    master = LockstepMaster(bench, vehicle, ecu, world, limit_s=scn.duration * 30 + 120)
+    try:
+        engaged_ticks = 0
+        while engaged_ticks < round(KILL_AFTER_ENGAGED_S * 1e6 / TICK_US):
+            assert not master.world_done, f"the scenario ended before the planner drove {KILL_AFTER_ENGAGED_S} s engaged ({master.ecu_state})"
+            master.step()
+            engaged_ticks += master.ecu_state == "ENGAGED"
+        master.kill_vehicle()
+        result = master.run()
+    finally:
+        master.finish()
+    assert result.outcome == "completed", result
     r = bench.finish(killed_ids=(0x100, 0x110), world_json=tmp_path / "world.json")
-    log = r.log
-    first_stop = log.first_state("SAFE_STOP")
-    stolen = _stolen_since(steal_before)
-    status = log.last("PLANNER_STATUS", before=first_stop.t) if first_stop is not None else None
-    misses = int(status["DEADLINE_MISSES"]) if status is not None else 0
-    if first_stop is not None and first_stop.reason == "PLANNER_SAFE_STOP" and first_stop.t < t_kill \
-            and misses >= LoopConfig().misses_to_safe_stop:
-        # The planner stopped on its own before the kill, on its deadline-miss rule (its design),
-        # so there was no running planner left to kill: the premise of this test failed, not the
-        # ECU. The killed planner's report cannot say whose the misses were (a host that stole or
-        # slowed the CPU, as on 2026-12-20); the flood test and lap-bench judge the timing.
-        pytest.skip(f"the planner safe-stopped on {misses} deadline misses before the kill (host steal "
-                    f"{stolen:.2f} s of a CPU): void on this run")
+    log = r.log.on_ecu_clock()
+    assert log.first_state("SAFE_STOP").reason == "COMMAND_TIMEOUT", log.ecu_timeline()
     t_last = max(f.t for f in log.frames if f.name == "PLANNER_COMMAND")
     fault = log.first_vehicle_fault_after(t_last)
     periods = log.ecu_periods_between(t_last, fault.t)
     assert periods <= 3 * COMMAND_PERIOD_S / ECU_PERIOD_S + 2, (periods, fault.t - t_last)
-    assert log.first_state("SAFE_STOP").reason == "COMMAND_TIMEOUT"
     _bounded_stop(log, fault.t)
+    assert log.last("VEHICLE_STATE")["STANDSTILL"] == 1, "the ego did not come to a stand"
     _no_at_fault_collision(r.world)
 
 
