@@ -2,7 +2,8 @@
 
 The planning loop hands over a `SmoothedTrajectory` (and the status to report); this stream
 samples it at the current time every 20 ms and sends PLANNER_COMMAND, and every 100 ms
-PLANNER_STATUS. It runs on its own thread and its own deadlines, so a slow plan never delays a
+PLANNER_STATUS and PLANNER_PATH (the trajectory's curvature ahead, which the ECU's safe stop
+follows if this process dies: `fallback_path`). It runs on its own thread and its own deadlines, so a slow plan never delays a
 setpoint. Counter and CRC come from the Encoder, i.e. from this loop: if the stream stalls, the
 ECU sees a frozen counter and a timeout, never resent stale data.
 
@@ -11,10 +12,12 @@ from the last commanded state, so even a hung planning loop ends in a controlled
 """
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass, replace
 
 import can
+import numpy as np
 
 from ..bus.codec import Encoder
 from .smoothing import SmoothedTrajectory, VehicleNow, safe_stop_trajectory
@@ -22,6 +25,36 @@ from .timing import CONTROL_PERIOD_S, HEARTBEAT_PERIOD_S, Clock, DeadlineSchedul
 
 MODE_OFF, MODE_DRIVE, MODE_SAFE_STOP, MODE_HOLD = 0, 1, 2, 3
 STATE_INIT, STATE_STANDBY, STATE_ACTIVE, STATE_DEGRADED, STATE_SAFE_STOP, STATE_FAULT = range(6)
+
+# The ECU's own safe stop (docs/ecu.md): -3 m/s^2, reached under a 4 m/s^3 jerk limit.
+ECU_STOP_DECEL = 3.0  # [m/s^2]
+ECU_STOP_RAMP_S = 0.75  # [s] until that deceleration is reached
+PATH_KNOTS = 4  # PLANNER_PATH's CURVATURE_1..4
+PATH_SPACING_STEP_M, PATH_SPACING_MAX_M = 0.5, 31.5  # [m] KNOT_SPACING's resolution and range
+PATH_MARGIN_M = 2.0  # [m] beyond the ECU's stopping distance
+
+
+def fallback_path(trajectory: SmoothedTrajectory | None, now: float) -> dict:
+    """PLANNER_PATH's signals: the trajectory ahead of where it is at `now` (monotonic time) as 4
+    segments of equal length, spread over the distance the ECU's safe stop needs from the speed
+    there, each as its mean curvature (its heading change over the segment). If this process dies
+    the ECU's stop steers to those headings instead of holding the wheel (on a curve a held
+    curvature leaves the lane: docs/ecu.md). Mean curvature, not the curvature at a point, so an
+    S-bend shorter than a segment still comes out at the heading the plan has. Past the
+    trajectory's end its last heading holds. No trajectory: KNOT_SPACING 0, "no path"."""
+    if trajectory is None:
+        return {"KNOT_SPACING": 0.0, **{f"CURVATURE_{i}": 0.0 for i in range(1, PATH_KNOTS + 1)}}
+    tau = min(max(now - trajectory.start_time, 0.0), float(trajectory.t[-1]))
+    s_now = float(np.interp(tau, trajectory.t, trajectory.s))
+    v_now = max(float(np.interp(tau, trajectory.t, trajectory.v)), 0.0)
+    stop_m = v_now ** 2 / (2.0 * ECU_STOP_DECEL) + v_now * ECU_STOP_RAMP_S + PATH_MARGIN_M
+    spacing = math.ceil(stop_m / PATH_KNOTS / PATH_SPACING_STEP_M) * PATH_SPACING_STEP_M
+    spacing = min(max(spacing, PATH_SPACING_STEP_M), PATH_SPACING_MAX_M)
+    knots = s_now + spacing * np.arange(0, PATH_KNOTS + 1)
+    heading = np.interp(knots, trajectory.s, np.unwrap(trajectory.heading))
+    kappa = np.diff(heading) / spacing
+    return {"KNOT_SPACING": spacing, **{f"CURVATURE_{i + 1}": float(k) for i, k in enumerate(kappa)}}
+
 
 
 @dataclass(frozen=True)
@@ -54,6 +87,7 @@ class SetpointStream:
         self._last = (0.0, 0.0, 0.0)  # accel, curvature, speed last commanded
         self.sent_commands = 0
         self.sent_status = 0
+        self.sent_paths = 0
         self.send_errors = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -117,6 +151,9 @@ class SetpointStream:
                 "DEADLINE_MISSES": status.deadline_misses % 65536, "PLAN_AGE": plan_age,
             }, clamp=True))
             self.sent_status += 1
+            path = fallback_path(trajectory if status.engage_request else None, now)
+            self._send(self.encoder.message("PLANNER_PATH", path, clamp=True))
+            self.sent_paths += 1
         self._ticks += 1
         return command
 

@@ -10,6 +10,7 @@ from lap_vehicle.bus.dbc import dbc_path, load_database, message_specs
 EXPECTED = {
     "PLANNER_COMMAND": ("PLANNER", 20),
     "PLANNER_STATUS": ("PLANNER", 100),
+    "PLANNER_PATH": ("PLANNER", 100),
     "VEHICLE_STATE": ("ECU", 10),
     "VEHICLE_DYNAMICS": ("ECU", 10),
     "EGO_POSE": ("ECU", 20),
@@ -55,6 +56,18 @@ def test_units_ranges_and_value_tables():
             assert signal.minimum is not None and signal.maximum is not None, signal.name
     assert db.get_message_by_name("ECU_STATUS").get_signal_by_name("STATE").choices[2] == "ENGAGED"
     assert db.get_message_by_name("PLANNER_COMMAND").get_signal_by_name("TARGET_ACCEL").unit == "m/s^2"
+
+
+def test_path_covers_the_ecu_curvature_range_and_a_stop_from_30_m_s():
+    m = load_database().get_message_by_name("PLANNER_PATH")
+    spacing = m.get_signal_by_name("KNOT_SPACING")
+    # the ECU's stop from 25 m/s (90 km/h): 104 m at -3 m/s^2, 19 m while the brake builds, 2 m margin;
+    # from faster the last knot's curvature holds for the rest
+    assert spacing.minimum == 0.0 and 4 * spacing.maximum >= 25.0 ** 2 / (2 * 3.0) + 0.75 * 25.0 + 2.0
+    for i in range(1, 5):
+        k = m.get_signal_by_name(f"CURVATURE_{i}")
+        assert k.maximum >= 0.2 and k.minimum <= -0.2 and k.scale <= 2e-4  # the ECU's 0.20 1/m at 0 m/s
+        assert k.unit == "1/m"
 
 
 def test_pose_covers_5km_at_1cm():

@@ -14,7 +14,7 @@ from lap_vehicle.bus.recorder import BusRecorder
 # One second of the project's full bus load, by DBC cycle time: 100 Hz state x2, 50 Hz command and
 # pose, 10 Hz planner heartbeat + ECU status + ECU diag, 20 Hz object lists of 32 objects (1 + 2 x 32 frames),
 # and 10 Hz signal states of 32 lanes (one frame each).
-FULL_LOAD_PER_S = 2 * 100 + 2 * 50 + 3 * 10 + 20 * (1 + 2 * 32) + 10 * 32
+FULL_LOAD_PER_S = 2 * 100 + 2 * 50 + 4 * 10 + 20 * (1 + 2 * 32) + 10 * 32
 
 
 def _full_load_second(encoder):

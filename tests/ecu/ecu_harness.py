@@ -25,6 +25,7 @@ REASON = _choices("ECU_STATUS", "REASON")
 PERIOD_MS = 10
 CMD_ID = frames.db().get_message_by_name("PLANNER_COMMAND").frame_id
 HB_ID = frames.db().get_message_by_name("PLANNER_STATUS").frame_id
+PATH_ID = frames.db().get_message_by_name("PLANNER_PATH").frame_id
 
 
 class Config(ctypes.Structure):
@@ -47,7 +48,9 @@ class Snapshot(ctypes.Structure):
     _fields_ = [("now_us", ctypes.c_uint64), ("state", ctypes.c_uint32), ("reason", ctypes.c_uint32)] + \
                [(n, ctypes.c_double) for n in ("accel_request", "curvature_request", "x", "y", "heading", "speed",
                                                "accel", "curvature")] + \
-               [(n, ctypes.c_uint32) for n in ("cmd_e2e_errors", "hb_e2e_errors", "cmd_fresh", "hb_fresh")]
+               [(n, ctypes.c_uint32) for n in ("cmd_e2e_errors", "hb_e2e_errors", "cmd_fresh", "hb_fresh", "path_fresh",
+                                               "stop_follows_path")] + \
+               [("odometer", ctypes.c_double)]
 
 
 def sanitized() -> bool:
@@ -179,11 +182,13 @@ class PlannerSim:
     ecu: Ecu
     command: dict = field(default_factory=lambda: dict(DRIVE))
     heartbeat: dict = field(default_factory=lambda: {"STATE": 2})
+    path: dict | None = None  # PLANNER_PATH signals, sent with every heartbeat; None: no path frames
     send_command: bool = True
     send_heartbeat: bool = True
     lose_commands: bool = False  # commands are produced (counter advances) but lost on the way
     cmd_counter: int = 0
     hb_counter: int = 0
+    path_counter: int = 0
     tick: int = 0
 
     def send_cmd_now(self, corrupt_crc: bool = False, counter: int | None = None, **signals) -> None:
@@ -196,11 +201,18 @@ class PlannerSim:
         self.ecu.push(HB_ID, frames.encode("PLANNER_STATUS", {**self.heartbeat, **signals}, self.hb_counter))
         self.hb_counter = (self.hb_counter + 1) % 16
 
+    def send_path_now(self, corrupt_crc: bool = False, **signals) -> None:
+        self.ecu.push(PATH_ID, frames.encode("PLANNER_PATH", {**(self.path or {}), **signals}, self.path_counter,
+                                             corrupt_crc))
+        self.path_counter = (self.path_counter + 1) % 16
+
     def run_ms(self, ms: int) -> None:
         """Advance in 10 ms ticks, sending what is due at the start of each tick."""
         for _ in range(int(ms) // PERIOD_MS):
             if self.send_heartbeat and self.tick % 10 == 0:
                 self.send_hb_now()
+                if self.path is not None:
+                    self.send_path_now()
             if self.send_command and self.tick % 2 == 0:
                 if self.lose_commands:
                     self.cmd_counter = (self.cmd_counter + 1) % 16

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from ecu_harness import STATE, Ecu, PlannerSim
+from ecu_harness import REASON, STATE, Ecu, PlannerSim
 
 SAFE_STOP_DECEL = -3.0   # m/s^2
 JERK_BOUND = 5.0         # m/s^3
@@ -61,6 +61,104 @@ def test_safe_stop_reaches_the_target_decel_at_speed():
 def test_safe_stop_holds_the_last_curvature():
     _, _, _, v, k = run_safe_stop(8.0, 0.0, curvature=0.02)
     assert np.allclose(k, 0.02, atol=1e-12)  # not snapped to straight
+
+
+# PLANNER_PATH: 4 segments of 10 m at a mean curvature of 0.01 1/m (a 100 m radius, 1.7 m/s^2 at
+# 13 m/s): the path turns 0.1 rad per segment
+TURNING_PATH = {"KNOT_SPACING": 10.0, "CURVATURE_1": 0.01, "CURVATURE_2": 0.01, "CURVATURE_3": 0.01,
+                "CURVATURE_4": 0.01}
+
+
+def stop_after_silence(path: dict | None, speed: float = 13.0, path_stops_early_s: float | None = None,
+                       max_s: float = 15.0):
+    """Engaged on a straight (curvature 0, heading 0), sending `path` with every heartbeat; then
+    the planner falls silent (commands, heartbeat and path at once, as a killed process).
+    `path_stops_early_s`: the path frames stop this long before the rest. Returns the ECU, the
+    snapshot at the stop's start, the odometer [m] when the last path frame arrived, and per step
+    of the stop (odometer [m], heading [rad], curvature request [1/m])."""
+    ecu = Ecu(speed=speed)
+    planner = PlannerSim(ecu, path=path)
+    planner.engage()
+    planner.run_ms(1000)
+    if path_stops_early_s is not None:
+        planner.path = None
+        planner.run_ms(int(path_stops_early_s * 1000))
+    odometer_at_last_path = ecu.snapshot().odometer
+    if planner.path is not None:
+        planner.send_path_now()  # the last path: the ECU takes it in before its next step, here
+    planner.send_command = planner.send_heartbeat = False
+    planner.path = None
+    start, trace = None, []
+    for _ in range(int(max_s / DT)):
+        planner.run_ms(10)
+        snap = ecu.snapshot()
+        if snap.state == STATE["ENGAGED"]:
+            continue
+        if start is None:
+            start = snap
+        trace.append((snap.odometer, snap.heading, snap.curvature_request))
+        if snap.state == STATE["STANDBY"]:
+            break
+    return ecu, start, odometer_at_last_path, np.array(trace)
+
+
+def test_safe_stop_after_the_planner_falls_silent_steers_to_its_last_paths_headings():
+    ecu, start, s_path, trace = stop_after_silence(TURNING_PATH)
+    assert start.reason == REASON["COMMAND_TIMEOUT"] and start.stop_follows_path == 1
+    odo, heading, k = trace.T
+    # The path's heading at each knot passed: 0.1 rad per 10 m segment from heading 0, reached
+    # within the steering's rate limit and lag (the stop ends about 38 m on, before knot 4).
+    passed = [i for i in (1, 2, 3) if odo[-1] > s_path + 10.0 * i]
+    assert passed == [1, 2, 3]
+    for i in passed:
+        at_knot = heading[np.searchsorted(odo, s_path + 10.0 * i)]
+        assert at_knot == pytest.approx(0.1 * i, abs=0.02), (i, at_knot)
+    # steering under the ECU's curvature-rate limit (0.12 1/(m s) at 5 m/s, less above) and its
+    # curvature bound (0.2 1/m), never opposite to the turn
+    assert np.abs(np.diff(k)).max() <= 0.12 * DT + 1e-12
+    assert k.min() >= 0.0 and k.max() <= 0.2
+    assert ecu.state == STATE["STANDBY"] and ecu.snapshot().speed == 0.0
+
+
+def test_safe_stop_without_a_path_holds_the_curvature():
+    _, start, _, trace = stop_after_silence(None)
+    assert start.stop_follows_path == 0 and np.all(trace[:, 2] == 0.0)
+
+
+def test_a_stale_or_empty_path_is_not_followed():
+    # the path frames stopped 0.5 s before the rest: older than its 3 cycles (300 ms)
+    _, start, _, trace = stop_after_silence(TURNING_PATH, path_stops_early_s=0.5)
+    assert start.stop_follows_path == 0 and np.all(trace[:, 2] == 0.0)
+    # KNOT_SPACING 0: the planner says it has no path
+    _, start, _, trace = stop_after_silence({**TURNING_PATH, "KNOT_SPACING": 0.0})
+    assert start.stop_follows_path == 0 and np.all(trace[:, 2] == 0.0)
+
+
+def test_a_stop_for_a_second_sender_holds_the_curvature_whatever_the_path():
+    ecu = Ecu(speed=13.0)
+    planner = PlannerSim(ecu, path=TURNING_PATH)
+    planner.engage()
+    planner.run_ms(300)
+    assert ecu.snapshot().path_fresh == 1
+    for _ in range(3):  # a spoofer interleaving its own sequence on the command ID
+        planner.send_cmd_now(counter=(planner.cmd_counter + 7) % 16, TARGET_CURVATURE=0.05)
+        planner.run_ms(20)
+    s = ecu.snapshot()
+    assert s.reason == REASON["SEQUENCE_CONFLICT"] and s.stop_follows_path == 0
+    planner.run_ms(3000)
+    assert ecu.snapshot().curvature_request == pytest.approx(s.curvature_request)
+
+
+def test_corrupt_path_frames_are_counted_and_never_stop_the_vehicle():
+    ecu = Ecu(speed=13.0)
+    planner = PlannerSim(ecu)
+    planner.engage()
+    for _ in range(20):  # two seconds of corrupt path frames beside a healthy command stream
+        planner.send_path_now(corrupt_crc=True, **TURNING_PATH)
+        planner.run_ms(100)
+    s = ecu.snapshot()
+    assert s.state == STATE["ENGAGED"] and s.path_fresh == 0
+    assert ecu.counters().bad_crc == 20
 
 
 def test_safe_stop_from_hard_braking_eases_off_to_the_profile():

@@ -221,25 +221,29 @@ def _cut_in_ahead(scn, ground_truth: Path) -> None:
 
 
 KILL_AFTER_ENGAGED_S = 2.0  # [s] of engaged driving before the planner is killed
+# follow_lead seeds: a straight road, and a curvy one where, holding its last curvature, the
+# ECU's stop left the lane by 6.3 m into a car overtaking there (2026-12-24, before PLANNER_PATH)
+SIGKILL_SEEDS = {"straight": SEED, "curve": SEED + 5}
+STOP_DRIFT_M = 0.5  # [m] how much further from the route lane's centre than at the kill the stop may go
+POSES_PER_WORLD_STEP = 5  # the world steps every 5th EGO_POSE (lock-step ticks), from pose 0
 
 
 @needs_stack
-def test_planner_sigkill_mid_run(bench, tmp_path):
+@pytest.mark.parametrize("road", list(SIGKILL_SEEDS))
+def test_planner_sigkill_mid_run(road, bench, tmp_path):
     """lap-vehicle SIGKILLed while driving: SAFE_STOP within 3 command periods (ECU clock, from the
-    log), then a stop within the ECU's deceleration and jerk bounds, and no at-fault collision.
+    log), then a stop within the ECU's deceleration and jerk bounds, in its lane (the ECU steers
+    along the planner's last PLANNER_PATH: at most 0.5 m further from the lane's centre than at the
+    kill), and no at-fault collision.
 
     In lock-step: the kill is a real SIGKILL of the running planner process, between two ticks,
     2 s of simulated time after the ECU engaged; ECU and world then run on without it. What the
-    test judges (the ECU's timeout, its stop, the world's collisions) is on the ECU's clock, so
+    test judges (the ECU's timeout, its stop, the world's ground truth) is on the ECU's clock, so
     it needs no wall clock. In real time a slowed host could make the planner safe-stop on its own
     deadline misses before the kill (2026-12-20), and the kill moment moved from run to run."""
     from firmware_sim.rig.lockstep import TICK_US, LockstepMaster
 
-    # On a straight road behind a lead. The ECU's safe stop holds the last curvature (docs/ecu.md):
-    # on curvy_road, killed at the curve's exit, the held 0.008..0.018 1/m carried the ego 2.5-5.6 m
-    # left over its 4 s stop, into the oncoming lane (2026-12-17); a fallback that holds the wheel
-    # cannot follow a road it does not know.
-    scn, path = _scenario("follow_lead", tmp_path, duration_s=12)  # engage, 2 s of driving, a ~4 s stop
+    scn, path = _scenario("follow_lead", tmp_path, seed=SIGKILL_SEEDS[road], duration_s=12)  # engage, 2 s, a ~4 s stop
     vehicle, world, ecu = rig.start_stack(bench, scn, path, tmp_path, MODEL, lockstep=True)
     master = LockstepMaster(bench, vehicle, ecu, world, limit_s=scn.duration * 30 + 120)
     try:
@@ -249,11 +253,13 @@ def test_planner_sigkill_mid_run(bench, tmp_path):
             master.step()
             engaged_ticks += master.ecu_state == "ENGAGED"
         master.kill_vehicle()
+        kill_step = master.tick // POSES_PER_WORLD_STEP
         result = master.run()
     finally:
         master.finish()
     assert result.outcome == "completed", result
-    r = bench.finish(killed_ids=(0x100, 0x110), world_json=tmp_path / "world.json")
+    r = bench.finish(killed_ids=tuple(SPECS[name].frame_id for name in ("PLANNER_COMMAND", "PLANNER_PATH", "PLANNER_STATUS")),
+                     world_json=tmp_path / "world.json")
     log = r.log.on_ecu_clock()
     assert log.first_state("SAFE_STOP").reason == "COMMAND_TIMEOUT", log.ecu_timeline()
     t_last = max(f.t for f in log.frames if f.name == "PLANNER_COMMAND")
@@ -262,7 +268,19 @@ def test_planner_sigkill_mid_run(bench, tmp_path):
     assert periods <= 3 * COMMAND_PERIOD_S / ECU_PERIOD_S + 2, (periods, fault.t - t_last)
     _bounded_stop(log, fault.t)
     assert log.last("VEHICLE_STATE")["STANDSTILL"] == 1, "the ego did not come to a stand"
+    offset = np.abs(_offsets_from_route(scn, tmp_path / "ground_truth.npz"))
+    drift = offset[kill_step:].max() - offset[kill_step]
+    assert drift < STOP_DRIFT_M, f"the stop went {drift:.2f} m further from the lane's centre than the {offset[kill_step]:.2f} m at the kill"
     _no_at_fault_collision(r.world)
+
+
+def _offsets_from_route(scn, ground_truth: Path) -> np.ndarray:
+    """[m] the ego centre's lateral offset from the route lanes' centreline, per world step."""
+    from firmware_sim.world.mapindex import map_index
+
+    gt = np.load(ground_truth)
+    _, d = map_index(scn).path(list(scn.route)).project(np.stack([gt["ego_x"], gt["ego_y"]], 1))
+    return d
 
 
 def _lockstep_behind_relay(tmp_path, scn, path, behind: str, relay_args: tuple[str, ...]):

@@ -183,6 +183,13 @@ void ecu_init(ecu_t *e, const ecu_config_t *cfg, const hal_t *hal)
                 LAP_E2E_CYCLE_MS_PLANNER_COMMAND);
     stream_init(&e->hb_rx, LAP_E2E_DATA_ID_PLANNER_STATUS, LAP_E2E_MAX_DELTA_PLANNER_STATUS,
                 LAP_E2E_CYCLE_MS_PLANNER_STATUS);
+    stream_init(&e->path_rx, LAP_E2E_DATA_ID_PLANNER_PATH, LAP_E2E_MAX_DELTA_PLANNER_PATH,
+                LAP_E2E_CYCLE_MS_PLANNER_PATH);
+    e->path.valid = false;
+    e->path.knots = 0u;
+    e->stop_path.valid = false;
+    e->stop_path.knots = 0u;
+    e->odometer = 0.0;
     e->cmd.engage_request = false;
     e->cmd.mode = MODE_OFF;
     e->cmd.accel = 0.0;
@@ -208,8 +215,10 @@ void ecu_init(ecu_t *e, const ecu_config_t *cfg, const hal_t *hal)
 
 /* ---------------------------------------------------------------- receive */
 
-/* E2E bookkeeping shared by both planner streams. Returns true when the frame may be applied. */
-static bool stream_check(ecu_t *e, ecu_stream_t *s, const hal_frame_t *f)
+/* E2E bookkeeping shared by the planner streams. Returns true when the frame may be applied.
+ * escalate: a saturated error count is an E2E fault (command and heartbeat); the path stream's
+ * errors only make its path unusable, since the vehicle needs no path while the planner drives. */
+static bool stream_check(ecu_t *e, ecu_stream_t *s, const hal_frame_t *f, bool escalate)
 {
     bool conflict = false;
     const e2e_status_t st = e2e_rx_check(&s->e2e, f->data, f->dlc, &conflict);
@@ -236,7 +245,7 @@ static bool stream_check(ecu_t *e, ecu_stream_t *s, const hal_frame_t *f)
     } else {
         s->errors = (s->errors < ECU_LIMITS.e2e_error_max) ? (uint8_t)(s->errors + 1u) : s->errors;
         s->ok_streak = 0u;
-        if (s->errors >= ECU_LIMITS.e2e_error_max) {
+        if (escalate && (s->errors >= ECU_LIMITS.e2e_error_max)) {
             /* Latched for the next step: a good frame right after must not hide it. */
             e->e2e_fault_pending = true;
         }
@@ -270,7 +279,7 @@ static void stream_applied(ecu_t *e, ecu_stream_t *s, uint64_t now_us)
 
 static void rx_command(ecu_t *e, const hal_frame_t *f, uint64_t now_us)
 {
-    if (stream_check(e, &e->cmd_rx, f)) {
+    if (stream_check(e, &e->cmd_rx, f, true)) {
         struct lap_vehicle_planner_command_t m;
         (void)lap_vehicle_planner_command_unpack(&m, f->data, f->dlc);
         /* E2E proves the frame is intact, not that its contents make sense. */
@@ -294,7 +303,7 @@ static void rx_command(ecu_t *e, const hal_frame_t *f, uint64_t now_us)
 
 static void rx_heartbeat(ecu_t *e, const hal_frame_t *f, uint64_t now_us)
 {
-    if (stream_check(e, &e->hb_rx, f)) {
+    if (stream_check(e, &e->hb_rx, f, true)) {
         struct lap_vehicle_planner_status_t m;
         (void)lap_vehicle_planner_status_unpack(&m, f->data, f->dlc);
         if (m.state <= PLANNER_FAULT) {
@@ -304,6 +313,44 @@ static void rx_heartbeat(ecu_t *e, const hal_frame_t *f, uint64_t now_us)
             /* An undefined planner state is not a heartbeat: it does not refresh the stream. */
             sat_inc(&e->n.implausible);
             e->hb_rx.ok_streak = 0u;
+        }
+    }
+}
+
+/* The planner's path: segment i runs from KNOT_SPACING x (i-1) to KNOT_SPACING x i metres ahead of
+ * where the vehicle was when the frame was sent, and CURVATURE_i is its mean curvature there, i.e.
+ * its heading change over the segment. Stored as the heading the path has at each knot, from the
+ * vehicle's own heading and odometer at arrival (the few centimetres driven since it was sent are
+ * within the signal's resolution). KNOT_SPACING 0 says the planner has no path: hold. */
+static void rx_path(ecu_t *e, const hal_frame_t *f, uint64_t now_us)
+{
+    if (stream_check(e, &e->path_rx, f, false)) {
+        struct lap_vehicle_planner_path_t m;
+        (void)lap_vehicle_planner_path_unpack(&m, f->data, f->dlc);
+        const int16_t raw[ECU_PATH_KNOTS] = {m.curvature_1, m.curvature_2, m.curvature_3, m.curvature_4};
+        bool plausible = lap_vehicle_planner_path_knot_spacing_is_in_range(m.knot_spacing);
+        for (uint32_t i = 0u; i < ECU_PATH_KNOTS; i++) {
+            plausible = plausible && lap_vehicle_planner_path_curvature_1_is_in_range(raw[i]);
+        }
+        if (plausible) {
+            const double spacing = lap_vehicle_planner_path_knot_spacing_decode(m.knot_spacing);
+            double heading = e->plant.heading;
+            double kappa = 0.0;
+            for (uint32_t i = 0u; i < ECU_PATH_KNOTS; i++) {
+                kappa = lap_vehicle_planner_path_curvature_1_decode(raw[i]);
+                heading += kappa * spacing;
+                e->path.s[i] = e->odometer + ((double)i + 1.0) * spacing;
+                e->path.heading[i] = heading;
+            }
+            e->path.kappa_end = kappa;
+            e->path.knots = (uint8_t)ECU_PATH_KNOTS;
+            e->path.valid = spacing > 0.0;
+            stream_applied(e, &e->path_rx, now_us);
+        } else {
+            /* Not a command: no stop for it, but no path from it either. */
+            sat_inc(&e->n.implausible);
+            e->path.valid = false;
+            e->path_rx.ok_streak = 0u;
         }
     }
 }
@@ -320,6 +367,8 @@ void ecu_rx(ecu_t *e, const hal_frame_t *frame, uint64_t now_us)
         rx_command(e, &f, now_us);
     } else if (f.id == LAP_VEHICLE_PLANNER_STATUS_FRAME_ID) {
         rx_heartbeat(e, &f, now_us);
+    } else if (f.id == LAP_VEHICLE_PLANNER_PATH_FRAME_ID) {
+        rx_path(e, &f, now_us);
     } else if (is_dbc_id(f.id)) {
         sat_inc(&e->n.foreign_id);
     } else {
@@ -405,6 +454,40 @@ static bool resume_allowed(const ecu_t *e)
            ((e->t_now_us - e->t_safe_stop_us) <= window_us) && engage_allowed(e);
 }
 
+/* On entering SAFE_STOP: whether the stop steers along the planner's last path, and from where.
+ * Only where the planner fell silent or asked for the stop itself, and only a path that arrived
+ * within its timeout on a clean stream. Where a second sender, a corrupt link or an implausible
+ * command caused the stop, the path may be the liar's, and holding the curvature is the action
+ * that is safe whoever lies (docs/ecu.md). Knots already passed are dropped.
+ * path_usable: a path with knots, applied within its stream's timeout, on a clean stream. */
+static bool path_usable(const ecu_t *e)
+{
+    const ecu_stream_t *s = &e->path_rx;
+    const bool fresh = s->valid && ((e->t_now_us - s->t_applied_us) < s->timeout_us);
+    return e->path.valid && fresh && (s->errors == 0u) && (s->conflicts == 0u);
+}
+
+static void latch_stop_path(ecu_t *e, uint8_t reason)
+{
+    const bool planner_silent_or_stopping =
+        (reason == REASON_TIMEOUT) || (reason == REASON_HEARTBEAT) || (reason == REASON_PLANNER_STOP);
+    e->stop_path.valid = false;
+    e->stop_path.knots = 0u;
+    if (planner_silent_or_stopping && path_usable(e)) {
+        uint8_t n = 0u;
+        for (uint32_t i = 0u; i < e->path.knots; i++) {
+            if (e->path.s[i] > e->odometer) {
+                e->stop_path.s[n] = e->path.s[i];
+                e->stop_path.heading[n] = e->path.heading[i];
+                n++;
+            }
+        }
+        e->stop_path.knots = n;
+        e->stop_path.kappa_end = e->path.kappa_end;
+        e->stop_path.valid = true;
+    }
+}
+
 static void decide(ecu_t *e)
 {
     switch (e->state) {
@@ -425,6 +508,7 @@ static void decide(ecu_t *e)
             e->state = STATE_SAFE_STOP;
             e->reason = reason; /* latched until STANDBY, or until RESUMED (resume_allowed) */
             e->t_safe_stop_us = e->t_now_us;
+            latch_stop_path(e, reason);
         }
         break;
     }
@@ -434,9 +518,11 @@ static void decide(ecu_t *e)
             e->reason = REASON_RESUMED;
             e->engagement_resumes++;
             sat_inc(&e->n.resumes);
+            e->stop_path.valid = false;
         } else if (standstill(e) && !request_active(e)) {
             e->state = STATE_STANDBY;
             e->reason = REASON_STOPPED;
+            e->stop_path.valid = false;
         }
         break;
     default:
@@ -499,8 +585,50 @@ static void apply_limits(ecu_t *e, double accel_target, double curvature_target)
     e->curvature_request = k_out;
 }
 
+/* [1/m] the curvature that brings the vehicle to the heading the stop's path has at its next
+ * knot, by the time it gets there: heading error over the distance left. Aiming at headings, not
+ * replaying curvatures, also takes out what the steering lag and the metres driven between the
+ * path's sending and the stop would otherwise leave as a heading error. A knot nearer than
+ * PATH_AIM_MIN_M counts as passed (an error over a vanishing distance is no curvature); past the
+ * last knot the path's last curvature holds. */
+#define PATH_AIM_MIN_M (1.0)
+
+static double stop_path_curvature(const ecu_t *e)
+{
+    const ecu_path_t *p = &e->stop_path;
+    double kappa = p->kappa_end;
+    bool found = false;
+    for (uint32_t i = 0u; (i < p->knots) && !found; i++) {
+        const double ahead = p->s[i] - e->odometer;
+        if (ahead > PATH_AIM_MIN_M) {
+            kappa = plant_wrap_angle(p->heading[i] - e->plant.heading) / ahead;
+            found = true;
+        }
+    }
+    return kappa;
+}
+
+/* Steer the safe stop along its latched path, within the ECU's own lateral limits (curvature and
+ * lateral acceleration at this speed, then the curvature rate). Not counted as clamps: they are
+ * not limits applied to a planner command. */
+static void steer_along_stop_path(ecu_t *e)
+{
+    const ecu_limits_t *L = &ECU_LIMITS;
+    const double v = e->plant.speed;
+    double k_max = limits_curve_eval(&L->curvature_max, v);
+    if (v >= L->lat_speed_floor) {
+        const double k_lat = L->lat_accel_max / (v * v);
+        k_max = (k_lat < k_max) ? k_lat : k_max;
+    }
+    const double k = clampd(stop_path_curvature(e), -k_max, k_max);
+    uint32_t ignored = 0u;
+    const double rate = limits_curve_eval(&L->curvature_rate_max, v);
+    e->curvature_request = rate_limit(e->curvature_request, k, rate * e->plant.dt, &ignored);
+}
+
 /* Jerk-limited stop towards safe_stop_decel, releasing the brake on a predicted speed so the
- * deceleration has faded out by standstill; the curvature request is held. */
+ * deceleration has faded out by standstill. The curvature follows the stop's latched path where
+ * it has one (latch_stop_path), and is held otherwise. */
 static void safe_stop(ecu_t *e)
 {
     const ecu_limits_t *L = &ECU_LIMITS;
@@ -517,6 +645,9 @@ static void safe_stop(ecu_t *e)
     }
     uint32_t ignored = 0u; /* the safe stop's own rate limit is not a clamp of a planner command */
     e->accel_request = rate_limit(e->accel_request, target, L->safe_stop_jerk * e->plant.dt, &ignored);
+    if ((e->state == STATE_SAFE_STOP) && e->stop_path.valid) {
+        steer_along_stop_path(e);
+    }
 }
 
 static void actuate(ecu_t *e)
@@ -540,6 +671,7 @@ static void actuate(ecu_t *e)
         break;
     }
     plant_step(&e->plant, e->accel_request, e->curvature_request);
+    e->odometer += e->plant.speed * e->plant.dt; /* [m] never negative: the plant does not reverse */
 }
 
 /* ---------------------------------------------------------------- transmit */
@@ -768,6 +900,9 @@ void ecu_get_snapshot(const ecu_t *e, ecu_snapshot_t *out)
     out->hb_e2e_errors = e->hb_rx.errors;
     out->cmd_fresh = e->cmd_rx.fresh ? 1u : 0u;
     out->hb_fresh = e->hb_rx.fresh ? 1u : 0u;
+    out->path_fresh = path_usable(e) ? 1u : 0u;
+    out->stop_follows_path = ((e->state == STATE_SAFE_STOP) && e->stop_path.valid) ? 1u : 0u;
+    out->odometer = e->odometer;
 }
 
 void ecu_get_counters(const ecu_t *e, ecu_counters_t *out)

@@ -17,6 +17,7 @@
 
 #define ECU_TX_DELAY_SLOTS (256u) /* frames the fault-injection delay line holds */
 #define ECU_TX_MESSAGES (5u)
+#define ECU_PATH_KNOTS (4u) /* PLANNER_PATH's curvature knots */
 
 /* Start-up configuration. Integers instead of bool keep the layout trivial for ctypes. */
 typedef struct {
@@ -37,7 +38,7 @@ typedef struct {
 
 /* Every count saturates at UINT32_MAX; the CAN fields saturate at their own width. */
 typedef struct {
-    uint32_t rx_ok;           /* frames applied (command + heartbeat) */
+    uint32_t rx_ok;           /* frames applied (command, heartbeat, path) */
     uint32_t bad_crc;
     uint32_t repeated;
     uint32_t wrong_sequence;
@@ -76,6 +77,9 @@ typedef struct {
     uint32_t hb_e2e_errors;   /* ... of PLANNER_STATUS */
     uint32_t cmd_fresh;
     uint32_t hb_fresh;
+    uint32_t path_fresh;        /* a clean PLANNER_PATH with knots arrived within its timeout */
+    uint32_t stop_follows_path; /* this SAFE_STOP steers along the planner's last path */
+    double odometer;            /* [m] distance driven since start-up */
 } ecu_snapshot_t;
 
 typedef struct {
@@ -96,6 +100,16 @@ typedef struct {
     double accel;            /* [m/s^2] */
     double curvature;        /* [1/m] */
 } ecu_command_t;
+
+/* A path as the heading it has at knots along the ECU's odometer (increasing s), and the
+ * curvature it goes on with past the last knot. */
+typedef struct {
+    bool valid;
+    uint8_t knots;                   /* entries used */
+    double s[ECU_PATH_KNOTS];        /* [m] odometer positions */
+    double heading[ECU_PATH_KNOTS];  /* [rad] map-frame heading the path has there */
+    double kappa_end;                /* [1/m] past the last knot */
+} ecu_path_t;
 
 typedef struct {
     hal_frame_t frame;
@@ -119,6 +133,10 @@ typedef struct {
     uint64_t next_deadline_us;
     ecu_stream_t cmd_rx;
     ecu_stream_t hb_rx;
+    ecu_stream_t path_rx;
+    ecu_path_t path;             /* the last applied PLANNER_PATH */
+    ecu_path_t stop_path;        /* latched on entering SAFE_STOP; invalid: hold the curvature */
+    double odometer;             /* [m] distance driven since start-up */
     ecu_command_t cmd;
     double accel_request;        /* [m/s^2] */
     double curvature_request;    /* [1/m] */
