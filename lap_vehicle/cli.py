@@ -189,6 +189,7 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
                        "incomplete_object_cycles": inputs.incomplete_cycles,
                        "stale_at_end": inputs.stale()},
             "setpoints": {"commands_sent": stream.sent_commands, "status_sent": stream.sent_status,
+                          "paths_sent": stream.sent_paths,
                           "send_errors": stream.send_errors, "thread_priority": stream.realtime},
             "model_errors": loop.model_errors, "final_state": loop.state,
             "refine": {"enabled": loop.config.refine, "skipped_late_cycles": loop.refine_skipped,

@@ -92,7 +92,8 @@ class HilBench(Bench):
             # lap-vehicle counts its own TX in the watchdog report it writes at exit.
             sent = json.loads(vehicle_report.read_text()).get("setpoints", {})
             nodes["lap-vehicle"] = {"sent": {str(SPECS["PLANNER_COMMAND"].frame_id): sent.get("commands_sent", 0),
-                                             str(SPECS["PLANNER_STATUS"].frame_id): sent.get("status_sent", 0)}}
+                                             str(SPECS["PLANNER_STATUS"].frame_id): sent.get("status_sent", 0),
+                                             str(SPECS["PLANNER_PATH"].frame_id): sent.get("paths_sent", 0)}}
         counts.nodes = nodes
         result = Result(BusLog.load(self.bus_log), counts, nodes)
         world_frames = None

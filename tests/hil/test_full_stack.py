@@ -413,8 +413,18 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
         pytest.skip(f"{watchdog['deadline_misses']} deadline misses while inference ran at "
                     f"{inference_cpu['p99_ms'] / inference_cpu['p50_ms']:.1f}x its median CPU time (p99): "
                     "the host slowed the CPU; the timing check is void on this run")
+    attribution = watchdog["overrun_attribution"]
+    if watchdog["deadline_misses"] and attribution["work"] == 0:
+        # ...or every miss *waited*: the planning thread's CPU time fit the budget, and it waited
+        # for a core. What this test is about, the planner's own handling of the flood (parsing
+        # every frame before filtering, until 2026-12-16), shows as *work*. On this 2-core machine
+        # the flood's sender, the hub relaying it and the rig share the cores with the planner;
+        # on 2026-12-24, 1 of 4 runs of the code before PLANNER_PATH and 2 of 4 after it had one
+        # such miss (inference 78-92 ms of wall time on 35 ms of CPU), no steal recorded.
+        pytest.skip(f"{watchdog['deadline_misses']} deadline miss(es), all of them waiting for a core "
+                    f"(their CPU time fit the budget; host steal {stolen:.2f} s): void on this run")
     _engaged_unless_the_host_stalled(r.log, _scenario_end(r.log), r.counts.ecu["resumes"], stolen)
-    assert watchdog["deadline_misses"] == 0, (watchdog["deadline_misses"], f"host steal {stolen:.2f} s")
+    assert watchdog["deadline_misses"] == 0, (watchdog["deadline_misses"], attribution, f"host steal {stolen:.2f} s")
 
 
 STALL_OPTION = "--fault-stall-inference"

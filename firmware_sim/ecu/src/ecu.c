@@ -454,12 +454,7 @@ static bool resume_allowed(const ecu_t *e)
            ((e->t_now_us - e->t_safe_stop_us) <= window_us) && engage_allowed(e);
 }
 
-/* On entering SAFE_STOP: whether the stop steers along the planner's last path, and from where.
- * Only where the planner fell silent or asked for the stop itself, and only a path that arrived
- * within its timeout on a clean stream. Where a second sender, a corrupt link or an implausible
- * command caused the stop, the path may be the liar's, and holding the curvature is the action
- * that is safe whoever lies (docs/ecu.md). Knots already passed are dropped.
- * path_usable: a path with knots, applied within its stream's timeout, on a clean stream. */
+/* A path with knots, applied within its stream's timeout (3 cycles), on a clean stream. */
 static bool path_usable(const ecu_t *e)
 {
     const ecu_stream_t *s = &e->path_rx;
@@ -467,6 +462,11 @@ static bool path_usable(const ecu_t *e)
     return e->path.valid && fresh && (s->errors == 0u) && (s->conflicts == 0u);
 }
 
+/* On entering SAFE_STOP: whether the stop steers along the planner's last path, and from where.
+ * Only where the planner fell silent or asked for the stop itself, and only a path that arrived
+ * within its timeout on a clean stream. Where a second sender, a corrupt link or an implausible
+ * command caused the stop, the path may be the liar's, and holding the curvature is the action
+ * that is safe whoever lies (docs/ecu.md). Knots already passed are dropped. */
 static void latch_stop_path(ecu_t *e, uint8_t reason)
 {
     const bool planner_silent_or_stopping =
