@@ -221,16 +221,18 @@ def _cut_in_ahead(scn, ground_truth: Path) -> None:
 
 
 KILL_AFTER_ENGAGED_S = 2.0  # [s] of engaged driving before the planner is killed
-# follow_lead seeds: a straight road, and a curvy one where, holding its last curvature, the
-# ECU's stop left the lane by 6.3 m into a car overtaking there (2026-12-24, before PLANNER_PATH)
-SIGKILL_SEEDS = {"straight": SEED, "curve": SEED + 5}
+# Roads where the ECU's stop, holding its last curvature, left the lane (2026-12-24, before
+# PLANNER_PATH): follow_lead 4000000 by 9.5 m, 4000005 by 6.3 m into a car overtaking in the next
+# lane, curvy_road 4000000 by 6.6 m
+SIGKILL_CASES = {"follow_lead": ("follow_lead", SEED), "follow_lead_curve": ("follow_lead", SEED + 5),
+                 "curvy_road": ("curvy_road", SEED)}
 STOP_DRIFT_M = 0.5  # [m] how much further from the route lane's centre than at the kill the stop may go
 POSES_PER_WORLD_STEP = 5  # the world steps every 5th EGO_POSE (lock-step ticks), from pose 0
 
 
 @needs_stack
-@pytest.mark.parametrize("road", list(SIGKILL_SEEDS))
-def test_planner_sigkill_mid_run(road, bench, tmp_path):
+@pytest.mark.parametrize("case", list(SIGKILL_CASES))
+def test_planner_sigkill_mid_run(case, bench, tmp_path):
     """lap-vehicle SIGKILLed while driving: SAFE_STOP within 3 command periods (ECU clock, from the
     log), then a stop within the ECU's deceleration and jerk bounds, in its lane (the ECU steers
     along the planner's last PLANNER_PATH: at most 0.5 m further from the lane's centre than at the
@@ -243,7 +245,8 @@ def test_planner_sigkill_mid_run(road, bench, tmp_path):
     deadline misses before the kill (2026-12-20), and the kill moment moved from run to run."""
     from firmware_sim.rig.lockstep import TICK_US, LockstepMaster
 
-    scn, path = _scenario("follow_lead", tmp_path, seed=SIGKILL_SEEDS[road], duration_s=12)  # engage, 2 s, a ~4 s stop
+    kind, seed = SIGKILL_CASES[case]
+    scn, path = _scenario(kind, tmp_path, seed=seed, duration_s=12)  # engage, 2 s of driving, a ~4 s stop
     vehicle, world, ecu = rig.start_stack(bench, scn, path, tmp_path, MODEL, lockstep=True)
     master = LockstepMaster(bench, vehicle, ecu, world, limit_s=scn.duration * 30 + 120)
     try:
