@@ -52,7 +52,8 @@ _HUB_LISTENING = re.compile(r"lap-vcan: listening on 127\.0\.0\.1:(\d+)")
 _HUB_STOPPED = re.compile(r"lap-vcan: stopped; (\d+) frames in, (\d+) out, (\d+) dropped")
 _ECU_STOPPED = re.compile(r"lap-ecu: (?:stopped|bus lost), state (\w+) reason (\d+); rx ok (\d+), bad crc (\d+), "
                           r"repeated (\d+), wrong seq (\d+), bad len (\d+), unknown (\d+), conflicts (\d+), "
-                          r"timeouts (\d+); tx (\d+), dropped (\d+), errors (\d+); overruns (\d+), resumes (\d+)")
+                          r"timeouts (\d+); tx (\d+), dropped (\d+), errors (\d+); overruns (\d+), resumes (\d+), "
+                          r"path stops (\d+)")
 
 
 class BenchError(RuntimeError):
@@ -222,7 +223,7 @@ class Bench:
                 m = _ECU_STOPPED.search(child.log_path.read_text(errors="replace"))
                 if m:
                     keys = ("state", "reason", "rx_ok", "bad_crc", "repeated", "wrong_seq", "bad_len", "unknown",
-                            "conflicts", "timeouts", "tx", "tx_dropped", "tx_errors", "overruns", "resumes")
+                            "conflicts", "timeouts", "tx", "tx_dropped", "tx_errors", "overruns", "resumes", "path_stops")
                     self.counts.ecu = {k: (v if k == "state" else int(v)) for k, v in zip(keys, m.groups())}
 
     @staticmethod

@@ -37,7 +37,7 @@ class Config(ctypes.Structure):
 COUNTER_NAMES = ("rx_ok", "bad_crc", "repeated", "wrong_sequence", "bad_length", "unknown_id", "foreign_id",
                  "implausible", "conflict_events", "timeouts", "accel_clamps", "jerk_clamps", "curvature_clamps",
                  "curvature_rate_clamps", "lat_accel_clamps", "tx_frames", "tx_dropped", "tx_errors", "tx_overflow",
-                 "overruns", "cycles", "resumes")
+                 "overruns", "cycles", "resumes", "path_stops")
 
 
 class Counters(ctypes.Structure):

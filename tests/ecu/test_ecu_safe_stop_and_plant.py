@@ -105,6 +105,7 @@ def stop_after_silence(path: dict | None, speed: float = 13.0, path_stops_early_
 def test_safe_stop_after_the_planner_falls_silent_steers_to_its_last_paths_headings():
     ecu, start, s_path, trace = stop_after_silence(TURNING_PATH)
     assert start.reason == REASON["COMMAND_TIMEOUT"] and start.stop_follows_path == 1
+    assert ecu.counters().path_stops == 1  # in the exit line and on the rig: lap-ecu's "path stops"
     odo, heading, k = trace.T
     # The path's heading at each knot passed: 0.1 rad per 10 m segment from heading 0, reached
     # within the steering's rate limit and lag (the stop ends about 38 m on, before knot 4).
@@ -121,8 +122,8 @@ def test_safe_stop_after_the_planner_falls_silent_steers_to_its_last_paths_headi
 
 
 def test_safe_stop_without_a_path_holds_the_curvature():
-    _, start, _, trace = stop_after_silence(None)
-    assert start.stop_follows_path == 0 and np.all(trace[:, 2] == 0.0)
+    ecu, start, _, trace = stop_after_silence(None)
+    assert start.stop_follows_path == 0 and np.all(trace[:, 2] == 0.0) and ecu.counters().path_stops == 0
 
 
 def test_a_stale_or_empty_path_is_not_followed():

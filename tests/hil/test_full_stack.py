@@ -265,6 +265,7 @@ def test_planner_sigkill_mid_run(case, bench, tmp_path):
                      world_json=tmp_path / "world.json")
     log = r.log.on_ecu_clock()
     assert log.first_state("SAFE_STOP").reason == "COMMAND_TIMEOUT", log.ecu_timeline()
+    assert r.counts.ecu["path_stops"] == 1, r.counts.ecu  # the stop steered along PLANNER_PATH
     t_last = max(f.t for f in log.frames if f.name == "PLANNER_COMMAND")
     fault = log.first_vehicle_fault_after(t_last)
     periods = log.ecu_periods_between(t_last, fault.t)

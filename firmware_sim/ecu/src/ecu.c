@@ -485,6 +485,7 @@ static void latch_stop_path(ecu_t *e, uint8_t reason)
         e->stop_path.knots = n;
         e->stop_path.kappa_end = e->path.kappa_end;
         e->stop_path.valid = true;
+        sat_inc(&e->n.path_stops);
     }
 }
 

@@ -60,6 +60,7 @@ typedef struct {
     uint32_t overruns;        /* control periods skipped because the loop fell behind */
     uint32_t cycles;          /* control steps run */
     uint32_t resumes;         /* COMMAND_TIMEOUT safe stops that handed control back (RESUMED) */
+    uint32_t path_stops;      /* SAFE_STOPs that steered along the planner's last PLANNER_PATH */
 } ecu_counters_t;
 
 /* Read-only view for tests and the lock-step driver. */

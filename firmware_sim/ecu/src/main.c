@@ -253,10 +253,11 @@ int main(int argc, char **argv)
     ecu_get_snapshot(&g_ecu, &s);
     fprintf(stderr,
             "lap-ecu: %s, state %s reason %u; rx ok %u, bad crc %u, repeated %u, wrong seq %u, bad len %u, "
-            "unknown %u, conflicts %u, timeouts %u; tx %u, dropped %u, errors %u; overruns %u, resumes %u\n",
+            "unknown %u, conflicts %u, timeouts %u; tx %u, dropped %u, errors %u; overruns %u, resumes %u, "
+            "path stops %u\n",
             (rc == HAL_OK) ? "stopped" : "bus lost", state_name(s.state), (unsigned)s.reason, n.rx_ok, n.bad_crc,
             n.repeated, n.wrong_sequence, n.bad_length, n.unknown_id, n.conflict_events, n.timeouts, n.tx_frames,
-            n.tx_dropped, n.tx_errors, n.overruns, n.resumes);
+            n.tx_dropped, n.tx_errors, n.overruns, n.resumes, n.path_stops);
     backend->close();
     return (rc == HAL_OK) ? 0 : 1;
 }
