@@ -77,23 +77,25 @@ def fuzz_seeds() -> list[bytes]:
         return struct.pack("<HBB", frame_id, 0, len(data)) + data.ljust(8, b"\0") + bytes([advance_ms])
 
     drive = {"ENGAGE_REQUEST": 1, "MODE": 1, "TARGET_ACCEL": 1.0, "TARGET_CURVATURE": 0.01}
-    engage = b"\x00"
-    for i in range(12):
-        if i % 5 == 0:
-            engage += record(hb_id, encode("PLANNER_STATUS", {"STATE": 2}, i // 5), 0)
-        engage += record(cmd_id, encode("PLANNER_COMMAND", drive, i), 20)
+    path_id = db().get_message_by_name("PLANNER_PATH").frame_id
+
+    def engaged(path: dict | None = None) -> bytes:
+        """240 ms of commands with heartbeats (and `path` with each heartbeat): the ECU engages."""
+        out = b"\x00"
+        for i in range(12):
+            if i % 5 == 0:
+                out += record(hb_id, encode("PLANNER_STATUS", {"STATE": 2}, i // 5), 0)
+                if path is not None:
+                    out += record(path_id, encode("PLANNER_PATH", path, i // 5), 0)
+            out += record(cmd_id, encode("PLANNER_COMMAND", drive, i), 20)
+        return out
+
+    engage = engaged()
     spoof = engage + b"".join(record(cmd_id, encode("PLANNER_COMMAND", drive, c), 10) for c in (3, 9, 4, 10, 5))
     # engaged with a path, then the planner dead: the safe stop steers along the path (4 s of
     # unknown-ID records only advance the clock)
-    path_id = db().get_message_by_name("PLANNER_PATH").frame_id
     turning = {"KNOT_SPACING": 10.0, **{f"CURVATURE_{i}": 0.01 for i in range(1, 5)}}
-    path_stop = b"\x00"
-    for i in range(12):
-        if i % 5 == 0:
-            path_stop += record(hb_id, encode("PLANNER_STATUS", {"STATE": 2}, i // 5), 0)
-            path_stop += record(path_id, encode("PLANNER_PATH", turning, i // 5), 0)
-        path_stop += record(cmd_id, encode("PLANNER_COMMAND", drive, i), 20)
-    path_stop += b"".join(record(0x7FF, b"", 100) for _ in range(40))
+    path_stop = engaged(turning) + b"".join(record(0x7FF, b"", 100) for _ in range(40))
     text = b"\x01< hi >< ok >< frame 100 1700000000.000001 " + encode("PLANNER_COMMAND", drive, 1).hex().encode() \
         + b" >< frame 12345678 1.5 >< frame 7FF 0.0 00 >"
     return [engage, spoof, path_stop, text, b"\x00" + b"\xff" * 64]

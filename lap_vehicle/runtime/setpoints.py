@@ -3,8 +3,8 @@
 The planning loop hands over a `SmoothedTrajectory` (and the status to report); this stream
 samples it at the current time every 20 ms and sends PLANNER_COMMAND, and every 100 ms
 PLANNER_STATUS and PLANNER_PATH (the trajectory's curvature ahead, which the ECU's safe stop
-follows if this process dies: `fallback_path`). It runs on its own thread and its own deadlines, so a slow plan never delays a
-setpoint. Counter and CRC come from the Encoder, i.e. from this loop: if the stream stalls, the
+follows if this process dies: `fallback_path`). It runs on its own thread and its own deadlines,
+so a slow plan never delays a setpoint. Counter and CRC come from the Encoder, i.e. from this loop: if the stream stalls, the
 ECU sees a frozen counter and a timeout, never resent stale data.
 
 Its own guard: a trajectory older than `max_plan_age_s` is replaced by a jerk-limited safe stop
@@ -51,10 +51,9 @@ def fallback_path(trajectory: SmoothedTrajectory | None, now: float) -> dict:
     spacing = math.ceil(stop_m / PATH_KNOTS / PATH_SPACING_STEP_M) * PATH_SPACING_STEP_M
     spacing = min(max(spacing, PATH_SPACING_STEP_M), PATH_SPACING_MAX_M)
     knots = s_now + spacing * np.arange(0, PATH_KNOTS + 1)
-    heading = np.interp(knots, trajectory.s, np.unwrap(trajectory.heading))
+    heading = np.interp(knots, trajectory.s, trajectory.heading)  # integrated along s: no wraps
     kappa = np.diff(heading) / spacing
     return {"KNOT_SPACING": spacing, **{f"CURVATURE_{i + 1}": float(k) for i, k in enumerate(kappa)}}
-
 
 
 @dataclass(frozen=True)

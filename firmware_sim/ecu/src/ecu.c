@@ -466,25 +466,15 @@ static bool path_usable(const ecu_t *e)
  * Only where the planner fell silent or asked for the stop itself, and only a path that arrived
  * within its timeout on a clean stream. Where a second sender, a corrupt link or an implausible
  * command caused the stop, the path may be the liar's, and holding the curvature is the action
- * that is safe whoever lies (docs/ecu.md). Knots already passed are dropped. */
+ * that is safe whoever lies (docs/ecu.md). Knots already passed need no dropping: the stop aims
+ * only at knots ahead of it (stop_path_curvature). */
 static void latch_stop_path(ecu_t *e, uint8_t reason)
 {
     const bool planner_silent_or_stopping =
         (reason == REASON_TIMEOUT) || (reason == REASON_HEARTBEAT) || (reason == REASON_PLANNER_STOP);
     e->stop_path.valid = false;
-    e->stop_path.knots = 0u;
     if (planner_silent_or_stopping && path_usable(e)) {
-        uint8_t n = 0u;
-        for (uint32_t i = 0u; i < e->path.knots; i++) {
-            if (e->path.s[i] > e->odometer) {
-                e->stop_path.s[n] = e->path.s[i];
-                e->stop_path.heading[n] = e->path.heading[i];
-                n++;
-            }
-        }
-        e->stop_path.knots = n;
-        e->stop_path.kappa_end = e->path.kappa_end;
-        e->stop_path.valid = true;
+        e->stop_path = e->path;
         sat_inc(&e->n.path_stops);
     }
 }
