@@ -63,7 +63,7 @@ def run(args) -> dict:
     for _ in range(args.repeats):
         for (proposals, agents, drivable, ego_xy, heading, speed, accel), kwargs in recorded:
             t = time.perf_counter()
-            select_proposal(proposals, agents, drivable, ego_xy, heading)
+            select_proposal(proposals, agents, drivable, ego_xy, heading, static_objects=kwargs.get("static_objects", ()))
             select_s.append(time.perf_counter() - t)
             t = time.perf_counter()
             choice = refine(proposals, agents, drivable, ego_xy, heading, speed, accel, **kwargs)

@@ -124,7 +124,8 @@ class ArtifactPlanner:
             self._last_refined = choice
             chosen = ego_to_map(choice.trajectory, obs.ego_x, obs.ego_y, obs.ego_hd)
             return Plan(trajectory=chosen, proposals=in_map, info={"refine": choice.describe()})
-        choice = select_proposal(ego_plans, snapshot.agents, self.drivable(obs), (obs.ego_x, obs.ego_y), obs.ego_hd)
+        choice = select_proposal(ego_plans, snapshot.agents, self.drivable(obs), (obs.ego_x, obs.ego_y), obs.ego_hd,
+                                  static_objects=snapshot.static_objects)
         return Plan(trajectory=in_map[choice.index], proposals=in_map,
                     info={"choice": choice.index, "scores": choice.scores.tolist()})
 

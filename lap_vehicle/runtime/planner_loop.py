@@ -255,7 +255,7 @@ class PlanningLoop:
         t = self.clock.now()
         stop_lines = standing(self.route.signal_stops(signals, (ego.x, ego.y), ego.heading, vehicle.speed))
         choice = select_proposal(proposals, [*snapshot.agents, *stop_lines], self.drivable, (ego.x, ego.y),
-                                 ego.heading)
+                                 ego.heading, static_objects=snapshot.static_objects)
         self._pick_s = self.clock.now() - t
         return proposals[choice.index, :, :2], False
 

@@ -31,7 +31,7 @@ from typing import Mapping
 import numpy as np
 
 from .selection import (DT, EGO_LENGTH, EGO_WIDTH, DrivableIndex, _to_ego, agent_checks, comfortable, ego_to_map,
-                        finite_positions, forecasts, least_bad, path_segments)
+                        finite_positions, forecasts, least_bad, path_segments, standing, within_reach)
 from ..features.snapshot import AGENT_VEHICLE, LIGHT_RED, LIGHT_YELLOW, AgentHistory, StaticObject
 
 SCORE_HORIZON_S = 4.0  # [s] scored, as PDM-Closed
@@ -427,32 +427,6 @@ def held_headings(seg: np.ndarray, heading: np.ndarray) -> np.ndarray:
     last_moving = np.maximum.accumulate(np.where(moving, steps, -1), axis=1)  # [K, T] -1: none yet
     held = np.take_along_axis(heading, np.maximum(last_moving, 0), axis=1)
     return np.where(last_moving >= 0, held, 0.0)
-
-
-def standing(static_objects: list[StaticObject]) -> list[AgentHistory]:
-    """Static objects (cones, parked cars) as agents that do not move, for the collision checks."""
-    return [AgentHistory(id=-1 - i, kind=AGENT_VEHICLE, length=o.length, width=o.width,
-                         xy=np.array([[o.x, o.y]]), heading=np.array([o.heading]),
-                         velocity=np.zeros((1, 2)), valid=np.ones(1, bool))
-            for i, o in enumerate(static_objects)]
-
-
-def within_reach(agents: list[AgentHistory], ego_xy, reach: float, horizon_s: float) -> list[AgentHistory]:
-    """The agents whose constant-velocity forecast comes within `reach` [m] of the ego's current
-    position within `horizon_s`: no candidate can touch the others in that time."""
-    valid = [agent for agent in agents if agent.valid[-1]]
-    if not valid:
-        return []
-    offset = np.array([agent.xy[-1] for agent in valid], float) - np.asarray(ego_xy, float)  # [A, 2]
-    velocity = np.array([agent.velocity[-1] for agent in valid], float)
-    # closest approach of offset + t * velocity to the origin, t in [0, horizon]
-    speed2 = velocity[:, 0] ** 2 + velocity[:, 1] ** 2
-    along = -(offset[:, 0] * velocity[:, 0] + offset[:, 1] * velocity[:, 1])
-    t = np.where(speed2 < 1e-9, 0.0, np.clip(along / np.maximum(speed2, 1e-9), 0.0, horizon_s))
-    closest = offset + t[:, None] * velocity
-    size = 0.5 * np.hypot([agent.length for agent in valid], [agent.width for agent in valid])
-    inside = np.sqrt(closest[:, 0] ** 2 + closest[:, 1] ** 2) - size <= reach
-    return [agent for agent, keep in zip(valid, inside) if keep]
 
 
 def closes_in(xy, heading, speed, predicted: list[tuple], ego_heading: float) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 score = collision x drivable x (5 progress + 5 ttc + 2 comfort) / 12, all in the ego frame:
 - collision (multiplier): ego footprint (three discs) against each agent predicted at constant
-  velocity, over the first `collision_horizon_s`;
+  velocity, and against each of the map's static objects as its box, over the first
+  `collision_horizon_s`;
 - drivable (multiplier): every point within the half lane width + 0.3 m of some lane centreline;
 - progress (weight 5): arc length, relative to the longest proposal;
 - ttc (weight 5): no agent within 0.95 s at constant velocity along the plan;
@@ -22,7 +23,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
-from ..features.snapshot import AgentHistory, LanePolyline
+from ..features.snapshot import AGENT_VEHICLE, AgentHistory, LanePolyline, StaticObject
 
 DT = 0.1  # [s] plan step
 EGO_LENGTH, EGO_WIDTH = 4.6, 1.9  # [m]
@@ -196,13 +197,23 @@ class DrivableIndex:
 
 
 def select_proposal(proposals: np.ndarray, agents: list[AgentHistory], drivable: DrivableIndex | None,
-                    ego_xy, ego_heading: float, collision_horizon_s: float = 4.0) -> SelectionResult:
-    """`proposals`: [K, T, >=2] ego-frame positions at 10 Hz (first step 0.1 s ahead)."""
+                    ego_xy, ego_heading: float, collision_horizon_s: float = 4.0,
+                    static_objects: list[StaticObject] = ()) -> SelectionResult:
+    """`proposals`: [K, T, >=2] ego-frame positions at 10 Hz (first step 0.1 s ahead);
+    `static_objects` (cones, parked cars: the map's) are obstacles as their own boxes, as in the
+    refinement; those no proposal can reach within the horizon are left out before any check."""
     xy, finite = finite_positions(proposals)
     k, steps, _ = xy.shape
     seg, heading = path_segments(xy)
     collision, first_hit, ttc_bad = agent_checks(xy, seg, heading, agents, ego_xy, ego_heading,
                                                  collision_horizon_s)
+    horizon = min(steps, int(round(collision_horizon_s / DT)))
+    reach = float(np.linalg.norm(seg[:, :horizon], axis=-1).sum(axis=1).max(initial=0.0)) + 15.0  # [m]
+    obstacles = within_reach(standing(static_objects), ego_xy, reach, collision_horizon_s)
+    if obstacles:
+        hit, first_static, ttc_static = agent_checks(xy, seg, heading, obstacles, ego_xy, ego_heading,
+                                                     collision_horizon_s, boxes=True)
+        collision, first_hit, ttc_bad = collision | hit, np.minimum(first_hit, first_static), ttc_bad | ttc_static
     offroad = np.zeros(k, dtype=bool)
     worst_outside = np.zeros(k)  # [m] furthest point outside the lanes
     if drivable is not None and not drivable.empty:
@@ -263,6 +274,32 @@ def forecasts(agents: list[AgentHistory], ego_xy, ego_heading: float, times: np.
     """(agent, future [T, 2], velocity [2], direction [T, 2] or None) per valid agent (`forecast`):
     computed once per cycle and shared by every check that needs them."""
     return [(agent, *forecast(agent, ego_xy, ego_heading, times, lanes)) for agent in agents if agent.valid[-1]]
+
+
+def standing(static_objects: list[StaticObject]) -> list[AgentHistory]:
+    """Static objects (cones, parked cars) as agents that do not move, for the collision checks."""
+    return [AgentHistory(id=-1 - i, kind=AGENT_VEHICLE, length=o.length, width=o.width,
+                         xy=np.array([[o.x, o.y]]), heading=np.array([o.heading]),
+                         velocity=np.zeros((1, 2)), valid=np.ones(1, bool))
+            for i, o in enumerate(static_objects)]
+
+
+def within_reach(agents: list[AgentHistory], ego_xy, reach: float, horizon_s: float) -> list[AgentHistory]:
+    """The agents whose constant-velocity forecast comes within `reach` [m] of the ego's current
+    position within `horizon_s`: no candidate can touch the others in that time."""
+    valid = [agent for agent in agents if agent.valid[-1]]
+    if not valid:
+        return []
+    offset = np.array([agent.xy[-1] for agent in valid], float) - np.asarray(ego_xy, float)  # [A, 2]
+    velocity = np.array([agent.velocity[-1] for agent in valid], float)
+    # closest approach of offset + t * velocity to the origin, t in [0, horizon]
+    speed2 = velocity[:, 0] ** 2 + velocity[:, 1] ** 2
+    along = -(offset[:, 0] * velocity[:, 0] + offset[:, 1] * velocity[:, 1])
+    t = np.where(speed2 < 1e-9, 0.0, np.clip(along / np.maximum(speed2, 1e-9), 0.0, horizon_s))
+    closest = offset + t[:, None] * velocity
+    size = 0.5 * np.hypot([agent.length for agent in valid], [agent.width for agent in valid])
+    inside = np.sqrt(closest[:, 0] ** 2 + closest[:, 1] ** 2) - size <= reach
+    return [agent for agent, keep in zip(valid, inside) if keep]
 
 
 def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_heading: float,

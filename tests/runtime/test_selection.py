@@ -1,7 +1,7 @@
 """Proposal selection: collisions and leaving the road are vetoed, progress wins otherwise."""
 import numpy as np
 
-from lap_vehicle.features.snapshot import AgentHistory, LanePolyline
+from lap_vehicle.features.snapshot import AgentHistory, LanePolyline, StaticObject
 from lap_vehicle.runtime.selection import DrivableIndex, select_proposal
 
 T = 0.1 * np.arange(1, 81)
@@ -32,6 +32,26 @@ def test_proposal_into_a_stopped_car_is_vetoed():
     result = select_proposal(np.stack([cruise, braking]), [_stopped_car(28.0)], DrivableIndex([_lane()]),
                              (0.0, 0.0), 0.0)
     assert result.collision.tolist() == [True, False] and result.index == 1
+
+
+def test_a_static_object_vetoes_the_proposal_that_hits_it():
+    """The map's static objects (a cone, a parked car) are obstacles for the pick as their own
+    boxes, as for the refinement: without them the pick drove into a parked car it had no
+    track of (pass_static_obstacle, smoke 4000007, at-fault collision). A cone beside the lane
+    (y = 3 m) stops nothing, and objects far behind are left out of the checks."""
+    cruise = np.stack([10 * T, 0 * T], -1)
+    stop_at = 20.0  # [m] braking to stand 8 m behind the cone at 28 m
+    braking = np.stack([np.minimum(10 * T - 2.5 * T ** 2, stop_at) * (T < 2) + stop_at * (T >= 2), 0 * T], -1)
+    cone = StaticObject(x=28.0, y=0.0, heading=0.0, length=1.0, width=1.0)
+    beside = StaticObject(x=28.0, y=3.0, heading=0.0, length=1.0, width=1.0)
+    behind = StaticObject(x=-200.0, y=0.0, heading=0.0, length=4.5, width=1.9)
+    plans = np.stack([cruise, braking])
+    unaware = select_proposal(plans, [], DrivableIndex([_lane()]), (0.0, 0.0), 0.0)
+    assert unaware.collision.tolist() == [False, False] and unaware.index == 0
+    result = select_proposal(plans, [], DrivableIndex([_lane()]), (0.0, 0.0), 0.0, static_objects=[cone, behind])
+    assert result.collision.tolist() == [True, False] and result.index == 1
+    result = select_proposal(plans, [], DrivableIndex([_lane()]), (0.0, 0.0), 0.0, static_objects=[beside])
+    assert result.collision.tolist() == [False, False] and result.index == 0
 
 
 def test_map_frame_transform_of_the_ego():
