@@ -164,6 +164,7 @@ def _components(config: dict, clock, bus, plan, map_context):
                    refine_reserve_margin=loop_cfg["refine_reserve_margin"],
                    refine_probe=loop_cfg["refine_probe"],
                    refine_stage_guard=loop_cfg["refine_stage_guard"], pick_reserve_s=loop_cfg["pick_reserve_ms"] / 1e3,
+                   refine_lite=loop_cfg["refine_lite"], refine_lite_reserve_s=loop_cfg["refine_lite_reserve_ms"] / 1e3,
                    stitch=loop_cfg["stitch"]),
         tracker=MultiObjectTracker(TrackerConfig(**tracker_cfg)),
         smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])),
@@ -200,7 +201,11 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
                        "pick_reserve_ms": round(loop.pick_reserve() * 1e3, 2),
                        "stage_cost_max_ms": {name: round(max(costs) * 1e3, 2) if costs else None
                                              for name, costs in loop.stage_costs.items()},
-                       "cost_max_ms": round(max(loop.refine_costs) * 1e3, 2) if loop.refine_costs else None},
+                       "cost_max_ms": round(max(loop.refine_costs) * 1e3, 2) if loop.refine_costs else None,
+                       "lite": {"enabled": loop.config.refine_lite, "refined_cycles": loop.lite_refined,
+                                "abandoned": loop.lite_abandoned,
+                                "reserve_ms": round(loop.lite_reserve() * 1e3, 2),
+                                "cost_max_ms": round(max(loop.lite_costs) * 1e3, 2) if loop.lite_costs else None}},
             "signals": {"cycles_with_states": loop.signal_cycles, "lanes_now": inputs.signal_states()},
             "stitch": {"enabled": loop.config.stitch, "stitched_plans": loop.stitched,
                        "from_measured_state": loop.stitch_fallbacks}, **more}

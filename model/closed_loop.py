@@ -38,6 +38,9 @@ from lap_vehicle.runtime.selection import DrivableIndex, select_proposal
 ARTIFACT_DIR = Path(__file__).resolve().parent / "artifacts"
 PLAN_DT = 0.1  # [s] waypoint spacing of every artifact
 REFINE_SUFFIX = "-refine"  # lap-refine, dp-refine, lap-o1s1-refine: the artifact's plans, refined
+# lap-refine-lite: the best proposal picked, then refined alone without the lane path: what the
+# runtime does in a cycle too late for the whole refinement (LoopConfig.refine_lite)
+LITE_SUFFIX = "-refine-lite"
 
 
 def artifact_dir() -> Path:
@@ -79,8 +82,10 @@ def ego_to_map(xy_heading: np.ndarray, ego_x: float, ego_y: float, ego_heading: 
 class ArtifactPlanner:
     """A fresh one per run (`planners.make`): it keeps the scenario's drivable index."""
 
-    def __init__(self, path: str | Path, seed: int = 0, threads: int | None = 1, refined: bool = False):
+    def __init__(self, path: str | Path, seed: int = 0, threads: int | None = 1, refined: bool = False,
+                 lite: bool = False):
         self.refined = refined  # the paper's "w/ refine." row: lap_vehicle/runtime/refine.py
+        self.lite = lite  # with `refined`: only the picked proposal, no lane path (LITE_SUFFIX)
         self._last_refined = None
         if threads:
             torch.set_num_threads(threads)  # the runtime's default; evaluation jobs run side by side
@@ -117,10 +122,15 @@ class ArtifactPlanner:
         in_map = [ego_to_map(p, obs.ego_x, obs.ego_y, obs.ego_hd) for p in poses]
         if self.refined:
             drivable = self.drivable(obs)
-            choice = refine(ego_plans, snapshot.agents, drivable, (obs.ego_x, obs.ego_y), obs.ego_hd,
+            candidates = ego_plans
+            if self.lite:
+                picked = select_proposal(ego_plans, snapshot.agents, drivable, (obs.ego_x, obs.ego_y), obs.ego_hd,
+                                         static_objects=snapshot.static_objects).index
+                candidates = ego_plans[picked:picked + 1]
+            choice = refine(candidates, snapshot.agents, drivable, (obs.ego_x, obs.ego_y), obs.ego_hd,
                             obs.ego_v, obs.ego_a, previous=self._last_refined,
                             static_objects=snapshot.static_objects, route=self._route,
-                            signals=lane_signals(snapshot.lanes))
+                            signals=lane_signals(snapshot.lanes), lane_path=not self.lite)
             self._last_refined = choice
             chosen = ego_to_map(choice.trajectory, obs.ego_x, obs.ego_y, obs.ego_hd)
             return Plan(trajectory=chosen, proposals=in_map, info={"refine": choice.describe()})
@@ -131,18 +141,23 @@ class ArtifactPlanner:
 
 
 def artifact_name(name: str) -> str:
-    """The artifact planner a name plans with: `lap-refine` plans with `lap`."""
-    return name[: -len(REFINE_SUFFIX)] if name.endswith(REFINE_SUFFIX) else name
+    """The artifact planner a name plans with: `lap-refine` and `lap-refine-lite` plan with `lap`."""
+    for suffix in (LITE_SUFFIX, REFINE_SUFFIX):
+        if name.endswith(suffix):
+            return name[: -len(suffix)]
+    return name
 
 
 def factory(name: str):
-    """Zero-argument factory for `firmware_sim.world.planners.register`; `<name>-refine` refines."""
-    refined = name.endswith(REFINE_SUFFIX)
+    """Zero-argument factory for `firmware_sim.world.planners.register`; `<name>-refine` refines,
+    `<name>-refine-lite` refines the picked proposal alone."""
+    lite = name.endswith(LITE_SUFFIX)
+    refined = lite or name.endswith(REFINE_SUFFIX)
     artifact = artifact_name(name)
 
     def make() -> ArtifactPlanner:
         # lap-sim eval --noise-seed
-        return ArtifactPlanner(resolve(artifact), seed=planners.noise_seed(), refined=refined)
+        return ArtifactPlanner(resolve(artifact), seed=planners.noise_seed(), refined=refined, lite=lite)
 
     make.__doc__ = f"closed-loop planner from the {name} artifact"
     return make

@@ -112,3 +112,4 @@ register("idm", _idm)
 for _name in ("lap", "lap-o1s1", "lap-o1s2", "lap-o1s3", "lap-o2s2", "dp"):
     register(_name, _artifact(_name))
     register(_name + "-refine", _artifact(_name + "-refine"))
+    register(_name + "-refine-lite", _artifact(_name + "-refine-lite"))  # the runtime's late cycles

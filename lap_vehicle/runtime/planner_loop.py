@@ -46,6 +46,8 @@ _STALE_FAULT = {"VEHICLE_STATE": FAULT_STALE_VEHICLE_STATE, "EGO_POSE": FAULT_ST
 ECU_STANDBY, ECU_ENGAGED, ECU_SAFE_STOP = 1, 2, 3
 ECU_REASON_COMMAND_TIMEOUT = 2  # ECU_STATUS.REASON value table
 PLAN_DT = 0.1  # [s] the model's waypoint spacing
+# How a cycle's plan was chosen (PlanningLoop._choose).
+CHOSE_REFINED, CHOSE_LITE, CHOSE_PICKED = "refined", "lite", "picked"
 
 # features → [K, T, >=2] ego-frame future ego positions (x, y, ...), first row 0.1 s ahead.
 PlanFn = Callable[[dict], np.ndarray]
@@ -101,6 +103,19 @@ class LoopConfig:
     # [s] what falling back costs, picking a proposal and smoothing it, until 3 cycles that picked
     # were timed; then refine_reserve_margin x the longest of the last refine_cost_window.
     pick_reserve_s: float = 0.012
+    # Light refinement: a cycle too late for the whole refinement (the start gate or the stage
+    # guard) picks the best proposal, and then refines that one only (as drawn and kept on the
+    # road, with its speed and braking profiles, no lane path: 9.5 against 17.9 ms p50 for the
+    # whole, smoke cycles, 2026-12-24) while this much of the budget is left, or once
+    # refine_cost_samples were timed refine_reserve_margin x the longest light refinement +
+    # smoothing of the last refine_cost_window; its stages are guarded as the whole's, with only
+    # the smoothing after them (the pick to fall back on is made). Why: on a host whose inference
+    # ran at 28 ms, crowded_low_speed skipped refinement in 38 of its 86 cycles and the picks
+    # drove into three parked cars (./run.sh, 2026-12-24): a pick has neither a brake nor a path
+    # back onto the road to offer, the light refinement has both. Its reserve learns only from
+    # light refinements that ran; one stuck above what a cycle leaves means picking, as without it.
+    refine_lite: bool = True
+    refine_lite_reserve_s: float = 0.025
     # Trajectory stitching: a plan starts from the previous plan's commanded acceleration and
     # curvature at the cycle start, not from the measured ones, which lag the command by the
     # actuators' delay and time constant (0.24 s longitudinal, 0.13 s steering on the rig). From
@@ -167,8 +182,15 @@ class PlanningLoop:
         self.pick_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] pick + smoothing
         self.smooth_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] a refined plan's smoothing
         self.refine_abandoned = 0  # refinements stopped by the stage guard; those cycles picked
+        self.lite_refined = 0  # cycles whose plan is the light refinement's (LoopConfig.refine_lite)
+        self.lite_abandoned = 0  # light refinements stopped by the stage guard; those cycles picked
+        self.lite_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] light refine + smoothing
+        self.lite_stage_costs: dict[str, deque] = {name: deque(maxlen=self.config.refine_cost_window)
+                                                   for name in REFINE_STAGES}
         self._pick_s = 0.0  # [s] this cycle's pick, when it picked
+        self._lite_s = 0.0  # [s] this cycle's light refinement, when it ran
         self._cycle_refine: dict[str, float] = {}  # [s] this cycle's refinement stages, for its record
+        self._cycle_lite: dict[str, float] = {}  # [s] this cycle's light refinement stages
         self.signal_cycles = 0  # cycles that had at least one fresh SIGNAL_STATE
         self.stitched = 0  # plans started from the commanded state (config.stitch)
         self.stitch_fallbacks = 0  # plans started from the measured state: it was too far from the command
@@ -229,71 +251,98 @@ class PlanningLoop:
                              static_objects=self.map.static_objects)
 
     def _choose(self, proposals: np.ndarray, snapshot: SceneSnapshot, vehicle: VehicleNow,
-                cycle_start: float) -> tuple[np.ndarray, bool]:
-        """([T, 2] the plan to smooth, whether it was refined): the best proposal, or with `refine`
-        its best refined variant when the cycle still has `refine_reserve()` of its budget left."""
+                cycle_start: float) -> tuple[np.ndarray, str]:
+        """([T, 2] the plan to smooth, how it was chosen: CHOSE_REFINED, CHOSE_LITE or
+        CHOSE_PICKED). With `refine`: its best refined variant when the cycle still has
+        `refine_reserve()` of its budget left; later, the best proposal picked and, with
+        `refine_lite` while `lite_reserve()` is left, that proposal refined alone."""
         ego = snapshot.ego
         in_time = self.clock.now() - cycle_start <= self.config.budget_s - self.refine_reserve()
         # A signal that went dark holds the ego like a yellow: it stops where it comfortably can.
         signals = {**{lane_id: LIGHT_YELLOW for lane_id in self.inputs.dark_signals()}, **lane_signals(snapshot.lanes)}
-        stages_now = functools.partial(refine_stages, proposals, snapshot.agents, self.drivable, (ego.x, ego.y),
-                                       ego.heading, vehicle.speed, vehicle.accel, previous=self.last_refined,
-                                       static_objects=snapshot.static_objects, route=self.route, signals=signals)
+
+        def stages_now(candidate_proposals=proposals, lane_path=True):
+            return refine_stages(candidate_proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading,
+                                 vehicle.speed, vehicle.accel, previous=self.last_refined,
+                                 static_objects=snapshot.static_objects, route=self.route, signals=signals,
+                                 lane_path=lane_path)
+
         cfg = self.config
         if cfg.refine and in_time:
             choice = self._run_stages(stages_now(), cycle_start if cfg.refine_stage_guard else None,
                                       self._cycle_refine)
             if choice is not None:
                 self.last_refined = choice
-                return choice.candidates[choice.index], True
+                return choice.candidates[choice.index], CHOSE_REFINED
             self.refine_abandoned += 1
         elif cfg.refine:
             self.refine_skipped += 1
         if cfg.refine and cfg.refine_probe and cfg.refine_reserve_adaptive:
             self._probe = stages_now  # it was skipped or stopped: time it once the plan is out
-        # Only picking: a red's stop line still stands in the way, as a car would.
+        # Picking: a red's stop line still stands in the way, as a car would.
         t = self.clock.now()
         stop_lines = standing(self.route.signal_stops(signals, (ego.x, ego.y), ego.heading, vehicle.speed))
         choice = select_proposal(proposals, [*snapshot.agents, *stop_lines], self.drivable, (ego.x, ego.y),
                                  ego.heading, static_objects=snapshot.static_objects)
         self._pick_s = self.clock.now() - t
-        return proposals[choice.index, :, :2], False
+        if cfg.refine and cfg.refine_lite \
+                and self.clock.now() - cycle_start <= cfg.budget_s - self.lite_reserve():
+            t = self.clock.now()
+            lite = self._run_stages(stages_now(proposals[choice.index:choice.index + 1], lane_path=False),
+                                    cycle_start if cfg.refine_stage_guard else None, self._cycle_lite, lite=True)
+            self._lite_s = self.clock.now() - t
+            if lite is not None:
+                self.lite_refined += 1
+                self.last_refined = lite
+                return lite.candidates[lite.index], CHOSE_LITE
+            self.lite_abandoned += 1
+        return proposals[choice.index, :, :2], CHOSE_PICKED
 
-    def _run_stages(self, stages, cycle_start: float | None, spent: dict | None = None) -> RefinedChoice | None:
+    def _run_stages(self, stages, cycle_start: float | None, spent: dict | None = None,
+                    lite: bool = False) -> RefinedChoice | None:
         """Run a refinement (refine_stages) stage by stage, recording each stage's cost (also into
-        `spent`, by stage name, when given). With `cycle_start`, stop before a stage that may not
-        leave the budget's pick reserve (the stage guard) and return None."""
+        `spent`, by stage name, when given; a `lite` one's apart). With `cycle_start`, stop before
+        a stage that may not leave the budget what must follow it (the stage guard) and return None."""
         clock = self.clock
         spent = {} if spent is None else spent
+        costs = self.lite_stage_costs if lite else self.stage_costs
         try:
             stage = next(stages)
             while True:
-                if cycle_start is not None and not self._stage_fits(stage, cycle_start):
+                if cycle_start is not None and not self._stage_fits(stage, cycle_start, lite):
                     return None
                 t = clock.now()
                 try:
                     following = next(stages)
                 except StopIteration as done:
                     spent[stage] = clock.now() - t
-                    self.stage_costs[stage].append(spent[stage])
+                    costs[stage].append(spent[stage])
                     return done.value
                 spent[stage] = clock.now() - t
-                self.stage_costs[stage].append(spent[stage])
+                costs[stage].append(spent[stage])
                 stage = following
         finally:
             stages.close()
 
-    def _stage_fits(self, stage: str, cycle_start: float) -> bool:
+    def _stage_fits(self, stage: str, cycle_start: float, lite: bool = False) -> bool:
         """Whether `stage` (margin x its longest recorded cost) still fits the budget with what
-        must follow it: a fall-back pick, or after the last stage the plan's smoothing. A stage
-        with fewer than refine_cost_samples costs on record passes: the start gate's fixed
-        reserve covers the first refinements."""
-        cfg, costs = self.config, self.stage_costs[stage]
+        must follow it: a fall-back pick, or after the last stage (and after every stage of a
+        `lite` one, whose pick is made) the plan's smoothing. A stage with fewer than
+        refine_cost_samples costs on record passes: the start gate's fixed reserve covers the
+        first refinements."""
+        cfg, costs = self.config, (self.lite_stage_costs if lite else self.stage_costs)[stage]
         if len(costs) < cfg.refine_cost_samples:
             return True
-        after = self._learned(self.smooth_costs, self.pick_reserve()) if stage == REFINE_STAGES[-1] \
+        after = self._learned(self.smooth_costs, self.pick_reserve()) if lite or stage == REFINE_STAGES[-1] \
             else self.pick_reserve()
         return self.clock.now() - cycle_start + cfg.refine_reserve_margin * max(costs) + after <= cfg.budget_s
+
+    def lite_reserve(self) -> float:
+        """[s] the budget that must be left for the light refinement to start (LoopConfig.refine_lite)."""
+        cfg = self.config
+        if not cfg.refine_reserve_adaptive:
+            return cfg.refine_lite_reserve_s
+        return self._learned(self.lite_costs, cfg.refine_lite_reserve_s)
 
     def pick_reserve(self) -> float:
         """[s] the budget a cycle keeps to pick a proposal and smooth it (LoopConfig.pick_reserve_s)."""
@@ -380,7 +429,7 @@ class PlanningLoop:
         clock = self.clock
         start = clock.now()
         self._cycle_cpu_start = self.cpu_clock()
-        self._cycle_refine = {}
+        self._cycle_refine, self._cycle_lite = {}, {}
         stages: dict[str, float] = {}
         ages = [self.inputs.age(name) for name in REQUIRED_INPUTS]
         stages["input_age"] = max(a for a in ages) if all(math.isfinite(a) for a in ages) else float("nan")
@@ -419,20 +468,24 @@ class PlanningLoop:
         if valid_output:
             t = clock.now()
             plan_start = self._plan_start(start, vehicle)
-            chosen, refined = self._choose(proposals, snapshot, plan_start, start)
+            chosen, chosen_how = self._choose(proposals, snapshot, plan_start, start)
             stages["selection"] = clock.now() - t
-            # The refinement's share of the selection, stage by stage (a miss's record says which
+            # The refinements' share of the selection, stage by stage (a miss's record says which
             # stage ran long; a stage the guard stopped before is absent).
             stages.update({f"refine_{name}": cost for name, cost in self._cycle_refine.items()})
+            stages.update({f"lite_{name}": cost for name, cost in self._cycle_lite.items()})
             t = clock.now()
             plan = np.concatenate([np.zeros((1, 2)), chosen], axis=0)
             status, smoothed = self.smoother.smooth(plan, PLAN_DT, plan_start)
             stages["smoothing"] = clock.now() - t
-            if refined:  # what the reserve must cover: refinement and smoothing
+            if chosen_how == CHOSE_REFINED:  # what the reserve must cover: refinement and smoothing
                 self.refine_costs.append(stages["selection"] + stages["smoothing"])
                 self.smooth_costs.append(stages["smoothing"])
-            else:  # what the pick reserve must cover
+            else:  # what the pick reserve must cover, and the light refinement's
                 self.pick_costs.append(self._pick_s + stages["smoothing"])
+                if chosen_how == CHOSE_LITE:
+                    self.lite_costs.append(self._lite_s + stages["smoothing"])
+                    self.smooth_costs.append(stages["smoothing"])
         else:
             self.model_errors += 1
 

@@ -413,19 +413,22 @@ def test_a_fixed_refinement_reserve_when_adaptation_is_off(monkeypatch):
 
 def _timed_refine(monkeypatch, rig_holder: dict, cost: dict):
     """planner_loop.refine_stages whose stages cost cost["s"] of fake time in all, or each stage
-    its own cost["stages"][name] where given (real refinement underneath)."""
+    its own cost["stages"][name] where given (real refinement underneath); the loop's light
+    refinement cost["lite_s"] and cost["lite_stages"] where given, else the same."""
     from lap_vehicle.runtime import planner_loop
 
     real_stages = planner_loop.refine_stages
 
     def timed_stages(*args, **kwargs):
         inner = real_stages(*args, **kwargs)
+        lite = not kwargs.get("lane_path", True)  # the loop's light refinement
         try:
             stage = next(inner)
             while True:
                 yield stage
-                per_stage = cost.get("stages", {})
-                rig_holder["rig"].clock.advance(per_stage.get(stage, cost["s"] / len(planner_loop.REFINE_STAGES)))
+                per_stage = cost.get("lite_stages" if lite else "stages", {})
+                total = cost.get("lite_s", cost["s"]) if lite else cost["s"]
+                rig_holder["rig"].clock.advance(per_stage.get(stage, total / len(planner_loop.REFINE_STAGES)))
                 stage = next(inner)
         except StopIteration as done:
             return done.value
@@ -440,7 +443,8 @@ def test_a_skipped_refinement_is_probed_after_the_plan_is_out(monkeypatch):
     what refining costs (1.15 x 10 ms) and the next cycle refines in-line."""
     holder, cost = {}, {"s": 0.010}
     _timed_refine(monkeypatch, holder, cost)
-    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06))
+    # without the light refinement, which would refine these cycles' picks (its own tests below)
+    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06, refine_lite=False))
     rig.planner.slow, rig.planner.delay = set(range(100)), 0.020  # inference 20 ms every cycle
     for n in range(1, 4):
         record, _ = rig.cycle()
@@ -475,7 +479,7 @@ def test_probes_bring_a_raised_reserve_down_when_refining_gets_cheaper(monkeypat
     for probe in (True, False):
         holder, cost = {}, {"s": 0.040}
         _timed_refine(monkeypatch, holder, cost)
-        rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06, refine_reserve_s=0.0,
+        rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06, refine_reserve_s=0.0, refine_lite=False,
                                                     refine_cost_window=5, refine_probe=probe))
         for _ in range(3):  # no inference time: 40 ms of refining fit
             record, _ = rig.cycle()
@@ -671,3 +675,58 @@ def test_the_last_stage_needs_only_the_smoothing_after_it(monkeypatch):
     record, _ = rig.cycle()
     assert not record.missed and record.total == pytest.approx(0.051)
     assert rig.loop.last_refined is not before and rig.loop.refine_abandoned == 0
+
+
+def test_a_cycle_too_late_to_refine_refines_its_pick_alone_and_brakes_for_a_parked_car():
+    """Both proposals drive on at 10 m/s into a car parked 40 m ahead (one of the map's static
+    objects). Inference takes 25 ms, so the 45 ms the whole refinement needs is not left (and no
+    probe lowers it). Picking alone can only take the least bad of two collisions; the light
+    refinement of the pick offers its braking profiles: at 4 s (its scored horizon, as
+    PDM-Closed's) the plan is still short of the car, and the next cycles brake on."""
+    from lap_vehicle.features.snapshot import StaticObject
+
+    parked = StaticObject(x=40.0, y=0.0, heading=0.0, length=4.5, width=1.9)
+    ends = {}
+    for lite in (True, False):
+        rig = Rig(config=LoopConfig(budget_s=0.06, refine_probe=False, refine_lite=lite),
+                  map_context=MapContext(lanes=[_straight_lane()], route_lane_ids=[1], static_objects=[parked]))
+        rig.planner.slow, rig.planner.delay = {0}, 0.025
+        record, _ = rig.cycle()
+        assert record.outcome == "planned" and not record.missed and rig.loop.refine_skipped == 1
+        ends[lite] = rig.loop.plan_map_xy[39, 0]  # [m] where the plan is at 4 s, the scored horizon
+        if lite:
+            assert rig.loop.lite_refined == 1 and rig.loop.last_refined.speed[rig.loop.last_refined.index] == "brake1.5"
+            assert "lite_candidates" in record.stages and "refine_candidates" not in record.stages
+        else:
+            assert rig.loop.lite_refined == 0 and rig.loop.last_refined is None
+    rear = parked.x - parked.length / 2  # [m] the parked car's rear bumper
+    assert ends[True] < rear - EGO_LENGTH / 2 and ends[False] > rear  # short of it / inside it
+
+
+def test_the_light_refinement_keeps_its_own_reserve_and_stage_guard(monkeypatch):
+    """A light refinement costing 10 ms (simulated) after a 30 ms inference: after 3 of them its
+    reserve is 1.15 x 10 ms, so a cycle with 20 ms left still refines its pick and one with 8 ms
+    left only picks, on time either way. A light refinement whose first stage then takes 28 ms, as
+    on a host that slowed down, is stopped before its next stage and the pick stands: on time."""
+    holder, cost = {}, {"s": 0.040, "lite_s": 0.010}
+    _timed_refine(monkeypatch, holder, cost)
+    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06, refine_probe=False))
+    rig.planner.slow, rig.planner.delay = set(range(100)), 0.030
+    assert rig.loop.lite_reserve() == 0.025  # nothing measured yet: the configured reserve
+    for n in range(1, 4):
+        record, _ = rig.cycle()
+        assert not record.missed and record.total == pytest.approx(0.040) and rig.loop.lite_refined == n
+    assert rig.loop.refine_skipped == 3 and rig.loop.lite_reserve() == pytest.approx(1.15 * 0.010)
+    rig.planner.delay = 0.040  # 20 ms left: more than 11.5 ms
+    record, _ = rig.cycle()
+    assert not record.missed and record.total == pytest.approx(0.050) and rig.loop.lite_refined == 4
+    rig.planner.delay = 0.052  # 8 ms left: less than 11.5 ms
+    record, _ = rig.cycle()
+    assert not record.missed and record.total == pytest.approx(0.052) and rig.loop.lite_refined == 4
+    assert rig.loop.lite_abandoned == 0 and "lite_candidates" not in record.stages
+    rig.planner.delay = 0.030
+    cost["lite_stages"] = {"candidates": 0.028}  # at 58 ms, the next stage (1.15 x 2.5 ms) does not fit
+    before = rig.loop.last_refined
+    record, _ = rig.cycle()
+    assert not record.missed and record.total == pytest.approx(0.058)
+    assert rig.loop.lite_abandoned == 1 and rig.loop.lite_refined == 4 and rig.loop.last_refined is before
