@@ -4,8 +4,9 @@ Inputs are real: each scenario of the set is driven closed-loop by `lap-refine` 
 `lap.pt`, refined as `lap-vehicle` does by default) for up to `--steps` cycles, and every cycle's
 inputs to the proposal step are kept (the artifact's K proposals, the agents, the static objects,
 the ego state, the map's drivable index). Then, interleaved over those cycles, `select_proposal`
-(the learned planner alone) and `refine` (lap_vehicle/runtime/refine.py) are timed on the same
-inputs, and then the step after them, `TrajectorySmoother.smooth` (ruckig, default limits) of the
+(the learned planner alone), the light refinement of the picked proposal alone (the runtime's
+late cycles, `[loop] refine_lite`) and `refine` (lap_vehicle/runtime/refine.py) are timed on
+the same inputs, and then the step after them, `TrajectorySmoother.smooth` (ruckig, default limits) of the
 refined plan from the cycle's speed and acceleration (curvature 0: the simulator does not record
 the command's). The drivable-area raster is built once per map before anything is timed, as the runtime
 builds it on its first cycle; its build time is reported apart. Pure numpy, single thread.
@@ -58,13 +59,20 @@ def run(args) -> dict:
     from lap_vehicle.runtime.smoothing import TrajectorySmoother, VehicleNow
 
     recorded, builds = cycles(args.set, args.steps)
-    select_s, refine_s, smooth_s, candidates = [], [], [], 0
+    select_s, refine_s, lite_s, smooth_s, candidates, lite_candidates = [], [], [], [], 0, 0
     smoother = TrajectorySmoother()
     for _ in range(args.repeats):
         for (proposals, agents, drivable, ego_xy, heading, speed, accel), kwargs in recorded:
             t = time.perf_counter()
-            select_proposal(proposals, agents, drivable, ego_xy, heading, static_objects=kwargs.get("static_objects", ()))
+            picked = select_proposal(proposals, agents, drivable, ego_xy, heading,
+                                     static_objects=kwargs.get("static_objects", ())).index
             select_s.append(time.perf_counter() - t)
+            # the runtime's late cycles: the picked proposal refined alone (LoopConfig.refine_lite)
+            t = time.perf_counter()
+            lite = refine(proposals[picked:picked + 1], agents, drivable, ego_xy, heading, speed, accel,
+                          **{**kwargs, "lane_path": False})
+            lite_s.append(time.perf_counter() - t)
+            lite_candidates = len(lite.scores)
             t = time.perf_counter()
             choice = refine(proposals, agents, drivable, ego_xy, heading, speed, accel, **kwargs)
             refine_s.append(time.perf_counter() - t)
@@ -77,6 +85,7 @@ def run(args) -> dict:
     return {"set": args.set, "cycles": len(recorded), "repeats": args.repeats, "proposals": int(proposals.shape[0]),
             "agents_per_cycle": float(np.mean([len(a[1]) for a, _ in recorded])) if recorded else 0.0,
             "candidates": candidates, "select_ms": percentiles_ms(select_s), "refine_ms": percentiles_ms(refine_s),
+            "lite_candidates": lite_candidates, "refine_lite_ms": percentiles_ms(lite_s),
             "smooth_ms": percentiles_ms(smooth_s),
             "raster_build_ms": percentiles_ms(builds)}
 
@@ -86,6 +95,7 @@ def table(res: dict) -> str:
              f"{res['proposals']}, {res['agents_per_cycle']:.1f} agents per cycle)",
              f"{'step':<34} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'max ms':>8}"]
     for key, label in (("select_ms", "select_proposal (pick the best)"), ("refine_ms", f"refine ({res.get('candidates', '?')} candidates)"),
+                       ("refine_lite_ms", f"refine the pick alone ({res.get('lite_candidates', '?')})"),
                        ("smooth_ms", "smooth (the refined plan)"),
                        ("raster_build_ms", "drivable raster, once per map")):
         r = res.get(key)
