@@ -43,8 +43,23 @@ def test_ego_to_map_rotates_and_translates():
 
 
 def test_registered_for_lap_sim():
-    for name in ("lap", "lap-o1s2", "dp", "lap-refine", "dp-refine"):
+    for name in ("lap", "lap-o1s2", "dp", "lap-refine", "dp-refine", "lap-refine-lite", "dp-refine-lite"):
         assert name in planners.names()
+
+
+def test_the_light_refinement_refines_the_picked_proposal_alone():
+    """lap-refine-lite, the runtime's late cycles: the artifact's pick, refined without the
+    route's lane, so every candidate comes from that one proposal (index 0 of the one given)."""
+    assert closed_loop.artifact_name("lap-refine-lite") == "lap" and closed_loop.artifact_name("dp-refine-lite") == "dp"
+    scn = load_item(list_set("smoke")[0], default_cache())
+    obs = ClosedLoopSim(scn, planner=None).observation()
+    lite = planners.make("lap-refine-lite")
+    assert lite.refined and lite.lite
+    plan = lite(obs)
+    assert plan.trajectory.shape == (80, 3) and np.isfinite(plan.trajectory).all()
+    assert len(plan.proposals) == 3 and plan.info["refine"]["proposal"] == 0
+    candidates = lite._last_refined
+    assert set(candidates.proposal.tolist()) == {0} and len(candidates.scores) == 8  # 2 paths x 4 profiles
 
 
 def test_a_refined_planner_plans_with_the_same_artifact_and_refines():
