@@ -261,6 +261,8 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         "refine_skipped_cycles": sum((w.get("refine") or {}).get("skipped_late_cycles", 0) for w in wds),
         "refine_cost_probes": sum((w.get("refine") or {}).get("cost_probes", 0) for w in wds),
         "refine_abandoned_cycles": sum((w.get("refine") or {}).get("abandoned", 0) for w in wds),
+        # of the cycles that skipped or stopped it, those whose picked proposal was refined alone
+        "refine_lite_cycles": sum(((w.get("refine") or {}).get("lite") or {}).get("refined_cycles", 0) for w in wds),
         "runs": len(runs),
         "cycles": sum(w["cycles"] for w in wds), "planning_cycles": planning,
         "deadline_misses": sum(w["deadline_misses"] for w in wds),
@@ -338,7 +340,8 @@ def _arm_lines(res: dict) -> list[str]:
               f"setpoint jitter |dt - 20 ms| over {res['setpoint_frames']} PLANNER_COMMAND frames: p50 {j['p50']:.3f} ms, "
               f"p99 {j['p99']:.3f} ms, max {j['max']:.3f} ms; {res['setpoint_late_ticks']} gaps > 30 ms",
               f"refinement: {res['refine_skipped_cycles']} cycles skipped it, {res.get('refine_abandoned_cycles', 0)} "
-              f"stopped it (stage guard), {res['refine_cost_probes']} probes; host steal time "
+              f"stopped it (stage guard), {res.get('refine_lite_cycles', 0)} of those refined their pick alone, "
+              f"{res['refine_cost_probes']} probes; host steal time "
               f"{res.get('steal_ms') or 'not recorded'} ms",
               "targets (issue 8): " + "; ".join(f"{k}: {'met' if v else 'not met'}" for k, v in res["targets"].items())]
     if low_steal_text(res):
