@@ -119,6 +119,8 @@ def run_scenario(scn, run_dir: Path, model: Path, budget_ms: float, timeout_fact
     report = run_dir / "watchdog" / "report.json"
     record["watchdog"] = json.loads(report.read_text()) if report.is_file() else None
     record["bus"] = bus_figures(run_dir / "bus.log")
+    world = run_dir / "world.json"  # the world's score of the run (lap-sim run --json), when it wrote one
+    record["world_score"] = json.loads(world.read_text()).get("score") if world.is_file() else None
     return record
 
 
@@ -172,7 +174,8 @@ def _run_row(r: dict) -> dict:
             "miss_causes": wd.get("miss_causes", {}), "outcomes": wd.get("outcomes"),
             "watchdog_cycle_ms": stages.get("cycle"), "watchdog_inference_ms": stages.get("inference"),
             "watchdog_inference_cpu_ms": stages.get("inference_cpu"), "steal_ms": r.get("steal_ms"),
-            "overrun_attribution": wd.get("overrun_attribution"), "overruns": wd.get("overruns", []), "bus": r["bus"]}
+            "overrun_attribution": wd.get("overrun_attribution"), "overruns": wd.get("overruns", []),
+            "world_score": r.get("world_score"), "bus": r["bus"]}
 
 
 def run(args) -> dict:
@@ -247,6 +250,11 @@ def _low_steal_run(run: dict) -> bool:
     return bool(steal) and max(steal.values()) < LOW_STEAL_S * 1e3
 
 
+def _mean(values: list) -> float | None:
+    scored = [float(v) for v in values if v is not None]
+    return sum(scored) / len(scored) if scored else None
+
+
 def _figures(runs: list[dict], budget_ms: float) -> dict:
     """The summed figures of one arm's runs, its targets, and the same figures over the runs with
     little host steal (`low_steal`: under LOW_STEAL_S on every CPU). The targets are judged on
@@ -263,6 +271,8 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         "refine_abandoned_cycles": sum((w.get("refine") or {}).get("abandoned", 0) for w in wds),
         # of the cycles that skipped or stopped it, those whose picked proposal was refined alone
         "refine_lite_cycles": sum(((w.get("refine") or {}).get("lite") or {}).get("refined_cycles", 0) for w in wds),
+        # how the runs drove: the world's mean score over the runs that have one (mean world score)
+        "world_score_mean": _mean([r.get("world_score") for r in runs]),
         "runs": len(runs),
         "cycles": sum(w["cycles"] for w in wds), "planning_cycles": planning,
         "deadline_misses": sum(w["deadline_misses"] for w in wds),
@@ -291,6 +301,7 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         "deadline_misses": sum((runs[i]["watchdog"] or {}).get("deadline_misses", 0) for i in low),
         "cycle_ms": percentiles_ms([c for i in low for c in status_by_run[i]]),
         "setpoint_jitter_ms": percentiles_ms([e for i in low for e in errors_by_run[i]]),
+        "world_score_mean": _mean([runs[i].get("world_score") for i in low]),
     }
     return res
 
@@ -341,7 +352,9 @@ def _arm_lines(res: dict) -> list[str]:
               f"p99 {j['p99']:.3f} ms, max {j['max']:.3f} ms; {res['setpoint_late_ticks']} gaps > 30 ms",
               f"refinement: {res['refine_skipped_cycles']} cycles skipped it, {res.get('refine_abandoned_cycles', 0)} "
               f"stopped it (stage guard), {res.get('refine_lite_cycles', 0)} of those refined their pick alone, "
-              f"{res['refine_cost_probes']} probes; host steal time "
+              f"{res['refine_cost_probes']} probes; mean world score "
+              + (f"{res['world_score_mean']:.3f}" if res.get("world_score_mean") is not None else "not recorded")
+              + "; host steal time "
               f"{res.get('steal_ms') or 'not recorded'} ms",
               "targets (issue 8): " + "; ".join(f"{k}: {'met' if v else 'not met'}" for k, v in res["targets"].items())]
     if low_steal_text(res):

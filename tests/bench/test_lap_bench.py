@@ -269,8 +269,10 @@ def test_loop_reports_the_runs_the_host_left_alone_beside_all_runs():
 
     noisy = run(LOW_STEAL_S * 1e3 + 1.0, 40, [0.010] * 100)
     quiet = run(LOW_STEAL_S * 1e3 - 1.0, 0, [0.0005] * 100)
+    noisy["world_score"], quiet["world_score"] = 0.5, 1.0
     res = _figures([noisy, quiet], budget_ms=60.0)
     assert res["deadline_misses"] == 40 and not any(res["targets"].values())  # judged on both
+    assert res["world_score_mean"] == 0.75 and res["low_steal"]["world_score_mean"] == 1.0
     q = res["low_steal"]
     assert (q["runs"], q["planning_cycles"], q["deadline_misses"]) == (1, 1500, 0)
     assert abs(q["setpoint_jitter_ms"]["p99"] - 0.5) < 1e-9  # the quiet run's frames only
