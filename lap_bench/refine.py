@@ -70,7 +70,7 @@ def run(args) -> dict:
             # the runtime's late cycles: the picked proposal refined alone (LoopConfig.refine_lite)
             t = time.perf_counter()
             lite = refine(proposals[picked:picked + 1], agents, drivable, ego_xy, heading, speed, accel,
-                          **{**kwargs, "lane_path": False})
+                          **kwargs)
             lite_s.append(time.perf_counter() - t)
             lite_candidates = len(lite.scores)
             t = time.perf_counter()

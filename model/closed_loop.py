@@ -38,7 +38,7 @@ from lap_vehicle.runtime.selection import DrivableIndex, select_proposal
 ARTIFACT_DIR = Path(__file__).resolve().parent / "artifacts"
 PLAN_DT = 0.1  # [s] waypoint spacing of every artifact
 REFINE_SUFFIX = "-refine"  # lap-refine, dp-refine, lap-o1s1-refine: the artifact's plans, refined
-# lap-refine-lite: the best proposal picked, then refined alone without the lane path: what the
+# lap-refine-lite: the best proposal picked, then refined alone (with the route's lane): what the
 # runtime does in a cycle too late for the whole refinement (LoopConfig.refine_lite)
 LITE_SUFFIX = "-refine-lite"
 
@@ -85,7 +85,7 @@ class ArtifactPlanner:
     def __init__(self, path: str | Path, seed: int = 0, threads: int | None = 1, refined: bool = False,
                  lite: bool = False):
         self.refined = refined  # the paper's "w/ refine." row: lap_vehicle/runtime/refine.py
-        self.lite = lite  # with `refined`: only the picked proposal, no lane path (LITE_SUFFIX)
+        self.lite = lite  # with `refined`: only the picked proposal (LITE_SUFFIX)
         self._last_refined = None
         if threads:
             torch.set_num_threads(threads)  # the runtime's default; evaluation jobs run side by side
@@ -130,7 +130,7 @@ class ArtifactPlanner:
             choice = refine(candidates, snapshot.agents, drivable, (obs.ego_x, obs.ego_y), obs.ego_hd,
                             obs.ego_v, obs.ego_a, previous=self._last_refined,
                             static_objects=snapshot.static_objects, route=self._route,
-                            signals=lane_signals(snapshot.lanes), lane_path=not self.lite)
+                            signals=lane_signals(snapshot.lanes))
             self._last_refined = choice
             chosen = ego_to_map(choice.trajectory, obs.ego_x, obs.ego_y, obs.ego_hd)
             return Plan(trajectory=chosen, proposals=in_map, info={"refine": choice.describe()})

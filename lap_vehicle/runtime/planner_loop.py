@@ -105,15 +105,18 @@ class LoopConfig:
     pick_reserve_s: float = 0.012
     # Light refinement: a cycle too late for the whole refinement (the start gate or the stage
     # guard) picks the best proposal, and then refines that one only (as drawn and kept on the
-    # road, with its speed and braking profiles, no lane path: 9.5 against 17.9 ms p50 for the
-    # whole, smoke cycles, 2026-12-24) while this much of the budget is left, or once
+    # road, and the route's lane, with their speed and braking profiles: 12 candidates against
+    # 28) while this much of the budget is left, or once
     # refine_cost_samples were timed refine_reserve_margin x the longest light refinement +
     # smoothing of the last refine_cost_window; its stages are guarded as the whole's, with only
     # the smoothing after them (the pick to fall back on is made). Why: on a host whose inference
     # ran at 28 ms, crowded_low_speed skipped refinement in 38 of its 86 cycles and the picks
     # drove into three parked cars (./run.sh, 2026-12-24): a pick has neither a brake nor a path
-    # back onto the road to offer, the light refinement has both. Its reserve learns only from
-    # light refinements that ran; one stuck above what a cycle leaves means picking, as without it.
+    # back onto the road to offer, the light refinement has both. The lane stays a path: without
+    # it the light refinement stood still in start_from_stop and left the road in merge, where
+    # the model's own paths lead nowhere (docs/performance.md, 2026-12-24). Its reserve learns
+    # only from light refinements that ran; one stuck above what a cycle leaves means picking,
+    # as without it.
     refine_lite: bool = True
     refine_lite_reserve_s: float = 0.025
     # Trajectory stitching: a plan starts from the previous plan's commanded acceleration and
@@ -255,17 +258,16 @@ class PlanningLoop:
         """([T, 2] the plan to smooth, how it was chosen: CHOSE_REFINED, CHOSE_LITE or
         CHOSE_PICKED). With `refine`: its best refined variant when the cycle still has
         `refine_reserve()` of its budget left; later, the best proposal picked and, with
-        `refine_lite` while `lite_reserve()` is left, that proposal refined alone."""
+        `refine_lite` while `lite_reserve()` is left, that proposal refined alone (with the lane)."""
         ego = snapshot.ego
         in_time = self.clock.now() - cycle_start <= self.config.budget_s - self.refine_reserve()
         # A signal that went dark holds the ego like a yellow: it stops where it comfortably can.
         signals = {**{lane_id: LIGHT_YELLOW for lane_id in self.inputs.dark_signals()}, **lane_signals(snapshot.lanes)}
 
-        def stages_now(candidate_proposals=proposals, lane_path=True):
+        def stages_now(candidate_proposals=proposals):
             return refine_stages(candidate_proposals, snapshot.agents, self.drivable, (ego.x, ego.y), ego.heading,
                                  vehicle.speed, vehicle.accel, previous=self.last_refined,
-                                 static_objects=snapshot.static_objects, route=self.route, signals=signals,
-                                 lane_path=lane_path)
+                                 static_objects=snapshot.static_objects, route=self.route, signals=signals)
 
         cfg = self.config
         if cfg.refine and in_time:
@@ -288,7 +290,7 @@ class PlanningLoop:
         if cfg.refine and cfg.refine_lite \
                 and self.clock.now() - cycle_start <= cfg.budget_s - self.lite_reserve():
             t = self.clock.now()
-            lite = self._run_stages(stages_now(proposals[choice.index:choice.index + 1], lane_path=False),
+            lite = self._run_stages(stages_now(proposals[choice.index:choice.index + 1]),
                                     cycle_start if cfg.refine_stage_guard else None, self._cycle_lite, lite=True)
             self._lite_s = self.clock.now() - t
             if lite is not None:

@@ -456,14 +456,14 @@ def closes_in(xy, heading, speed, predicted: list[tuple], ego_heading: float) ->
 def refine(proposals: np.ndarray, agents: list[AgentHistory], drivable: DrivableIndex | None, ego_xy,
            ego_heading: float, ego_speed: float, ego_accel: float = 0.0,
            previous: RefinedChoice | None = None, static_objects: list[StaticObject] = (),
-           route: RoutePath | None = None, signals: Mapping | None = None, lane_path: bool = True) -> RefinedChoice:
+           route: RoutePath | None = None, signals: Mapping | None = None) -> RefinedChoice:
     """The best variant of the model's proposals ([K, T, >=2], ego frame, 10 Hz) by the metric's terms;
     `previous`: last cycle's choice, whose speed profile gets SAME_SPEED_BONUS; `static_objects`
     are obstacles like the agents (the metric counts hitting one); `route`: the route's lanes, whose
     centreline is one more path (RoutePath); `signals`: {lane id: LIGHT_*}, the route's red and
-    yellow lanes become stop lines (RoutePath.signal_stops); `lane_path`: refine_stages."""
+    yellow lanes become stop lines (RoutePath.signal_stops)."""
     stages = refine_stages(proposals, agents, drivable, ego_xy, ego_heading, ego_speed, ego_accel, previous,
-                           static_objects, route, signals, lane_path)
+                           static_objects, route, signals)
     while True:
         try:
             next(stages)
@@ -478,14 +478,13 @@ REFINE_STAGES = ("candidates", "agents", "road", "score")
 def refine_stages(proposals: np.ndarray, agents: list[AgentHistory], drivable: DrivableIndex | None, ego_xy,
                   ego_heading: float, ego_speed: float, ego_accel: float = 0.0,
                   previous: RefinedChoice | None = None, static_objects: list[StaticObject] = (),
-                  route: RoutePath | None = None, signals: Mapping | None = None, lane_path: bool = True):
+                  route: RoutePath | None = None, signals: Mapping | None = None):
     """`refine`, one stage at a time: a generator that yields the name of each stage of
     REFINE_STAGES before running it and returns the RefinedChoice (StopIteration.value). The
     planning loop times each stage and stops (closes the generator) before one that would not
     leave it time to fall back to picking a proposal (PlanningLoop._run_stages); every
     other caller runs it to the end through `refine`. No clock in here: where it stops is the
-    caller's decision. `lane_path=False`: the route's lane is not offered as a path (its signal
-    stop lines still stand), as in the loop's light refinement of one picked proposal."""
+    caller's decision."""
     yield "candidates"
     finite = np.all(np.isfinite(np.asarray(proposals, float)[..., :2]), axis=(1, 2))
     anchors = {name: (float(ego_speed), 0.0) for name in SPEEDS[2:]}
@@ -497,7 +496,7 @@ def refine_stages(proposals: np.ndarray, agents: list[AgentHistory], drivable: D
     stop_lines = route.stop_objects(holding) if holding else []
     stop_gap = min((s_line - front for s_line, _, front in holding), default=np.inf)  # [m] to the nearest line
     cands, heading, source, on_road, names = candidates(proposals, drivable, ego_xy, ego_heading, ego_speed,
-                                                         ego_accel, anchors, route if lane_path else None, stop_gap)
+                                                         ego_accel, anchors, route, stop_gap)
     n, steps, _ = cands.shape
     horizon = min(steps, int(round(SCORE_HORIZON_S / DT)))
     yield "agents"

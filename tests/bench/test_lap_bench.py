@@ -190,8 +190,8 @@ def test_refine_times_both_proposal_steps_and_the_smoother_on_the_same_recorded_
     assert res["benchmark"] == "refine" and res["cycles"] == 30 and res["proposals"] >= 1
     for key in ("select_ms", "refine_ms", "refine_lite_ms", "smooth_ms"):
         assert res[key]["n"] == 30 and res[key]["p50"] > 0, key
-    # the pick refined alone: its 2 paths (as drawn, kept on the road) x 4 speed profiles
-    assert res["lite_candidates"] == 8 and res["candidates"] > res["lite_candidates"]
+    # the pick refined alone: its 2 paths (as drawn, kept on the road) and the lane x 4 speed profiles
+    assert res["lite_candidates"] == 12 and res["candidates"] > res["lite_candidates"]
     assert res["raster_build_ms"]["n"] == 10
 
 

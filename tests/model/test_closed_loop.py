@@ -14,6 +14,7 @@ from firmware_sim.world.scenario import save_scenario
 from firmware_sim.world.sets import default_cache, list_set, load_item
 from firmware_sim.world.sim import ClosedLoopSim
 from lap_vehicle.planner_artifact import ArtifactError, read_metadata
+from lap_vehicle.runtime.refine import LANE_PROPOSAL
 from model import closed_loop, results
 
 SHIPPED = closed_loop.ARTIFACT_DIR
@@ -48,8 +49,8 @@ def test_registered_for_lap_sim():
 
 
 def test_the_light_refinement_refines_the_picked_proposal_alone():
-    """lap-refine-lite, the runtime's late cycles: the artifact's pick, refined without the
-    route's lane, so every candidate comes from that one proposal (index 0 of the one given)."""
+    """lap-refine-lite, the runtime's late cycles: the artifact's pick, refined alone, so every
+    candidate comes from that one proposal (index 0 of the one given) or the route's lane."""
     assert closed_loop.artifact_name("lap-refine-lite") == "lap" and closed_loop.artifact_name("dp-refine-lite") == "dp"
     scn = load_item(list_set("smoke")[0], default_cache())
     obs = ClosedLoopSim(scn, planner=None).observation()
@@ -57,9 +58,9 @@ def test_the_light_refinement_refines_the_picked_proposal_alone():
     assert lite.refined and lite.lite
     plan = lite(obs)
     assert plan.trajectory.shape == (80, 3) and np.isfinite(plan.trajectory).all()
-    assert len(plan.proposals) == 3 and plan.info["refine"]["proposal"] == 0
+    assert len(plan.proposals) == 3 and plan.info["refine"]["proposal"] in (0, LANE_PROPOSAL)
     candidates = lite._last_refined
-    assert set(candidates.proposal.tolist()) == {0} and len(candidates.scores) == 8  # 2 paths x 4 profiles
+    assert set(candidates.proposal.tolist()) == {0, LANE_PROPOSAL} and len(candidates.scores) == 12  # 3 paths x 4
 
 
 def test_a_refined_planner_plans_with_the_same_artifact_and_refines():

@@ -421,7 +421,7 @@ def _timed_refine(monkeypatch, rig_holder: dict, cost: dict):
 
     def timed_stages(*args, **kwargs):
         inner = real_stages(*args, **kwargs)
-        lite = not kwargs.get("lane_path", True)  # the loop's light refinement
+        lite = len(args[0]) == 1  # the loop's light refinement: the picked one of the 2 proposals
         try:
             stage = next(inner)
             while True:
