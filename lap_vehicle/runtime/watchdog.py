@@ -113,7 +113,8 @@ class LatencyWatchdog:
 
     def summary(self) -> dict:
         totals = np.array([r.total for r in self.records])
-        # The fixed stages first, then any a loop adds (the refinement's, refine_<stage>).
+        # The fixed stages first, then any a loop adds (the refinement's, refine_<stage>, and the
+        # light refinement's, lite_<stage>).
         extra = sorted({name for r in self.records for name in r.stages} - set(STAGES))
         stages = {name: _percentiles(np.array([r.stages[name] for r in self.records
                                                if name in r.stages and math.isfinite(r.stages[name])]))
