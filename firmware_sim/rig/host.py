@@ -15,6 +15,12 @@ from pathlib import Path
 # In the 60 ms bench runs of 2026-12-19, runs under 0.3 s of steal had 1 miss in 1,599 cycles, and
 # every run with 4 or more misses had at least 0.9 s.
 HOST_STEAL_VOIDS_TIMING_S = 0.3
+# [GFLOP/s] one thread's fp32 matmul peak (lap_bench.latency.matmul_peak_gflops) under which the
+# host is not the bench the real-time budgets were set on, however little it steals: half this
+# machine kind's 98.3 (the README's `lap-bench latency` run). On 2026-12-24 the same VM measured
+# 33.1, LAP's inference took 44 ms at the median in `lap-bench latency` (17 ms on 2026-12-17) and
+# 56 ms of CPU time in the rig's flood test, whose 80 ms budget then cannot hold.
+SLOW_HOST_PEAK_GFLOPS = 50.0
 
 def cpu_steal_s(stat_text: str | None = None) -> dict[str, float]:
     """{cpu name: seconds} of steal time since boot (/proc/stat): time a virtual CPU was ready

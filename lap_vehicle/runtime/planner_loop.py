@@ -330,9 +330,14 @@ class PlanningLoop:
         """Whether `stage` (margin x its longest recorded cost) still fits the budget with what
         must follow it: a fall-back pick, or after the last stage (and after every stage of a
         `lite` one, whose pick is made) the plan's smoothing. A stage with fewer than
-        refine_cost_samples costs on record passes: the start gate's fixed reserve covers the
-        first refinements."""
+        refine_cost_samples costs on record passes (a light one's, the whole's costs first): the
+        start gate's fixed reserve covers the first refinements."""
         cfg, costs = self.config, (self.lite_stage_costs if lite else self.stage_costs)[stage]
+        if lite and len(costs) < cfg.refine_cost_samples:
+            # the whole refinement's stage, over three proposals, costs at least as much: its costs
+            # bound the light one's until it has its own (on a host at a third of its speed the
+            # first light refinements ran up to 30 ms, over the 25 ms they started with)
+            costs = self.stage_costs[stage]
         if len(costs) < cfg.refine_cost_samples:
             return True
         after = self._learned(self.smooth_costs, self.pick_reserve()) if lite or stage == REFINE_STAGES[-1] \

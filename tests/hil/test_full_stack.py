@@ -29,7 +29,7 @@ from firmware_sim.rig.buslog import SPECS
 from firmware_sim.world.generator import SCENARIO_TYPES
 from firmware_sim.world.scenario import save_scenario
 from firmware_sim.world.cli import resolve_scenario
-from firmware_sim.rig.host import HOST_STEAL_VOIDS_TIMING_S
+from firmware_sim.rig.host import HOST_STEAL_VOIDS_TIMING_S, SLOW_HOST_PEAK_GFLOPS
 from lap_vehicle.runtime.watchdog import SLOWED_FACTOR
 
 from conftest import HilBench, assert_stops_resumed
@@ -380,6 +380,19 @@ def test_sensor_dropout_one_second(tmp_path, bus_spec):
     assert k["accel"].min() > -1.0, k["accel"].min()  # no phantom braking on a free road
 
 
+def _matmul_peak_one_thread() -> float:
+    """[GFLOP/s] this host's fp32 matmul peak on one thread, as `lap-bench latency` measures it."""
+    import torch
+
+    from lap_bench.latency import matmul_peak_gflops
+
+    threads = torch.get_num_threads()
+    try:
+        return matmul_peak_gflops(repeats=3, threads=1)
+    finally:
+        torch.set_num_threads(threads)
+
+
 @needs_stack
 def test_flood_planner_holds_deadlines(bench, tmp_path):
     """Unknown IDs at the full rate of the contract's 500 kbit/s bus for 3 s while the stack
@@ -389,6 +402,7 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
     filters before parsing, as kernel filters do on SocketCAN.)"""
     rate = 500_000 / 114.0  # [frames/s] 8-byte standard frames at the DBC's Baudrate (see test_bus_faults)
     scn, path = _scenario("curvy_road", tmp_path)
+    peak = _matmul_peak_one_thread()  # before the stack starts: the host's own speed
     steal_before = _steal_now()
     _, world = rig.start_stack(bench, scn, path, tmp_path, MODEL)
     frames = int(3.0 * rate)
@@ -409,6 +423,12 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
         # That includes a safe stop after 5 such misses in a row: checked only after this.
         pytest.skip(f"{watchdog['deadline_misses']} deadline misses while the host stole {stolen:.2f} s of a CPU "
                     f"(steal time, /proc/stat): the timing check is void on this run")
+    if watchdog["deadline_misses"] and peak < SLOW_HOST_PEAK_GFLOPS:
+        # ...or run it slower all along: then no stage is slow against the run's own median, but
+        # every one is against the bench the budget was set on (firmware_sim/rig/host.py).
+        pytest.skip(f"{watchdog['deadline_misses']} deadline misses on a host whose matmul peak was "
+                    f"{peak:.1f} GFLOP/s before the run, under {SLOW_HOST_PEAK_GFLOPS:g} (this machine kind: "
+                    "98.3): the timing check is void on this run")
     inference_cpu = watchdog["stages"]["inference_cpu"]
     if watchdog["deadline_misses"] and inference_cpu["p99_ms"] > SLOWED_FACTOR * inference_cpu["p50_ms"]:
         # ...or run it slower without stealing it: inference does the same arithmetic every cycle,

@@ -730,3 +730,21 @@ def test_the_light_refinement_keeps_its_own_reserve_and_stage_guard(monkeypatch)
     record, _ = rig.cycle()
     assert not record.missed and record.total == pytest.approx(0.058)
     assert rig.loop.lite_abandoned == 1 and rig.loop.lite_refined == 4 and rig.loop.last_refined is before
+
+
+def test_the_first_light_refinements_are_guarded_by_the_whole_refinements_stage_costs(monkeypatch):
+    """Three whole refinements cost 10 ms a stage (simulated); then inference takes 30 ms, so the
+    whole one no longer starts (46 ms reserve) and the light one does (25 ms). Its first stage
+    runs 25 ms long, as on a slowed host: with no light refinement on record, the whole's 10 ms
+    "agents" stage (x 1.15) bounds the next one, which no longer fits, so it stops there at 55 ms
+    and the pick stands, on time. Unguarded it would have run on to 85 ms."""
+    holder, cost = {}, {"s": 0.040, "lite_stages": {"candidates": 0.025}}
+    _timed_refine(monkeypatch, holder, cost)
+    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06, refine_probe=False))
+    for _ in range(3):
+        record, _ = rig.cycle()
+        assert not record.missed and record.total == pytest.approx(0.040)
+    rig.planner.slow, rig.planner.delay = {3}, 0.030
+    record, _ = rig.cycle()
+    assert rig.loop.refine_skipped == 1 and rig.loop.lite_abandoned == 1 and rig.loop.lite_refined == 0
+    assert not record.missed and record.total == pytest.approx(0.055)
