@@ -112,8 +112,16 @@ def test_client_that_never_reads_does_not_stall_others(hub):
     total = 200_000
     batch = b"< send 123 8 1 2 3 4 5 6 7 8 >" * 1000
     received = 0
-    buf = b""
-    reader.settimeout(5)
+    pending = b""  # the bytes after the last whole "< frame" seen: a token may span two reads
+
+    def count(chunk: bytes) -> int:
+        nonlocal pending
+        pending += chunk
+        n = pending.count(b"< frame")
+        cut = pending.rfind(b"< frame") + len(b"< frame") if n else max(len(pending) - len(b"< frame") + 1, 0)
+        pending = pending[cut:]
+        return n
+
     for _ in range(total // 1000):
         sender.sendall(batch)
         reader.setblocking(False)
@@ -122,13 +130,15 @@ def test_client_that_never_reads_does_not_stall_others(hub):
                 chunk = reader.recv(1 << 20)
                 if not chunk:
                     break
-                received += chunk.count(b"< frame")
+                received += count(chunk)
         except BlockingIOError:
             pass
-    reader.setblocking(True)
+    # blocking again, but never for ever: setblocking(True) alone clears the timeout, and a read
+    # that blocked with frames missing hung a CI run (2026-12-24) instead of failing it
+    reader.settimeout(5)
     deadline = time.monotonic() + 20
     while received < total and time.monotonic() < deadline:
-        received += reader.recv(1 << 20).count(b"< frame")
+        received += count(reader.recv(1 << 20))
     assert received == total  # the live reader got everything
     assert hub.hub.stats.dropped > 0  # the stalled one's backlog overflowed and was counted
     for sock in (stalled, sender, reader):
