@@ -165,6 +165,7 @@ def _components(config: dict, clock, bus, plan, map_context):
                    refine_probe=loop_cfg["refine_probe"],
                    refine_stage_guard=loop_cfg["refine_stage_guard"], pick_reserve_s=loop_cfg["pick_reserve_ms"] / 1e3,
                    refine_lite=loop_cfg["refine_lite"], refine_lite_reserve_s=loop_cfg["refine_lite_reserve_ms"] / 1e3,
+                   refine_lite_gate_median=loop_cfg["refine_lite_gate_median"],
                    stitch=loop_cfg["stitch"]),
         tracker=MultiObjectTracker(TrackerConfig(**tracker_cfg)),
         smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])),

@@ -119,6 +119,15 @@ class LoopConfig:
     # as without it.
     refine_lite: bool = True
     refine_lite_reserve_s: float = 0.025
+    # With the stage guard on, the light refinement's start gate is refine_reserve_margin x its
+    # *median* recent cost (+ smoothing), not the longest: the guard already bounds every stage by
+    # its longest cost, and a light one stopped there costs no deadline (its pick is made). Why:
+    # the longest gate left it only the band between the two reserves; in crowded_low_speed on a
+    # host whose inference ran at 30-36 ms, 242 of the 455 cycles that did not refine whole drove
+    # the raw pick (mean world score 0.43 over 6 runs, 2026-12-24), where a light refinement in
+    # nearly every such cycle scored 0.94 with no miss (docs/performance.md). Without the guard
+    # the gate is the only bound, so it stays the longest.
+    refine_lite_gate_median: bool = True
     # Trajectory stitching: a plan starts from the previous plan's commanded acceleration and
     # curvature at the cycle start, not from the measured ones, which lag the command by the
     # actuators' delay and time constant (0.24 s longitudinal, 0.13 s steering on the rig). From
@@ -349,6 +358,8 @@ class PlanningLoop:
         cfg = self.config
         if not cfg.refine_reserve_adaptive:
             return cfg.refine_lite_reserve_s
+        if cfg.refine_stage_guard and cfg.refine_lite_gate_median and len(self.lite_costs) >= cfg.refine_cost_samples:
+            return cfg.refine_reserve_margin * float(np.median(self.lite_costs))  # the guard bounds the tail
         return self._learned(self.lite_costs, cfg.refine_lite_reserve_s)
 
     def pick_reserve(self) -> float:

@@ -748,3 +748,30 @@ def test_the_first_light_refinements_are_guarded_by_the_whole_refinements_stage_
     record, _ = rig.cycle()
     assert rig.loop.refine_skipped == 1 and rig.loop.lite_abandoned == 1 and rig.loop.lite_refined == 0
     assert not record.missed and record.total == pytest.approx(0.055)
+
+
+@pytest.mark.parametrize("gate_median", [True, False])
+def test_under_the_stage_guard_the_light_refinement_starts_on_its_median_cost(monkeypatch, gate_median):
+    """Inference 30 ms (simulated), so the whole refinement never starts at a 60 ms budget. Three
+    light refinements cost 10 ms, a fourth 20 ms. A cycle with 20 ms left then starts the next
+    light refinement on its median (1.15 x 10 ms), and the stage guard (each 2.5 ms stage against
+    1.15 x its longest, 5 ms) lets it finish on time at 50 ms; on its longest (1.15 x 20 ms), as
+    without the median gate, the cycle only picks."""
+    holder, cost = {}, {"s": 0.040, "lite_s": 0.010}
+    _timed_refine(monkeypatch, holder, cost)
+    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06, refine_probe=False,
+                                                refine_lite_gate_median=gate_median))
+    rig.planner.slow, rig.planner.delay = set(range(100)), 0.030
+    for _ in range(3):
+        rig.cycle()
+    cost["lite_s"] = 0.020
+    record, _ = rig.cycle()
+    assert not record.missed and record.total == pytest.approx(0.050) and rig.loop.lite_refined == 4
+    assert rig.loop.lite_reserve() == pytest.approx(1.15 * (0.010 if gate_median else 0.020))
+    cost["lite_s"], rig.planner.delay = 0.010, 0.040  # 20 ms left
+    record, _ = rig.cycle()
+    assert not record.missed and rig.loop.lite_abandoned == 0 and rig.loop.refine_skipped == 5
+    if gate_median:
+        assert rig.loop.lite_refined == 5 and record.total == pytest.approx(0.050)
+    else:
+        assert rig.loop.lite_refined == 4 and record.total == pytest.approx(0.040)
