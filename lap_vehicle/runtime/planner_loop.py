@@ -358,19 +358,18 @@ class PlanningLoop:
         cfg = self.config
         if not cfg.refine_reserve_adaptive:
             return cfg.refine_lite_reserve_s
-        if cfg.refine_stage_guard and cfg.refine_lite_gate_median and len(self.lite_costs) >= cfg.refine_cost_samples:
-            return cfg.refine_reserve_margin * float(np.median(self.lite_costs))  # the guard bounds the tail
-        return self._learned(self.lite_costs, cfg.refine_lite_reserve_s)
+        typical = cfg.refine_stage_guard and cfg.refine_lite_gate_median  # the guard bounds the tail
+        return self._learned(self.lite_costs, cfg.refine_lite_reserve_s, np.median if typical else max)
 
     def pick_reserve(self) -> float:
         """[s] the budget a cycle keeps to pick a proposal and smooth it (LoopConfig.pick_reserve_s)."""
         return self._learned(self.pick_costs, self.config.pick_reserve_s)
 
-    def _learned(self, costs: deque, fallback: float) -> float:
-        """[s] refine_reserve_margin x the longest of `costs` once refine_cost_samples are on
-        record; `fallback` before that."""
+    def _learned(self, costs: deque, fallback: float, statistic=max) -> float:
+        """[s] refine_reserve_margin x `statistic` (the longest, by default) of `costs` once
+        refine_cost_samples are on record; `fallback` before that."""
         cfg = self.config
-        return cfg.refine_reserve_margin * max(costs) if len(costs) >= cfg.refine_cost_samples else fallback
+        return cfg.refine_reserve_margin * float(statistic(costs)) if len(costs) >= cfg.refine_cost_samples else fallback
 
     def _probe_refinement(self, cycle_start: float, smoothing_s: float) -> None:
         """Time the refinement this cycle skipped, after its plan went out, if the time to the next
