@@ -31,6 +31,7 @@ class Child:
     log_path: Path
     critical: bool = True  # a crash of a critical child ends the run
     expected_exit: bool = False  # set when the rig itself stops or kills it
+    killed: bool = False  # set by kill(): a fault injected on purpose, not a stop
     lines: queue.Queue | None = None  # control=True: its output, line by line (also in the log)
     reader: threading.Thread | None = None
 
@@ -130,7 +131,7 @@ class ProcessGroup:
     def kill(self, name: str, signum: int = signal.SIGKILL) -> None:
         """Signal one child's whole group (fault injection: the rig expects this exit)."""
         child = self.get(name)
-        child.expected_exit = True
+        child.expected_exit = child.killed = True
         _signal_group(child.process, signum)
 
     def stop(self, name: str, timeout: float = 5.0) -> int | None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +17,7 @@ import pytest
 
 from firmware_sim.rig.bench import Bench, SenderCounts
 from firmware_sim.rig.buslog import BusLog, SPECS
+from firmware_sim.rig.supervisor import tail
 from lap_vehicle.bus import load_database, socketcan_available
 
 HERE = Path(__file__).resolve().parent
@@ -87,6 +89,14 @@ class HilBench(Bench):
             report = self.run_dir / f"{child.name}.json"
             if report.exists():
                 nodes[child.name] = json.loads(report.read_text())
+        # A test node that was not killed on purpose always reports its counts; without them the
+        # frames it sent have no sender, so say which node and how it ended, not just "lost data".
+        silent = [c for c in self.group.children
+                  if str(NODES) in c.argv and not c.killed and c.name not in nodes]
+        assert not silent, "\n".join(
+            f"test node {c.name} wrote no report (exit code {c.process.returncode}"
+            f"{', SIGKILL: it did not exit within the stop timeout' if c.process.returncode == -signal.SIGKILL else ''}):\n"
+            f"{tail(c.log_path)}" for c in silent)
         vehicle_report = self.run_dir / "watchdog" / "report.json"
         if any(c.name == "lap-vehicle" for c in self.group.children) and vehicle_report.exists():
             # lap-vehicle counts its own TX in the watchdog report it writes at exit.

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -134,14 +135,20 @@ class Node:
         while not self.stop.wait(0.05):
             pass
 
+    def write_report(self) -> None:
+        """The counts to --out, atomically: a kill mid-write leaves the previous report whole."""
+        partial = self.args.out + ".partial"
+        with open(partial, "w") as handle:
+            json.dump({"sent": {str(k): v for k, v in self.sent.items()}, "events": self.events,
+                       "received": self.listen.received}, handle)
+        os.replace(partial, self.args.out)
+
     def finish(self) -> None:
         time.sleep(0.2)  # let the last frames leave the socket before it closes
         # The counts first: they are final once sending stopped, and a close that hangs past the
         # bench's stop timeout (seen once in CI: a flood node whose python-can Notifier did not
         # stop within 5 s, so it was killed before it wrote them) must not lose them.
-        with open(self.args.out, "w") as handle:
-            json.dump({"sent": {str(k): v for k, v in self.sent.items()}, "events": self.events,
-                       "received": self.listen.received}, handle)
+        self.write_report()
         for close in self.closers:
             close()
         self.close_bus()
@@ -462,6 +469,11 @@ def main(argv=None) -> int:
     try:
         ROLES[args.role](node)
         if args.role not in ("planner", "relay"):
+            # An attacker's script is over, so its counts are final: written now, they survive a
+            # shutdown slower than the bench's stop timeout (CI, 2026-12-24: a flood node stopped at
+            # the end had written no report, so the candump's 13,157 flood frames had no sender).
+            node.write_report()
+            node.mark("report_written")
             node.idle()
     finally:
         node.finish()

@@ -11,6 +11,7 @@ is printed alongside.
 """
 from __future__ import annotations
 
+import os
 import signal
 import time
 
@@ -217,6 +218,19 @@ def test_planner_node_killed_ecu_times_out_within_3_command_periods(bench):
           f"from {speed_at_kill:.2f} m/s")
 
 
+def test_a_node_stopped_without_its_report_fails_the_bench_check_by_name(bench):
+    """The bench's own check: a test node that did not report its counts fails `finish()` with
+    its name and how it ended, not as frames without a sender. Made to happen the way a stop
+    timeout does: the node is frozen (SIGSTOP) so it cannot answer the stop's SIGTERM and is
+    SIGKILLed 5 s later, its report removed first."""
+    bench.node("flood", "--frames", "20")
+    bench.wait_for(lambda: node_event(bench, "flood", "report_written"), 30, "the flood node to report")
+    os.killpg(bench.group.get("flood").process.pid, signal.SIGSTOP)
+    (bench.run_dir / "flood.json").unlink()
+    with pytest.raises(AssertionError, match=r"test node flood wrote no report \(exit code -9, SIGKILL"):
+        bench.finish()
+
+
 def test_flood_at_the_hubs_max_rate_leaves_the_ecu_unaffected(bench):
     """Unknown IDs offered as fast as the bus takes them (raw batched writes on the hub).
 
@@ -226,7 +240,7 @@ def test_flood_at_the_hubs_max_rate_leaves_the_ecu_unaffected(bench):
     bench.start_ecu()
     time.sleep(0.5)
     bench.node("flood", "--frames", "60000")
-    bench.wait_for(lambda: node_event(bench, "flood", "flood_end"), 60, "the flood to finish")
+    bench.wait_for(lambda: node_event(bench, "flood", "report_written"), 60, "the flood to finish and report")
     time.sleep(1.0)
     r = bench.finish()
     log, flood = r.log, r.nodes["flood"]["events"]
@@ -275,7 +289,7 @@ def test_flood_at_the_bus_rate_while_engaged_the_ecu_keeps_control(bench):
     engage(bench)
     bench.node("flood", "--frames", str(frames), "--wait-engaged", "--python-can", "--rate", f"{rate:.0f}",
                "--delay", "0.5")
-    bench.wait_for(lambda: node_event(bench, "flood", "flood_end"), 60, "the flood to finish")
+    bench.wait_for(lambda: node_event(bench, "flood", "report_written"), 60, "the flood to finish and report")
     time.sleep(0.5)
     r = bench.finish()
     log, flood = r.log, r.nodes["flood"]["events"]
