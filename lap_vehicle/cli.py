@@ -166,7 +166,8 @@ def _components(config: dict, clock, bus, plan, map_context):
                    refine_stage_guard=loop_cfg["refine_stage_guard"], pick_reserve_s=loop_cfg["pick_reserve_ms"] / 1e3,
                    refine_lite=loop_cfg["refine_lite"], refine_lite_reserve_s=loop_cfg["refine_lite_reserve_ms"] / 1e3,
                    refine_lite_gate_median=loop_cfg["refine_lite_gate_median"],
-                   stitch=loop_cfg["stitch"]),
+                   stitch=loop_cfg["stitch"], track_between_cycles=loop_cfg["track_between_cycles"],
+                   track_reserve_s=loop_cfg["track_reserve_ms"] / 1e3),
         tracker=MultiObjectTracker(TrackerConfig(**tracker_cfg)),
         smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])),
         # On simulated time (--lockstep) a cycle's CPU time against its simulated duration means
@@ -207,6 +208,12 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
                                 "abandoned": loop.lite_abandoned,
                                 "reserve_ms": round(loop.lite_reserve() * 1e3, 2),
                                 "cost_max_ms": round(max(loop.lite_costs) * 1e3, 2) if loop.lite_costs else None}},
+            "tracking_between_cycles": {"enabled": loop.config.track_between_cycles,
+                                        "passes": loop.tracked_between,
+                                        "cost_p50_ms": round(float(np.median(loop.between_costs)) * 1e3, 2)
+                                        if loop.between_costs else None,
+                                        "cost_max_ms": round(max(loop.between_costs) * 1e3, 2)
+                                        if loop.between_costs else None},
             "signals": {"cycles_with_states": loop.signal_cycles, "lanes_now": inputs.signal_states()},
             "stitch": {"enabled": loop.config.stitch, "stitched_plans": loop.stitched,
                        "from_measured_state": loop.stitch_fallbacks}, **more}
@@ -337,6 +344,8 @@ def run(args) -> int:
         while not stop.is_set():
             if args.duration is not None and clock.now() - started >= args.duration:
                 break
+            if loop.config.track_between_cycles:
+                loop.track_between_cycles(scheduler.next_deadline(), inputs.object_cycle_ready)
             scheduler.wait()
             loop.step()
             now = clock.now()

@@ -67,6 +67,9 @@ class InputCache(can.Listener):
         self._cycle: ObjectCycle | None = None
         self._pending_general: dict[int, dict] = {}
         self._cycles: deque[ObjectCycle] = deque(maxlen=max_cycles)
+        # Set when a sensor cycle is complete, cleared when the planning loop takes the cycles:
+        # what the planning thread waits on between cycles to track them as they come.
+        self.object_cycle_ready = threading.Event()
         self._signals: dict[int, tuple[int, float]] = {}  # lane id -> (state, rx time [s])
         self._signalled: set[int] = set()  # every lane id a SIGNAL_STATE ever named
         self.rejected_out_of_range: dict[str, int] = {}
@@ -136,6 +139,7 @@ class InputCache(can.Listener):
                 self.incomplete_cycles += 1
             self._cycles.append(self._cycle)
             self._cycle = None
+            self.object_cycle_ready.set()
 
     # --- planning-loop side --------------------------------------------------------------------
     def latest(self, name: str) -> Latest | None:
@@ -147,6 +151,7 @@ class InputCache(can.Listener):
         with self._lock:
             cycles = list(self._cycles)
             self._cycles.clear()
+            self.object_cycle_ready.clear()
             return cycles
 
     def signal_states(self) -> dict[int, int]:

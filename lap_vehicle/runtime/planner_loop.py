@@ -147,6 +147,16 @@ class LoopConfig:
     # while we keep requesting. Keep the request this long (window + one 10 Hz ECU_STATUS
     # period), then withdraw it so the ECU can settle in STANDBY at standstill.
     ecu_resume_hold_s: float = 0.4
+    # Between cycles the real-time loop tracks each sensor cycle as it completes (on the planning
+    # thread's idle time, `track_between_cycles`), not all of them at the next cycle's start: the
+    # tracker sees the same cycles in the same order, so its tracks are the same, and the cycle
+    # starts with (almost) nothing left to track. Why: in crowded_low_speed tracking took 5.4 ms
+    # at the median and up to 15 ms of every cycle's budget (1.7 sensor cycles per planning
+    # cycle, about 25 tracks; `lap-bench loop`, 2026-12-24). It stops this long before the next
+    # cycle's start, or refine_reserve_margin x its longest recent pass once
+    # refine_cost_samples were timed, so a pass never delays a cycle.
+    track_between_cycles: bool = True
+    track_reserve_s: float = 0.005
 
 
 @dataclass
@@ -203,6 +213,8 @@ class PlanningLoop:
         self._lite_s = 0.0  # [s] this cycle's light refinement, when it ran
         self._cycle_refine: dict[str, float] = {}  # [s] this cycle's refinement stages, for its record
         self._cycle_lite: dict[str, float] = {}  # [s] this cycle's light refinement stages
+        self.tracked_between = 0  # tracking passes between cycles (track_between_cycles)
+        self.between_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] those passes
         self.signal_cycles = 0  # cycles that had at least one fresh SIGNAL_STATE
         self.stitched = 0  # plans started from the commanded state (config.stitch)
         self.stitch_fallbacks = 0  # plans started from the measured state: it was too far from the command
@@ -388,6 +400,20 @@ class PlanningLoop:
         if not cfg.refine_reserve_adaptive or len(self.refine_costs) < cfg.refine_cost_samples:
             return cfg.refine_reserve_s
         return max(cfg.refine_reserve_min_s, cfg.refine_reserve_margin * max(self.refine_costs))
+
+    def track_between_cycles(self, next_start: float, cycle_ready) -> None:
+        """Until `next_start` [s, this loop's clock] less the tracking reserve, track each sensor
+        cycle as it completes (`cycle_ready`: the input cache's `object_cycle_ready` event, or
+        anything with its `wait(timeout) -> bool`), so the next cycle finds them tracked
+        (LoopConfig.track_between_cycles)."""
+        while True:
+            left = next_start - self.clock.now() - self._learned(self.between_costs, self.config.track_reserve_s)
+            if left <= 0 or not cycle_ready.wait(left):
+                return
+            t = self.clock.now()
+            self._track()
+            self.between_costs.append(self.clock.now() - t)
+            self.tracked_between += 1
 
     def _track(self) -> None:
         for cycle in self.inputs.take_object_cycles():

@@ -81,6 +81,10 @@ class DeadlineScheduler:
         self._index = 0
         self.skipped_total = 0
 
+    def next_deadline(self) -> float:
+        """[s] the deadline the next `wait()` sleeps until (a later one if that has passed)."""
+        return self._start + self._index * self.period
+
     def wait(self) -> Tick:
         deadline = self._start + self._index * self.period
         now = self.clock.now()

@@ -120,3 +120,21 @@ def test_a_corrupt_signal_frame_changes_no_state():
     cache.on_message_received(can.Message(arbitration_id=0x320, data=bytes(bad), is_extended_id=False))
     assert cache.signal_states() == {22: 3}
     assert cache.decoder.health["SIGNAL_STATE"].error_count == 1
+
+
+def test_a_completed_object_cycle_sets_the_ready_event_until_the_loop_takes_it():
+    clock = FakeClock()
+    cache = InputCache(clock.now)
+    enc = Encoder()
+    header, *objects = _objects(enc, [3, 4])
+    cache.on_message_received(header)
+    cache.on_message_received(objects[0])
+    assert not cache.object_cycle_ready.is_set()  # the cycle is not complete yet
+    for frame in objects[1:]:
+        cache.on_message_received(frame)
+    assert cache.object_cycle_ready.is_set()
+    assert len(cache.take_object_cycles()) == 1
+    assert not cache.object_cycle_ready.is_set()
+    cache.on_message_received(_objects(enc, [5])[0])  # a cycle cut short by the next header is
+    cache.on_message_received(_objects(enc, [5])[0])  # delivered too
+    assert cache.object_cycle_ready.is_set() and len(cache.take_object_cycles()) == 1

@@ -775,3 +775,67 @@ def test_under_the_stage_guard_the_light_refinement_starts_on_its_median_cost(mo
         assert rig.loop.lite_refined == 5 and record.total == pytest.approx(0.050)
     else:
         assert rig.loop.lite_refined == 4 and record.total == pytest.approx(0.040)
+
+
+class _ReadyNow:
+    """The input cache's object_cycle_ready as the loop waits on it, without waiting: on a fake
+    clock the frames are fed before the wait, so whether it is set is the whole answer."""
+
+    def __init__(self, event):
+        self.event, self.waits = event, []
+
+    def wait(self, timeout):
+        self.waits.append(timeout)
+        return self.event.is_set()
+
+
+def _track_state(loop):
+    return [(t.id, t.hits, t.misses, t.confirmed, np.round(t.state, 9).tolist()) for t in loop.tracker.tracks]
+
+
+def test_sensor_cycles_tracked_between_cycles_give_the_same_tracks_and_plans():
+    in_cycle, between = Rig(config=LoopConfig(track_between_cycles=False)), Rig()
+
+    def cycle(rig, track_first):
+        rig.feed()
+        start = rig.clock.now() + 0.03  # the sensor cycle completes a while before the next cycle
+        if track_first:
+            rig.loop.track_between_cycles(start, _ReadyNow(rig.inputs.object_cycle_ready))
+            assert not rig.inputs.object_cycle_ready.is_set()  # taken and tracked
+        rig.clock.sleep_until(start)
+        record = rig.loop.step()
+        command = Decoder().decode_message(rig.stream.tick())
+        rig.clock.sleep_until(record.start + 0.07)
+        rig.x += SPEED * 0.1
+        return record, command
+
+    for _ in range(8):
+        record_a, command_a = cycle(in_cycle, track_first=False)
+        record_b, command_b = cycle(between, track_first=True)
+        assert _track_state(between.loop) == _track_state(in_cycle.loop)
+        assert record_b.outcome == record_a.outcome and command_b.values == command_a.values
+    assert between.loop.tracked_between == 8 and in_cycle.loop.tracked_between == 0
+    assert between.loop.tracker.confirmed_tracks()  # there was something to track
+
+
+def test_no_tracking_pass_starts_inside_the_reserve_before_the_next_cycle(monkeypatch):
+    rig = Rig(config=LoopConfig(track_reserve_s=0.005))
+    rig.feed()
+    ready = _ReadyNow(rig.inputs.object_cycle_ready)
+    rig.loop.track_between_cycles(rig.clock.now() + 0.004, ready)  # 4 ms left: under the 5 ms reserve
+    assert rig.loop.tracked_between == 0 and ready.waits == [] and rig.inputs.object_cycle_ready.is_set()
+    rig.loop.step()  # the cycle tracks it itself
+    assert rig.loop.tracker.tracks and not rig.inputs.object_cycle_ready.is_set()
+
+    # Once 3 passes were timed, the reserve is margin x the longest: 8 ms passes -> 9.2 ms.
+    track = rig.loop._track
+    monkeypatch.setattr(rig.loop, "_track", lambda: (rig.clock.advance(0.008), track()))
+    for _ in range(3):
+        rig.feed()
+        rig.loop.track_between_cycles(rig.clock.now() + 0.05, ready)
+    assert rig.loop.tracked_between == 3
+    rig.feed()
+    rig.loop.track_between_cycles(rig.clock.now() + 0.009, ready)
+    assert rig.loop.tracked_between == 3
+    rig.loop.track_between_cycles(rig.clock.now() + 0.0095, ready)
+    assert rig.loop.tracked_between == 4
