@@ -89,7 +89,13 @@ class LoopConfig:
     # reserve learns only from what it measures: without probes, at a 60 ms budget the fixed
     # 45 ms never let the first refinement start, so the vehicle never refined at all, and once a
     # crowded scene had raised the reserve, a cheaper scene after it never brought it down.
+    # A cycle whose light refinement did not finish (its gate said no, or the stage guard
+    # stopped it) times one the same way, after the whole refinement's probe, where the slack
+    # still holds the light reserve: at 60 ms a crowded scene otherwise kept the light reserve at
+    # its 25 ms start value, finished one light refinement in 80 cycles and drove raw picks into
+    # cars and off the road (`lap-bench loop`, 2026-12-24); refine_lite_probe switches that part.
     refine_probe: bool = True
+    refine_lite_probe: bool = True
     period_s: float = PLANNING_PERIOD_S  # [s] cycle start to cycle start: the probe ends before the next
     # Stage guard: a refinement under way goes on to its next stage (refine.REFINE_STAGES) only
     # while refine_reserve_margin x that stage's longest recorded cost still fits the budget with
@@ -198,6 +204,8 @@ class PlanningLoop:
         self.refine_costs: deque = deque(maxlen=self.config.refine_cost_window)  # [s] refine + smoothing
         self.refine_probes = 0  # refinements timed after a cycle that only picked (LoopConfig.refine_probe)
         self._probe: Callable[[], object] | None = None  # the refinement this cycle skipped (refine_stages), to time
+        self._lite_probe: Callable[[], object] | None = None  # the light refinement this cycle did not finish
+        self.lite_probes = 0  # light refinements timed after such a cycle
         # [s] each refinement stage's recent costs, for the stage guard (LoopConfig.refine_stage_guard)
         self.stage_costs: dict[str, deque] = {name: deque(maxlen=self.config.refine_cost_window)
                                               for name in REFINE_STAGES}
@@ -308,17 +316,20 @@ class PlanningLoop:
         choice = select_proposal(proposals, [*snapshot.agents, *stop_lines], self.drivable, (ego.x, ego.y),
                                  ego.heading, static_objects=snapshot.static_objects)
         self._pick_s = self.clock.now() - t
+        picked = proposals[choice.index:choice.index + 1]
         if cfg.refine and cfg.refine_lite \
                 and self.clock.now() - cycle_start <= cfg.budget_s - self.lite_reserve():
             t = self.clock.now()
-            lite = self._run_stages(stages_now(proposals[choice.index:choice.index + 1]),
-                                    cycle_start if cfg.refine_stage_guard else None, self._cycle_lite, lite=True)
+            lite = self._run_stages(stages_now(picked), cycle_start if cfg.refine_stage_guard else None,
+                                    self._cycle_lite, lite=True)
             self._lite_s = self.clock.now() - t
             if lite is not None:
                 self.lite_refined += 1
                 self.last_refined = lite
                 return lite.candidates[lite.index], CHOSE_LITE
             self.lite_abandoned += 1
+        if cfg.refine and cfg.refine_lite and cfg.refine_probe and cfg.refine_lite_probe and cfg.refine_reserve_adaptive:
+            self._lite_probe = lambda: stages_now(picked)  # not finished: time one once the plan is out
         return proposals[choice.index, :, :2], CHOSE_PICKED
 
     def _run_stages(self, stages, cycle_start: float | None, spent: dict | None = None,
@@ -387,12 +398,19 @@ class PlanningLoop:
         """Time the refinement this cycle skipped, after its plan went out, if the time to the next
         cycle holds the reserve; record refine + this cycle's smoothing, as a refined cycle does."""
         run, self._probe = self._probe, None
-        if run is None or self.clock.now() - cycle_start + self.refine_reserve() > self.config.period_s:
-            return
-        t = self.clock.now()
-        self._run_stages(run(), None)  # only its cost: this cycle's plan is already on the bus
-        self.refine_costs.append(self.clock.now() - t + smoothing_s)
-        self.refine_probes += 1
+        if run is not None and self.clock.now() - cycle_start + self.refine_reserve() <= self.config.period_s:
+            t = self.clock.now()
+            self._run_stages(run(), None)  # only its cost: this cycle's plan is already on the bus
+            self.refine_costs.append(self.clock.now() - t + smoothing_s)
+            self.refine_probes += 1
+        run, self._lite_probe = self._lite_probe, None
+        # its longest cost, not the start gate's median: a probe must end before the next cycle
+        lite_slack = self._learned(self.lite_costs, self.config.refine_lite_reserve_s)
+        if run is not None and self.clock.now() - cycle_start + lite_slack <= self.config.period_s:
+            t = self.clock.now()
+            self._run_stages(run(), None, lite=True)  # its stage costs too, for its stage guard
+            self.lite_costs.append(self.clock.now() - t + smoothing_s)
+            self.lite_probes += 1
 
     def refine_reserve(self) -> float:
         """[s] the budget that must be left for refinement to start (LoopConfig, refine_reserve_*)."""

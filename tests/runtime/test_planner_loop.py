@@ -839,3 +839,33 @@ def test_no_tracking_pass_starts_inside_the_reserve_before_the_next_cycle(monkey
     assert rig.loop.tracked_between == 3
     rig.loop.track_between_cycles(rig.clock.now() + 0.0095, ready)
     assert rig.loop.tracked_between == 4
+
+
+def test_a_light_refinement_that_never_fits_its_start_value_is_probed_after_the_plan_is_out(monkeypatch):
+    """Inference 40 ms (simulated) at a 60 ms budget: the whole refinement (20 ms, reserve 1.15 x
+    that) never starts and the light one's 25 ms start value never fits the 20 ms left. Each such
+    cycle times a light refinement of its pick once the plan is out (the cycle's own time
+    unchanged), after the whole refinement's probe, where the slack still holds 25 ms; after 3 the
+    light reserve is what it costs (1.15 x 10 ms) and the next cycle refines its pick in-line, on
+    time. Without probes it picks for ever."""
+    holder, cost = {}, {"s": 0.020, "lite_s": 0.010}
+    _timed_refine(monkeypatch, holder, cost)
+    rig = holder["rig"] = Rig(config=LoopConfig(budget_s=0.06))
+    rig.planner.slow, rig.planner.delay = set(range(100)), 0.040
+    for n in range(1, 4):
+        record, _ = rig.cycle()
+        assert not record.missed and record.total == pytest.approx(0.040)
+        assert rig.loop.lite_refined == 0 and rig.loop.lite_probes == n and rig.loop.refine_probes == n
+    assert rig.loop.lite_reserve() == pytest.approx(1.15 * 0.010)
+    record, _ = rig.cycle()
+    assert not record.missed and record.total == pytest.approx(0.050) and rig.loop.lite_refined == 1
+    # every probe fit in the slack: each cycle still started on its 100 ms deadline
+    starts = [r.start - rig.watchdog.records[0].start for r in rig.watchdog.records]
+    assert starts == pytest.approx([0.0, 0.1, 0.2, 0.3])
+
+    off = Rig(config=LoopConfig(budget_s=0.06, refine_lite_probe=False))
+    holder["rig"] = off
+    off.planner.slow, off.planner.delay = set(range(100)), 0.040
+    for _ in range(5):
+        off.cycle()
+    assert off.loop.lite_refined == 0 and off.loop.lite_probes == 0 and off.loop.refine_probes == 5
