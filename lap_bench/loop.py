@@ -14,7 +14,10 @@ Figures:
   status frame with INPUTS_VALID = 1 (10 Hz, so about one sample per cycle; resolution 0.01 ms);
   the watchdog's own per-run maxima are listed too;
 - setpoint jitter: the period error |dt - 20 ms| between consecutive PLANNER_COMMAND frames in
-  bus.log (log timestamps: the hub's relay time, or the kernel's on SocketCAN), p50 / p99 / max.
+  bus.log (log timestamps: the hub's relay time, or the kernel's on SocketCAN), p50 / p99 / max;
+  beside it the same period error and the lateness after each deadline at the sender, read by the
+  setpoint thread itself just before each send (the watchdog report's `setpoints.send_*`), so a
+  late frame can be told apart: left us late, or delayed between our send and the log's stamp.
 """
 from __future__ import annotations
 
@@ -27,6 +30,7 @@ import numpy as np
 
 from firmware_sim.rig.bench import HUB_RT_PRIORITY
 from firmware_sim.rig.host import HOST_STEAL_VOIDS_TIMING_S
+from lap_vehicle.runtime.timing import DelayHistogram
 from lap_vehicle.runtime.watchdog import SLOWED_FACTOR
 
 from . import percentiles_ms, scenario_for_spec
@@ -255,6 +259,19 @@ def _mean(values: list) -> float | None:
     return sum(scored) / len(scored) if scored else None
 
 
+def _sender_histogram(wds: list[dict], name: str) -> dict | None:
+    """The setpoint thread's `name` histograms of all runs, merged: n, p50 / p99 / max [ms]."""
+    parts = [(w.get("setpoints") or {}).get(name) for w in wds]
+    if not parts or any(p is None for p in parts):
+        return None
+    merged = DelayHistogram.from_dict(parts[0])
+    for part in parts[1:]:
+        merged.merge(DelayHistogram.from_dict(part))
+    summary = merged.to_dict()
+    return {"n": summary["n"], "p50": summary["p50_ms"], "p99": summary["p99_ms"], "max": summary["max_ms"],
+            "bin_ms": summary["bin_ms"]}
+
+
 def _figures(runs: list[dict], budget_ms: float) -> dict:
     """The summed figures of one arm's runs, its targets, and the same figures over the runs with
     little host steal (`low_steal`: under LOW_STEAL_S on every CPU). The targets are judged on
@@ -287,6 +304,9 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         "setpoint_jitter_ms": percentiles_ms(errors),
         "setpoint_frames": sum(r["bus"]["setpoint_frames"] for r in runs),
         "setpoint_late_ticks": sum(r["bus"]["late_ticks"] for r in runs),
+        # the sender's own clock, before each send (None where a run's report has no such field)
+        "setpoint_send_period_error_ms": _sender_histogram(wds, "send_period_error"),
+        "setpoint_send_late_ms": _sender_histogram(wds, "send_late"),
         "steal_ms": {cpu: round(sum((r.get("steal_ms") or {}).get(cpu, 0.0) for r in runs), 1)
                      for cpu in sorted({c for r in runs for c in (r.get("steal_ms") or {})})},
         "per_run": [_run_row(r) for r in runs],
@@ -330,6 +350,16 @@ def table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def sender_timing_text(res: dict) -> str:
+    """The setpoint thread's own send timing (`_sender_histogram`), one line."""
+    period, late = res.get("setpoint_send_period_error_ms"), res.get("setpoint_send_late_ms")
+    if not period or not late or not period["n"]:
+        return "setpoint timing at the sender: not recorded"
+    return (f"at the sender, before each send ({period['bin_ms']:.2f} ms bins, upper edges): period error p50 "
+            f"{period['p50']:.2f} ms, p99 {period['p99']:.2f} ms, max {period['max']:.2f} ms; lateness after "
+            f"the deadline p50 {late['p50']:.2f} ms, p99 {late['p99']:.2f} ms, max {late['max']:.2f} ms")
+
+
 def _arm_lines(res: dict) -> list[str]:
     c, j = res["cycle_ms"], res["setpoint_jitter_ms"]
     lines = [f"{'scenario':34s} {'outcome':10s} {'planning':>8s} {'misses':>6s} {'reject':>6s} {'wd p50':>7s} "
@@ -350,6 +380,7 @@ def _arm_lines(res: dict) -> list[str]:
               f"max {c['max']:.2f} ms; watchdog max {res['cycle_max_ms_watchdog']:.2f} ms",
               f"setpoint jitter |dt - 20 ms| over {res['setpoint_frames']} PLANNER_COMMAND frames: p50 {j['p50']:.3f} ms, "
               f"p99 {j['p99']:.3f} ms, max {j['max']:.3f} ms; {res['setpoint_late_ticks']} gaps > 30 ms",
+              sender_timing_text(res),
               f"refinement: {res['refine_skipped_cycles']} cycles skipped it, {res.get('refine_abandoned_cycles', 0)} "
               f"stopped it (stage guard), {res.get('refine_lite_cycles', 0)} of those refined their pick alone, "
               f"{res['refine_cost_probes']} probes; mean world score "

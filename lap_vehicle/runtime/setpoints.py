@@ -21,7 +21,8 @@ import numpy as np
 
 from ..bus.codec import Encoder
 from .smoothing import SmoothedTrajectory, VehicleNow, safe_stop_trajectory
-from .timing import CONTROL_PERIOD_S, HEARTBEAT_PERIOD_S, Clock, DeadlineScheduler, apply_realtime_priority
+from .timing import (CONTROL_PERIOD_S, HEARTBEAT_PERIOD_S, Clock, DeadlineScheduler, DelayHistogram,
+                     apply_realtime_priority)
 
 MODE_OFF, MODE_DRIVE, MODE_SAFE_STOP, MODE_HOLD = 0, 1, 2, 3
 STATE_INIT, STATE_STANDBY, STATE_ACTIVE, STATE_DEGRADED, STATE_SAFE_STOP, STATE_FAULT = range(6)
@@ -95,6 +96,13 @@ class SetpointStream:
         self.realtime_priority = realtime_priority  # SCHED_FIFO priority of the thread, 0 = off
         self.realtime = "not started"  # what the thread got (apply_realtime_priority)
         self._priority_set = threading.Event()
+        # The sender's own timing, read at the moment before each PLANNER_COMMAND goes to the bus:
+        # how late after its deadline, and the period error between consecutive sends (the bus
+        # log's jitter figure, without the bus and the hub). Next to the bus log's figure it says
+        # whether a late frame left us late or was delayed on its way.
+        self.send_late = DelayHistogram()
+        self.send_period_error = DelayHistogram()
+        self._last_sent_at: float | None = None
 
     # --- planning-loop side --------------------------------------------------------------------
     def update(self, trajectory: SmoothedTrajectory | None, status: PlannerStatus) -> None:
@@ -114,7 +122,9 @@ class SetpointStream:
             return self._last
 
     # --- one 20 ms tick (the thread calls this; lock-step tests call it directly) --------------
-    def tick(self) -> can.Message:
+    def tick(self, deadline: float | None = None) -> can.Message:
+        """One 20 ms tick; `deadline` [s, monotonic] is the one the thread woke for (lock-step
+        callers pass none, and no send timing is recorded)."""
         now = self.clock.now()
         with self._lock:
             trajectory, status = self._trajectory, self._status
@@ -139,6 +149,8 @@ class SetpointStream:
             "ENGAGE_REQUEST": int(status.engage_request), "MODE": status.mode,
             "TARGET_ACCEL": accel, "TARGET_CURVATURE": curvature, "TARGET_SPEED": speed,
         }, clamp=True)
+        if deadline is not None:
+            self._record_send_time(self.clock.now(), deadline)
         self._send(command)
         self.sent_commands += 1
         if self._ticks % self._heartbeat_every == 0:
@@ -155,6 +167,13 @@ class SetpointStream:
             self.sent_paths += 1
         self._ticks += 1
         return command
+
+    def _record_send_time(self, sent_at: float, deadline: float) -> None:
+        self.send_late.add(sent_at - deadline)
+        last, self._last_sent_at = self._last_sent_at, sent_at
+        # as the bus log's figure: gaps over 1.5 periods (a skipped tick) are not a period error
+        if last is not None and sent_at - last < 1.5 * CONTROL_PERIOD_S:
+            self.send_period_error.add(abs(sent_at - last - CONTROL_PERIOD_S))
 
     def _send(self, msg: can.Message) -> None:
         if self.bus is None:
@@ -175,10 +194,10 @@ class SetpointStream:
         self._priority_set.set()
         scheduler = DeadlineScheduler(CONTROL_PERIOD_S, self.clock)
         while not self._stop.is_set():
-            scheduler.wait()
+            tick = scheduler.wait()
             if self._stop.is_set():
                 break
-            self.tick()
+            self.tick(tick.deadline)
         self.skipped_ticks = scheduler.skipped_total
 
     def stop(self, disengage: bool = True) -> None:

@@ -101,6 +101,65 @@ class DeadlineScheduler:
         return tick
 
 
+class DelayHistogram:
+    """Counts of small delays [s] in `bin_s`-wide bins up to `top_s`, the rest in one overflow bin.
+
+    Memory stays bounded over a run of any length (a vehicle runs for hours at 50 Hz), two runs'
+    counts add up exactly (`merge`), and a percentile comes out as the upper edge of its bin, so
+    it never reads better than the samples were. The largest sample is kept exactly.
+    """
+
+    def __init__(self, bin_s: float = 50e-6, top_s: float = 0.02):
+        if bin_s <= 0 or top_s <= bin_s:
+            raise ValueError("DelayHistogram: need 0 < bin_s < top_s")
+        self.bin_s = bin_s
+        self.bins = int(math.ceil(top_s / bin_s))
+        self.counts = [0] * (self.bins + 1)  # the last one: at or over top_s
+        self.n = 0
+        self.max_s = 0.0
+
+    def add(self, delay_s: float) -> None:
+        delay_s = max(delay_s, 0.0)
+        self.counts[min(int(delay_s / self.bin_s), self.bins)] += 1
+        self.n += 1
+        self.max_s = max(self.max_s, delay_s)
+
+    def merge(self, other: "DelayHistogram") -> None:
+        if (other.bin_s, other.bins) != (self.bin_s, self.bins):
+            raise ValueError("DelayHistogram.merge: the bins differ")
+        self.counts = [a + b for a, b in zip(self.counts, other.counts)]
+        self.n += other.n
+        self.max_s = max(self.max_s, other.max_s)
+
+    def percentile_s(self, q: float) -> float:
+        """[s] the upper edge of the bin holding the q-th percentile (max_s past the last bin)."""
+        if self.n == 0:
+            return float("nan")
+        rank = max(1, math.ceil(q / 100.0 * self.n))
+        seen = 0
+        for index, count in enumerate(self.counts):
+            seen += count
+            if seen >= rank:
+                return self.max_s if index == self.bins else min((index + 1) * self.bin_s, self.max_s)
+        return self.max_s
+
+    def to_dict(self) -> dict:
+        """For a report: n, p50 / p99 / max [ms], and the non-empty bins (index: count) to merge."""
+        return {"n": self.n, "p50_ms": round(self.percentile_s(50) * 1e3, 3) if self.n else None,
+                "p99_ms": round(self.percentile_s(99) * 1e3, 3) if self.n else None,
+                "max_ms": round(self.max_s * 1e3, 3), "bin_ms": self.bin_s * 1e3,
+                "top_ms": self.bins * self.bin_s * 1e3, "bins": {str(i): c for i, c in enumerate(self.counts) if c}}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "DelayHistogram":
+        histogram = cls(data["bin_ms"] / 1e3, data["top_ms"] / 1e3)
+        for index, count in data["bins"].items():
+            histogram.counts[int(index)] += int(count)
+        histogram.n = int(data["n"])
+        histogram.max_s = float(data["max_ms"]) / 1e3
+        return histogram
+
+
 def apply_realtime_priority(priority: int) -> str:
     """Put the calling thread under SCHED_FIFO at `priority` (1..99); 0 leaves it as it is.
 

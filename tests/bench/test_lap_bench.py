@@ -278,3 +278,24 @@ def test_loop_reports_the_runs_the_host_left_alone_beside_all_runs():
     assert abs(q["setpoint_jitter_ms"]["p99"] - 0.5) < 1e-9  # the quiet run's frames only
     assert "the 1 of 2 runs with under 0.3 s of host steal" in low_steal_text(res)
     assert "no run had" in low_steal_text(_figures([run(5000.0, 3, [0.01] * 10)], budget_ms=60.0))
+
+
+def test_loop_merges_the_setpoint_threads_own_timing_over_runs_and_says_when_a_run_lacks_it():
+    from lap_bench.loop import _sender_histogram, sender_timing_text
+    from lap_vehicle.runtime.timing import DelayHistogram
+
+    def report(*delays_s):
+        histogram = DelayHistogram()
+        for d in delays_s:
+            histogram.add(d)
+        return {"setpoints": {"send_late": histogram.to_dict(), "send_period_error": histogram.to_dict()}}
+
+    # 99 frames on time in one run, one 3 ms late in the other: p99 over both is the on-time bin
+    runs = [report(*[0.02e-3] * 99), report(3.0e-3)]
+    merged = _sender_histogram(runs, "send_late")
+    assert merged["n"] == 100 and merged["p99"] == pytest.approx(0.05) and merged["max"] == pytest.approx(3.0)
+    text = sender_timing_text({"setpoint_send_period_error_ms": merged, "setpoint_send_late_ms": merged})
+    assert "p99 0.05 ms" in text and "max 3.00 ms" in text
+    # a run from before the field: no merged figure rather than one over some of the runs
+    assert _sender_histogram(runs + [{"setpoints": {}}], "send_late") is None
+    assert sender_timing_text({"setpoint_send_period_error_ms": None}).endswith("not recorded")

@@ -80,3 +80,19 @@ def test_the_stream_sends_the_path_with_every_heartbeat_and_none_while_not_engag
     # 100 ms into the trajectory, 1.3 m driven: segments end at 11.3, 21.3, 31.3 and 41.3 m, the arc from 25 m
     assert paths[1]["KNOT_SPACING"] == 10.0
     assert [paths[1][f"CURVATURE_{i}"] for i in range(1, 5)] == pytest.approx([0.0, 0.0, 0.0126, 0.02], abs=2e-4)
+
+
+def test_the_stream_records_its_own_send_lateness_and_period_error():
+    clock = FakeClock(10.0)
+    stream = SetpointStream(bus=None, clock=clock)
+    for deadline, sent_at in ((10.00, 10.0001), (10.02, 10.0233), (10.04, 10.0401), (10.10, 10.1002)):
+        clock.sleep_until(sent_at)
+        stream.tick(deadline)
+    stream.tick()  # a lock-step caller passes no deadline: nothing recorded
+    # late 0.1, 3.3, 0.1, 0.2 ms; periods 23.2 and 16.8 ms (errors 3.2 each); the 60 ms gap of a
+    # skipped tick is not a period error, as in the bus log's figure
+    assert stream.send_late.n == 4 and stream.send_period_error.n == 2
+    assert stream.send_late.max_s == pytest.approx(3.3e-3)
+    assert stream.send_period_error.percentile_s(50) == pytest.approx(3.2e-3, abs=stream.send_period_error.bin_s)
+    report = stream.send_late.to_dict()
+    assert report["n"] == 4 and report["max_ms"] == pytest.approx(3.3)
