@@ -14,7 +14,8 @@ Figures:
   status frame with INPUTS_VALID = 1 (10 Hz, so about one sample per cycle; resolution 0.01 ms);
   the watchdog's own per-run maxima are listed too;
 - setpoint jitter: the period error |dt - 20 ms| between consecutive PLANNER_COMMAND frames in
-  bus.log (log timestamps: the hub's relay time, or the kernel's on SocketCAN), p50 / p99 / max;
+  bus.log (log timestamps: the hub's relay time, or the kernel's on SocketCAN), p50 / p99 / max,
+  gaps included, the frame that withdraws the engage request at the stream's stop left out;
   beside it the same period error and the lateness after each deadline at the sender, read by the
   setpoint thread itself just before each send (the watchdog report's `setpoints.send_*`), so a
   late frame can be told apart: left us late, or delayed between our send and the log's stamp.
@@ -138,18 +139,26 @@ def bus_figures(log_path: Path) -> dict:
     cmd_id, status_id = specs["PLANNER_COMMAND"].frame_id, specs["PLANNER_STATUS"].frame_id
     period = specs["PLANNER_COMMAND"].cycle_time_s
     decoder = Decoder()
-    t_cmd, cycle_s = [], []
+    t_cmd, engaged, cycle_s = [], [], []
     if log_path.is_file():
         for msg in can.LogReader(str(log_path)):
             if msg.arbitration_id == cmd_id:
                 t_cmd.append(msg.timestamp)
+                d = decoder.decode(msg.arbitration_id, msg.data)
+                engaged.append(d.values is not None and int(d.values["ENGAGE_REQUEST"]) == 1)
             elif msg.arbitration_id == status_id:
                 d = decoder.decode(msg.arbitration_id, msg.data)
                 if d.values is not None and d.usable and int(d.values["INPUTS_VALID"]) == 1:
                     cycle_s.append(float(d.values["LAST_CYCLE_TIME"]) / 1e3)
+    # The stream's last frame withdraws the engage request as it stops, at once and off its
+    # 20 ms grid (SetpointStream.stop): not a period error of the stream, so it is left out.
+    stop_frame = len(t_cmd) >= 2 and not engaged[-1] and t_cmd[-1] - t_cmd[-2] < 0.5 * period
+    if stop_frame:
+        t_cmd = t_cmd[:-1]
     dt = np.diff(np.asarray(t_cmd, dtype=float))
     return {"setpoint_frames": len(t_cmd), "period_s": period, "period_errors_s": np.abs(dt - period).tolist(),
-            "late_ticks": int(np.sum(dt > 1.5 * period)), "status_cycle_times_s": cycle_s}
+            "late_ticks": int(np.sum(dt > 1.5 * period)), "status_cycle_times_s": cycle_s,
+            "stop_frame_left_out": bool(stop_frame)}
 
 
 def _sum_causes(watchdogs: list[dict]) -> dict[str, int]:

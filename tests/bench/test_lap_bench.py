@@ -149,6 +149,29 @@ def test_loop_reads_jitter_and_cycle_times_from_a_bus_log(tmp_path):
     assert np.allclose(fig["status_cycle_times_s"], [0.041, 0.042, 0.043, 0.044])  # idle frame left out
 
 
+def test_the_loops_jitter_leaves_out_the_frame_that_withdraws_the_engage_request_at_stop(tmp_path):
+    from lap_bench.loop import bus_figures
+    from lap_vehicle.bus import Encoder
+
+    enc = Encoder()
+    lines, t = [], 100.0
+    # three frames on the 20 ms grid, then the stop frame 0.5 ms after the last (engage withdrawn)
+    for dt, engage in ((0.0, 1), (0.020, 1), (0.020, 1), (0.0005, 0)):
+        t += dt
+        frame = enc.encode("PLANNER_COMMAND", {**_command(), "ENGAGE_REQUEST": engage, "MODE": engage})
+        lines.append(f"({t:.6f}) vcan0 100#{frame.hex().upper()}")
+    log = tmp_path / "bus.log"
+    log.write_text("\n".join(lines) + "\n")
+    fig = bus_figures(log)
+    assert fig["stop_frame_left_out"] and fig["setpoint_frames"] == 3
+    assert np.allclose(np.asarray(fig["period_errors_s"]) * 1e3, [0.0, 0.0], atol=1e-3)
+    # an engaged frame that early is a real period error and stays in
+    lines[-1] = lines[-1].replace(f"100#{frame.hex().upper()}",
+                                  f"100#{enc.encode('PLANNER_COMMAND', _command()).hex().upper()}")
+    log.write_text("\n".join(lines) + "\n")
+    assert not bus_figures(log)["stop_frame_left_out"] and bus_figures(log)["setpoint_frames"] == 4
+
+
 def _command() -> dict:
     return {"ENGAGE_REQUEST": 1, "MODE": 1, "TARGET_ACCEL": 0.0, "TARGET_CURVATURE": 0.0, "TARGET_SPEED": 5.0}
 
