@@ -150,7 +150,8 @@ def _components(config: dict, clock, bus, plan, map_context):
     stream = SetpointStream(bus, clock, max_plan_age_s=loop_cfg["max_plan_age_s"],
                             safe_stop_decel=loop_cfg["safe_stop_decel"],
                             safe_stop_jerk=loop_cfg["safe_stop_jerk"],
-                            realtime_priority=config["runtime"]["setpoint_rt_priority"])
+                            realtime_priority=config["runtime"]["setpoint_rt_priority"],
+                            transmit=config["runtime"]["setpoint_transmit"])
     watchdog = LatencyWatchdog(budget_s=loop_cfg["budget_ms"] / 1e3)
     tracker_cfg = config["tracker"]
     loop = PlanningLoop(
@@ -194,6 +195,7 @@ def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream
             "setpoints": {"commands_sent": stream.sent_commands, "status_sent": stream.sent_status,
                           "paths_sent": stream.sent_paths,
                           "send_errors": stream.send_errors, "thread_priority": stream.realtime,
+                          "transmit": stream.transmit, "timer": stream.timer_stats,
                           "send_late": stream.send_late.to_dict(),
                           "send_period_error": stream.send_period_error.to_dict()},
             "model_errors": loop.model_errors, "final_state": loop.state,
@@ -341,7 +343,8 @@ def run(args) -> int:
     next_console = started
     print(f"lap-vehicle: planner {model_path.name} ({artifact.metadata.get('planner', '?')}, "
           f"K={artifact.num_proposals}) on {args.can}, budget {config['loop']['budget_ms']:.0f} ms, "
-          f"setpoint thread {stream.realtime}, planning thread on {placement.planning_thread}", flush=True)
+          f"setpoint thread {stream.realtime}, transmit {stream.transmit}, planning thread on "
+          f"{placement.planning_thread}", flush=True)
     try:
         while not stop.is_set():
             if args.duration is not None and clock.now() - started >= args.duration:

@@ -42,6 +42,9 @@ def load_config(path: str | Path | None = None) -> dict:
     if not 0 <= config["runtime"]["setpoint_rt_priority"] <= 99:
         raise ConfigError(f"{path}: [runtime] setpoint_rt_priority: must be 0 (normal priority) or a SCHED_FIFO "
                           f"priority 1..99, got {config['runtime']['setpoint_rt_priority']!r}")
+    if config["runtime"]["setpoint_transmit"] not in ("python", "timer"):
+        raise ConfigError(f"{path}: [runtime] setpoint_transmit: must be \"python\" or \"timer\", got "
+                          f"{config['runtime']['setpoint_transmit']!r}")
     if not config["loop"]["refine_reserve_margin"] >= 1.0:
         raise ConfigError(f"{path}: [loop] refine_reserve_margin: must be >= 1 (a smaller one starts "
                           f"refinements their measured cost says do not fit), got "

@@ -145,11 +145,20 @@ class FilteringSocketcandBus(can.BusABC):
                 return None, True
         return self._queue.popleft(), True  # filtered already: python-can must not filter again
 
-    def send(self, msg: can.Message, timeout=None) -> None:
+    @staticmethod
+    def wire_bytes(msg: can.Message) -> bytes:
+        """The exact bytes `send` writes for `msg`: one socketcand `< send ... >` command."""
         data = " ".join(f"{b:x}" for b in msg.data[: msg.dlc])
-        line = f"< send {_id_token(msg.arbitration_id, msg.is_extended_id).decode()} {msg.dlc:X} {data} >"
+        return f"< send {_id_token(msg.arbitration_id, msg.is_extended_id).decode()} {msg.dlc:X} {data} >".encode()
+
+    def fileno(self) -> int:
+        """The TCP socket, for a writer outside Python (runtime/tx_timer.py): while one writes, the
+        caller sends nothing through `send`, so two commands never interleave on the stream."""
+        return self._sock.fileno()
+
+    def send(self, msg: can.Message, timeout=None) -> None:
         try:
-            self._sock.sendall(line.encode())
+            self._sock.sendall(self.wire_bytes(msg))
         except OSError as exc:
             raise can.CanOperationError(f"{self.channel_info}: send failed: {exc}") from exc
 

@@ -9,6 +9,12 @@ ECU sees a frozen counter and a timeout, never resent stale data.
 
 Its own guard: a trajectory older than `max_plan_age_s` is replaced by a jerk-limited safe stop
 from the last commanded state, so even a hung planning loop ends in a controlled stop.
+
+Two ways to put a tick's frames on the bus (`transmit`): "python" sends them from this thread when
+it wakes at the deadline; "timer" wakes `TX_LEAD_S` earlier, encodes them for the deadline (the
+trajectory sampled at the time the frame leaves) and queues them to a C thread that writes them at
+the deadline without the interpreter's lock (tx_timer.py). Either way nothing is sent that this
+thread did not encode, so a stalled stream still freezes the counter and the ECU times out.
 """
 from __future__ import annotations
 
@@ -22,7 +28,11 @@ import numpy as np
 from ..bus.codec import Encoder
 from .smoothing import SmoothedTrajectory, VehicleNow, safe_stop_trajectory
 from .timing import (CONTROL_PERIOD_S, HEARTBEAT_PERIOD_S, Clock, DeadlineScheduler, DelayHistogram,
-                     apply_realtime_priority)
+                     MonotonicClock, apply_realtime_priority)
+from .tx_timer import TX_LEAD_S, TxTimer, TxTimerUnavailable
+from .tx_timer import load as load_tx_timer
+
+TRANSMIT_MODES = ("python", "timer")
 
 MODE_OFF, MODE_DRIVE, MODE_SAFE_STOP, MODE_HOLD = 0, 1, 2, 3
 STATE_INIT, STATE_STANDBY, STATE_ACTIVE, STATE_DEGRADED, STATE_SAFE_STOP, STATE_FAULT = range(6)
@@ -73,7 +83,9 @@ class PlannerStatus:
 class SetpointStream:
     def __init__(self, bus: can.BusABC | None, clock: Clock, encoder: Encoder | None = None,
                  max_plan_age_s: float = 1.0, safe_stop_decel: float = -3.0,
-                 safe_stop_jerk: float = 2.5, realtime_priority: int = 0):
+                 safe_stop_jerk: float = 2.5, realtime_priority: int = 0, transmit: str = "python"):
+        if transmit not in TRANSMIT_MODES:
+            raise ValueError(f"SetpointStream: transmit must be one of {TRANSMIT_MODES}, got {transmit!r}")
         self.bus = bus
         self.clock = clock
         self.encoder = encoder or Encoder()
@@ -103,6 +115,11 @@ class SetpointStream:
         self.send_late = DelayHistogram()
         self.send_period_error = DelayHistogram()
         self._last_sent_at: float | None = None
+        self.transmit_requested = transmit
+        self.transmit = "python"  # what the thread uses; "python (why)" where a timer was refused
+        self._timer: TxTimer | None = None
+        self._timer_stats: dict | None = None  # the timer's counters when it closed
+        self.timer_refused = 0  # frames the timer's queue refused (also in send_errors)
 
     # --- planning-loop side --------------------------------------------------------------------
     def update(self, trajectory: SmoothedTrajectory | None, status: PlannerStatus) -> None:
@@ -124,8 +141,13 @@ class SetpointStream:
     # --- one 20 ms tick (the thread calls this; lock-step tests call it directly) --------------
     def tick(self, deadline: float | None = None) -> can.Message:
         """One 20 ms tick; `deadline` [s, monotonic] is the one the thread woke for (lock-step
-        callers pass none, and no send timing is recorded)."""
+        callers pass none, and no send timing is recorded). With the timed transmit the frames are
+        encoded for `deadline` and leave then."""
+        timer = self._timer
+        timed = deadline is not None and timer is not None
         now = self.clock.now()
+        if timed:
+            now = max(now, deadline)  # [s] when this tick's frames leave: at the deadline, or at once if late
         with self._lock:
             trajectory, status = self._trajectory, self._status
             if trajectory is not None and status.engage_request and not self._own_safe_stop \
@@ -149,9 +171,14 @@ class SetpointStream:
             "ENGAGE_REQUEST": int(status.engage_request), "MODE": status.mode,
             "TARGET_ACCEL": accel, "TARGET_CURVATURE": curvature, "TARGET_SPEED": speed,
         }, clamp=True)
-        if deadline is not None:
-            self._record_send_time(self.clock.now(), deadline)
-        self._send(command)
+        if timed:
+            self._send(command, deadline, record=True)
+            for queued_for, sent_at in timer.results():  # earlier ticks' sends, written in C
+                self._record_send_time(sent_at, queued_for)
+        else:
+            if deadline is not None:
+                self._record_send_time(self.clock.now(), deadline)
+            self._send(command)
         self.sent_commands += 1
         if self._ticks % self._heartbeat_every == 0:
             plan_age = now - trajectory.start_time if trajectory is not None else 0.0
@@ -160,10 +187,10 @@ class SetpointStream:
                 "INPUTS_VALID": int(status.inputs_valid), "PLAN_REUSED": int(status.plan_reused),
                 "FAULT_CODE": status.fault_code, "LAST_CYCLE_TIME": status.last_cycle_time_ms,
                 "DEADLINE_MISSES": status.deadline_misses % 65536, "PLAN_AGE": plan_age,
-            }, clamp=True))
+            }, clamp=True), deadline if timed else None)
             self.sent_status += 1
             path = fallback_path(trajectory if status.engage_request else None, now)
-            self._send(self.encoder.message("PLANNER_PATH", path, clamp=True))
+            self._send(self.encoder.message("PLANNER_PATH", path, clamp=True), deadline if timed else None)
             self.sent_paths += 1
         self._ticks += 1
         return command
@@ -175,8 +202,15 @@ class SetpointStream:
         if last is not None and sent_at - last < 1.5 * CONTROL_PERIOD_S:
             self.send_period_error.add(abs(sent_at - last - CONTROL_PERIOD_S))
 
-    def _send(self, msg: can.Message) -> None:
+    def _send(self, msg: can.Message, deadline: float | None = None, record: bool = False) -> None:
+        """Send `msg` now, or with the timed transmit queue it for `deadline` [s, monotonic]."""
         if self.bus is None:
+            return
+        timer = self._timer
+        if deadline is not None and timer is not None:
+            if timer.queue(deadline, msg, record) is not None:
+                self.timer_refused += 1
+                self.send_errors += 1  # counted like a failed send; the ECU's timeout covers the rest
             return
         try:
             self.bus.send(msg)
@@ -185,19 +219,64 @@ class SetpointStream:
 
     # --- thread --------------------------------------------------------------------------------
     def start(self) -> None:
+        if self.transmit_requested == "timer":
+            try:
+                load_tx_timer()  # compiled here, if it must be, not on the 20 ms thread
+            except TxTimerUnavailable:
+                pass  # the thread's own try says why
         self._thread = threading.Thread(target=self._run, name="setpoints", daemon=True)
         self._thread.start()
-        self._priority_set.wait(1.0)  # so `realtime` says what the thread got
+        self._priority_set.wait(1.0)  # so `realtime` and `transmit` say what the thread got
+
+    @property
+    def timer_stats(self) -> dict | None:
+        """The timed transmit's counters (sent, write_errors, queue_full, results_dropped,
+        pending); None if it never ran."""
+        timer = self._timer
+        return timer.stats() if timer is not None else self._timer_stats
+
+    def _open_timer(self) -> None:
+        """On the stream's thread, after its priority is set: the C thread inherits its policy."""
+        if self.bus is None:
+            self.transmit = "python (no bus)"
+        elif not isinstance(self.clock, MonotonicClock):  # the C thread waits on CLOCK_MONOTONIC
+            self.transmit = f"python (the timed transmit needs the monotonic clock, not {type(self.clock).__name__})"
+        else:
+            try:
+                self._timer = TxTimer(self.bus)
+                self.transmit = "timer"
+            except TxTimerUnavailable as exc:
+                self.transmit = f"python ({exc})"
+
+    def _close_timer(self) -> None:
+        """Write what is queued (at most one tick's frames, due within TX_LEAD_S), keep the send
+        times and counters, and stop the C thread: from here on `_send` writes from Python."""
+        timer, self._timer = self._timer, None
+        if timer is None:
+            return
+        timer.flush()
+        for queued_for, sent_at in timer.results():
+            self._record_send_time(sent_at, queued_for)
+        self._timer_stats = timer.stats()
+        timer.close()
 
     def _run(self) -> None:
         self.realtime = apply_realtime_priority(self.realtime_priority)
+        if self.transmit_requested == "timer":
+            self._open_timer()
         self._priority_set.set()
+        # With the timer, wake early enough to encode and queue before the deadline (a plan that
+        # arrives within the lead is used one tick later).
+        lead = TX_LEAD_S if self._timer is not None else 0.0
         scheduler = DeadlineScheduler(CONTROL_PERIOD_S, self.clock)
-        while not self._stop.is_set():
-            tick = scheduler.wait()
-            if self._stop.is_set():
-                break
-            self.tick(tick.deadline)
+        try:
+            while not self._stop.is_set():
+                tick = scheduler.wait(lead)
+                if self._stop.is_set():
+                    break
+                self.tick(tick.deadline)
+        finally:
+            self._close_timer()
         self.skipped_ticks = scheduler.skipped_total
 
     def stop(self, disengage: bool = True) -> None:

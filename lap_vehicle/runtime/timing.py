@@ -85,7 +85,9 @@ class DeadlineScheduler:
         """[s] the deadline the next `wait()` sleeps until (a later one if that has passed)."""
         return self._start + self._index * self.period
 
-    def wait(self) -> Tick:
+    def wait(self, lead: float = 0.0) -> Tick:
+        """Sleep until `lead` [s] before the next deadline (0: the deadline itself) and return its
+        Tick; `lag` is measured from the wake-up time asked for. Overruns skip as without a lead."""
         deadline = self._start + self._index * self.period
         now = self.clock.now()
         skipped = 0
@@ -95,8 +97,8 @@ class DeadlineScheduler:
             self._index += skipped
             deadline = self._start + self._index * self.period
             self.skipped_total += skipped
-        self.clock.sleep_until(deadline)
-        tick = Tick(self._index, deadline, max(0.0, self.clock.now() - deadline), skipped)
+        self.clock.sleep_until(deadline - lead)
+        tick = Tick(self._index, deadline, max(0.0, self.clock.now() - (deadline - lead)), skipped)
         self._index += 1
         return tick
 
