@@ -16,9 +16,10 @@ Figures:
 - setpoint jitter: the period error |dt - 20 ms| between consecutive PLANNER_COMMAND frames in
   bus.log (log timestamps: the hub's relay time, or the kernel's on SocketCAN), p50 / p99 / max,
   gaps included, the frame that withdraws the engage request at the stream's stop left out;
-  beside it the same period error and the lateness after each deadline at the sender, read by the
-  setpoint thread itself just before each send (the watchdog report's `setpoints.send_*`), so a
-  late frame can be told apart: left us late, or delayed between our send and the log's stamp.
+  beside it the same period error and the lateness after each deadline at the sender, read just
+  before each write by the setpoint thread, or by the timed transmit's C thread (the watchdog
+  report's `setpoints.send_*`, with `setpoints.transmit`), so a late frame can be told apart: left
+  us late, or delayed between our send and the log's stamp.
 """
 from __future__ import annotations
 
@@ -281,6 +282,13 @@ def _sender_histogram(wds: list[dict], name: str) -> dict | None:
             "bin_ms": summary["bin_ms"]}
 
 
+def _count_by(values) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for value in values:
+        counts[value] = counts.get(value, 0) + 1
+    return counts
+
+
 def _figures(runs: list[dict], budget_ms: float) -> dict:
     """The summed figures of one arm's runs, its targets, and the same figures over the runs with
     little host steal (`low_steal`: under LOW_STEAL_S on every CPU). The targets are judged on
@@ -316,6 +324,8 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         # the sender's own clock, before each send (None where a run's report has no such field)
         "setpoint_send_period_error_ms": _sender_histogram(wds, "send_period_error"),
         "setpoint_send_late_ms": _sender_histogram(wds, "send_late"),
+        # how the stream sent, run by run: "timer" (the C thread), "python", or "python (why)"
+        "setpoint_transmit": _count_by(((w.get("setpoints") or {}).get("transmit", "python") for w in wds)),
         "steal_ms": {cpu: round(sum((r.get("steal_ms") or {}).get(cpu, 0.0) for r in runs), 1)
                      for cpu in sorted({c for r in runs for c in (r.get("steal_ms") or {})})},
         "per_run": [_run_row(r) for r in runs],
@@ -364,7 +374,9 @@ def sender_timing_text(res: dict) -> str:
     period, late = res.get("setpoint_send_period_error_ms"), res.get("setpoint_send_late_ms")
     if not period or not late or not period["n"]:
         return "setpoint timing at the sender: not recorded"
-    return (f"at the sender, before each send ({period['bin_ms']:.2f} ms bins, upper edges): period error p50 "
+    transmit = ", ".join(f"{mode}: {n} run(s)" for mode, n in (res.get("setpoint_transmit") or {}).items())
+    return (f"at the sender, each send's own time ({transmit or 'transmit not recorded'}; "
+            f"{period['bin_ms']:.2f} ms bins, upper edges): period error p50 "
             f"{period['p50']:.2f} ms, p99 {period['p99']:.2f} ms, max {period['max']:.2f} ms; lateness after "
             f"the deadline p50 {late['p50']:.2f} ms, p99 {late['p99']:.2f} ms, max {late['max']:.2f} ms")
 

@@ -304,7 +304,7 @@ def test_loop_reports_the_runs_the_host_left_alone_beside_all_runs():
 
 
 def test_loop_merges_the_setpoint_threads_own_timing_over_runs_and_says_when_a_run_lacks_it():
-    from lap_bench.loop import _sender_histogram, sender_timing_text
+    from lap_bench.loop import _count_by, _sender_histogram, sender_timing_text
     from lap_vehicle.runtime.timing import DelayHistogram
 
     def report(*delays_s):
@@ -317,8 +317,12 @@ def test_loop_merges_the_setpoint_threads_own_timing_over_runs_and_says_when_a_r
     runs = [report(*[0.02e-3] * 99), report(3.0e-3)]
     merged = _sender_histogram(runs, "send_late")
     assert merged["n"] == 100 and merged["p99"] == pytest.approx(0.05) and merged["max"] == pytest.approx(3.0)
-    text = sender_timing_text({"setpoint_send_period_error_ms": merged, "setpoint_send_late_ms": merged})
+    text = sender_timing_text({"setpoint_send_period_error_ms": merged, "setpoint_send_late_ms": merged,
+                               "setpoint_transmit": {"timer": 1, "python (no bus)": 1}})
     assert "p99 0.05 ms" in text and "max 3.00 ms" in text
+    assert "timer: 1 run(s), python (no bus): 1 run(s)" in text  # how each run sent
     # a run from before the field: no merged figure rather than one over some of the runs
     assert _sender_histogram(runs + [{"setpoints": {}}], "send_late") is None
     assert sender_timing_text({"setpoint_send_period_error_ms": None}).endswith("not recorded")
+    assert _count_by(w["setpoints"].get("transmit", "python") for w in [{"setpoints": {"transmit": "timer"}},
+                                                                        {"setpoints": {}}]) == {"timer": 1, "python": 1}
