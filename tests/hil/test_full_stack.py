@@ -415,6 +415,11 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
     if bench.spec.startswith("socketcand://"):  # the flood was dropped before parsing (socketcand_client.py)
         assert watchdog["bus_receive"]["client"] == "FilteringSocketcandBus"
         assert watchdog["bus_receive"]["frames_filtered"] >= frames, watchdog["bus_receive"]
+    # the setpoints went out through the timed transmit's C thread (the default), every one written
+    setpoints = watchdog["setpoints"]
+    assert setpoints["transmit"] == "timer", setpoints["transmit"]
+    assert setpoints["timer"]["write_errors"] == setpoints["timer"]["queue_full"] == 0, setpoints["timer"]
+    assert setpoints["send_errors"] == 0
     _no_collision(r.world)
     stolen = _stolen_since(steal_before)
     if watchdog["deadline_misses"] and stolen > HOST_STEAL_VOIDS_TIMING_S:
