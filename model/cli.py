@@ -88,6 +88,9 @@ def _export_args(p: argparse.ArgumentParser) -> None:
                         "conditioned branch only; omega != 1 also runs the unconditional branch, twice the DiT)")
     p.add_argument("--dp-steps", type=int, default=10)
     p.add_argument("--dp-name", default="dp")
+    p.add_argument("--dp-noise-scale", type=float, default=None,
+                   help="the waypoint baseline's initial noise scale at sampling (default: the config's, 0.5 as in "
+                        "Diffusion Planner); LAP's counterpart is --lap-temperature")
     p.add_argument("--only", choices=("lap", "dp"), default=None)
     p.add_argument("--note", default="", help="free text stored in the metadata (e.g. how far training got)")
 
@@ -152,7 +155,7 @@ def _train(stage: str, args) -> dict:
 def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2, lap_order: int = 1,
            lap_name: str = "lap", dp_steps: int = 10, dp_name: str = "dp", only: str | None = None,
            note: str = "", lap_decode: int = 1, lap_temperature: float | None = None,
-           lap_cfg_scale: float | None = None) -> list[Path]:
+           lap_cfg_scale: float | None = None, dp_noise_scale: float | None = None) -> list[Path]:
     from .dpm_solver import DPMSolver
     from .export import LAPSampler, WaypointSampler, build_metadata, save_artifact, training_weights
     from .train import alignment_head_trained, load_stage
@@ -184,8 +187,11 @@ def export(ckpt_dir: Path, art_dir: Path, proposals: int = 3, lap_steps: int = 2
     if only in (None, "dp"):
         dp, dp_cfg, dp_ck = load_stage(ckpt_dir, "teacher")
         solver = DPMSolver(dp_steps, 2, multistep=True)
+        config = copy.deepcopy(dp_ck["config"])
+        if dp_noise_scale is not None:
+            config["teacher"]["noise_scale"] = dp_cfg.teacher.noise_scale = float(dp_noise_scale)
         mod = WaypointSampler(dp, solver, proposals, dp_cfg.teacher.noise_scale)
-        meta = build_metadata("diffusion-planner", mod, dp_ck["config"], dp_ck["data_fingerprint"],
+        meta = build_metadata("diffusion-planner", mod, config, dp_ck["data_fingerprint"],
                               {"teacher": dp_ck.get("metrics", {})}, trained(dp_ck))
         meta["note"] = note
         written.append(save_artifact(mod, art_dir / f"{dp_name}.pt", meta))
@@ -221,7 +227,7 @@ def export_from_artifact(src: Path, art_dir: Path, args, argv: list[str]) -> Pat
     target = out.with_name(out.name + ".new") if out.resolve() == src.resolve() else out
     try:
         derive_artifact(artifact, target, steps, order, proposals, args.note, args.lap_temperature, training,
-                        args.lap_cfg_scale)
+                        args.lap_cfg_scale, args.dp_noise_scale)
     except ValueError as exc:
         raise SystemExit(f"lap-model export --from-artifact {src}: {exc}") from exc
     if target != out:
@@ -314,7 +320,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd == "export":
         ck = Path(args.ckpt) if args.ckpt else DEFAULT_OUT / args.config
         export(ck, Path(args.art_out), args.proposals, args.lap_steps, args.lap_order, args.lap_name, args.dp_steps,
-               args.dp_name, args.only, args.note, args.lap_decode, args.lap_temperature, args.lap_cfg_scale)
+               args.dp_name, args.only, args.note, args.lap_decode, args.lap_temperature, args.lap_cfg_scale,
+               args.dp_noise_scale)
         return 0
     stage = {"train-vae": "vae", "train-teacher": "teacher", "train": "lap"}.get(args.cmd)
     if stage:
@@ -325,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     if int(os.environ.get("RANK", "0")) == 0:
         export(Path(args.ckpt) if args.ckpt else _out(args), Path(args.art_out), args.proposals, args.lap_steps,
                args.lap_order, args.lap_name, args.dp_steps, args.dp_name, args.only, args.note, args.lap_decode,
-               args.lap_temperature, args.lap_cfg_scale)
+               args.lap_temperature, args.lap_cfg_scale, args.dp_noise_scale)
     return 0
 
 

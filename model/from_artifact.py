@@ -55,9 +55,11 @@ def rebuild_lap(artifact, steps: int, order: int, proposals: int, config: dict |
     return load_weights(module, artifact)
 
 
-def rebuild_dp(artifact, steps: int | None = None, proposals: int | None = None) -> WaypointSampler:
-    """An eager WaypointSampler with the artifact's weights (DPM-Solver++(2M), as exported)."""
-    cfg = config_from_dict(artifact.metadata["config"])
+def rebuild_dp(artifact, steps: int | None = None, proposals: int | None = None,
+               config: dict | None = None) -> WaypointSampler:
+    """An eager WaypointSampler with the artifact's weights (DPM-Solver++(2M), as exported); `config`
+    (the artifact's, edited: a noise scale) in place of the artifact's own."""
+    cfg = config_from_dict(config if config is not None else artifact.metadata["config"])
     steps = steps or int(artifact.metadata["sampler"]["steps"])
     module = WaypointSampler(WaypointPlanner(cfg.teacher), DPMSolver(steps, 2, multistep=True),
                              proposals or artifact.num_proposals, cfg.teacher.noise_scale)
@@ -82,9 +84,10 @@ def load_weights(module: torch.nn.Module, artifact) -> torch.nn.Module:
 
 def derive_artifact(artifact, out_path: Path, steps: int | None = None, order: int | None = None,
                     proposals: int | None = None, note: str = "", temperature: float | None = None,
-                    training: bytes | None = None, cfg_scale: float | None = None) -> Path:
+                    training: bytes | None = None, cfg_scale: float | None = None,
+                    noise_scale: float | None = None) -> Path:
     """Script the artifact's weights with the current sampler code (and, for LAP, another solver,
-    K, temperature or guidance weight) and save it with the artifact's metadata (validation and
+    K, temperature or guidance weight; for the baseline, another step count, K or noise scale) and save it with the artifact's metadata (validation and
     training history kept; the config records a changed temperature or guidance weight, so a
     rebuild of the result keeps it)."""
     meta = artifact.metadata
@@ -92,6 +95,8 @@ def derive_artifact(artifact, out_path: Path, steps: int | None = None, order: i
     proposals = proposals or artifact.num_proposals
     config = copy.deepcopy(meta["config"])
     if is_lap(artifact):
+        if noise_scale is not None:
+            raise ValueError("--dp-noise-scale is the waypoint baseline's; LAP's initial noise scale is --lap-temperature")
         steps, order = steps or int(sampler["steps"]), order or int(sampler["order"])
         if temperature is not None:
             config["lap"]["temperature"] = float(temperature)
@@ -107,8 +112,10 @@ def derive_artifact(artifact, out_path: Path, steps: int | None = None, order: i
             raise ValueError("--lap-cfg-scale is LAP's; the waypoint baseline has no guidance")
         if order not in (None, 2):
             raise ValueError("the waypoint baseline samples with DPM-Solver++(2M) only (order 2)")
-        module = rebuild_dp(artifact, steps, proposals)
-        what = f"DPM-Solver++(2M), {module.steps} steps, K = {proposals}"
+        if noise_scale is not None:
+            config["teacher"]["noise_scale"] = float(noise_scale)
+        module = rebuild_dp(artifact, steps, proposals, config)
+        what = f"DPM-Solver++(2M), {module.steps} steps, K = {proposals}, noise scale {module.noise_scale:g}"
     new = build_metadata(meta.get("planner", "lap"), module, config, meta.get("data_fingerprint", ""),
                          meta.get("validation", {}), meta.get("training", {}))
     new["note"] = note or f"re-scripted from {Path(artifact.path).name} (same weights; {what}). {meta.get('note', '')}"

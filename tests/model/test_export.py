@@ -194,3 +194,27 @@ def test_export_from_artifact_needs_no_checkpoint(artifacts, tmp_path):
     assert not np.allclose(guided.plan(scene, lap_noise)["trajectories"], base.plan(scene, lap_noise)["trajectories"])
     with pytest.raises(SystemExit):
         main(["export", "--from-artifact", str(artifacts["dp"]), "--lap-cfg-scale", "2", "--artifacts", str(tmp_path)])
+
+
+def test_export_from_artifact_sets_the_baselines_noise_scale(artifacts, tmp_path):
+    """`--dp-noise-scale` re-scripts the baseline at another initial noise scale (the counterpart of
+    LAP's temperature, for a comparison at matched scales): same weights, the scale in the module
+    and its config, the same given draw scaled by the new factor; LAP refuses it."""
+    from model.cli import main
+
+    assert main(["export", "--from-artifact", str(artifacts["dp"]), "--dp-noise-scale", "1.0", "--dp-name", "dp-n1",
+                 "--artifacts", str(tmp_path)]) == 0
+    old, new = load_planner(artifacts["dp"]), load_planner(tmp_path / "dp-n1.pt")
+    assert old.module.noise_scale == 0.5
+    assert new.module.noise_scale == 1.0 and new.metadata["config"]["teacher"]["noise_scale"] == 1.0
+    for key, value in old.module.state_dict().items():
+        assert torch.equal(value, new.module.state_dict()[key]), key
+    scene = {k: v for k, v in scenes(1, seed=5)[0].items() if k in FEATURE_SHAPES}
+    noise = torch.randn([1, *new.metadata["noise"]["shape"][1:]])
+    # the module scales a given draw by its own factor: old at 2x the draw is new at the draw
+    torch.testing.assert_close(new.plan(scene, noise)["trajectories"], old.plan(scene, 2.0 * noise)["trajectories"],
+                               atol=1e-4, rtol=0)
+    assert not np.allclose(new.plan(scene, noise)["trajectories"], old.plan(scene, noise)["trajectories"])
+    with pytest.raises(SystemExit, match="dp-noise-scale"):
+        main(["export", "--from-artifact", str(artifacts["lap_o1s2"]), "--dp-noise-scale", "1.0",
+              "--artifacts", str(tmp_path)])
