@@ -16,11 +16,9 @@ the same scale. Nothing is trained or tuned; the shipped files are not changed.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
-import platform
+import os
 import tempfile
-import warnings
 from pathlib import Path
 
 import torch
@@ -37,9 +35,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batches", type=int, default=8, help="validation batches of 16 scenes (results.py's default)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
-    # TorchScript's deprecation warning, deliberately; nothing else is hidden
-    warnings.filterwarnings("ignore", message=".*TorchScript.*deprecated.*")
     torch.set_num_threads(1)
+    from lap_bench import machine_info, quiet_torchscript
     from lap_vehicle.planner_artifact import load_planner
     from model.from_artifact import derive_artifact
     from model.results import multimodality
@@ -47,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     lap, dp = load_planner(args.lap), load_planner(args.dp)
     shipped = {"lap": float(lap.module.temperature), "dp": float(dp.module.noise_scale)}
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, quiet_torchscript():
         for scale in args.scales:
             lap_path, dp_path = Path(tmp) / f"lap-{scale:g}.pt", Path(tmp) / f"dp-{scale:g}.pt"
             derive_artifact(lap, lap_path, note=f"apd_temperature: temperature {scale:g}", temperature=scale)
@@ -63,12 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     if shipped["lap"] in by_scale and shipped["dp"] in by_scale:
         as_shipped = by_scale[shipped["lap"]]["lap"]["apd_m"] / by_scale[shipped["dp"]]["dp"]["apd_m"]
     out = {
-        "command": "python benchmarks/apd_temperature.py " + " ".join(argv if argv is not None else __import__("sys").argv[1:]),
-        "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"cpu": _cpu(), "python": platform.python_version(), "torch": torch.__version__},
+        "machine": machine_info(threads=1),  # CPU, versions, UTC date, the command line
         "val_data": args.val_data, "scenes": rows[0]["lap"]["scenes"] if rows else 0,
-        "artifacts": {"lap": str(args.lap.relative_to(REPO)) if args.lap.is_relative_to(REPO) else str(args.lap),
-                      "dp": str(args.dp.relative_to(REPO)) if args.dp.is_relative_to(REPO) else str(args.dp)},
+        "artifacts": {"lap": os.path.relpath(args.lap, REPO), "dp": os.path.relpath(args.dp, REPO)},
         "shipped_scales": shipped,
         "apd_ratio_as_shipped": as_shipped,
         "rows": rows,
@@ -81,16 +75,6 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps(out, indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
-
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor()
 
 
 if __name__ == "__main__":

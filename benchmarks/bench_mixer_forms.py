@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import List
@@ -24,8 +25,6 @@ from typing import List
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-import sys
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from model.layers import MixerBlock  # noqa: E402

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import torch
@@ -30,17 +29,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--by-shape", action="store_true")
     ap.add_argument("--rows", type=int, default=30)
     args = ap.parse_args(argv)
-    # TorchScript's deprecation warning, deliberately; nothing else is hidden
-    warnings.filterwarnings("ignore", message=".*TorchScript.*deprecated.*")
     torch.set_num_threads(1)
     torch.set_num_interop_threads(1)
     from torch.profiler import ProfilerActivity, profile
 
+    from lap_bench import quiet_torchscript
     from lap_bench.latency import scene_features
     from lap_vehicle.planner_artifact import load_planner
 
     scenes, _ = scene_features(8)
-    planner = load_planner(args.artifact)
+    with quiet_torchscript():
+        planner = load_planner(args.artifact)
     for i in range(20):
         planner.plan(scenes[i % 8])
     times = []

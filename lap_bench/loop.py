@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -283,10 +284,7 @@ def _sender_histogram(wds: list[dict], name: str) -> dict | None:
 
 
 def _count_by(values) -> dict[str, int]:
-    counts: dict[str, int] = {}
-    for value in values:
-        counts[value] = counts.get(value, 0) + 1
-    return counts
+    return dict(Counter(values))
 
 
 def _figures(runs: list[dict], budget_ms: float) -> dict:

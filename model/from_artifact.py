@@ -87,9 +87,9 @@ def derive_artifact(artifact, out_path: Path, steps: int | None = None, order: i
                     training: bytes | None = None, cfg_scale: float | None = None,
                     noise_scale: float | None = None) -> Path:
     """Script the artifact's weights with the current sampler code (and, for LAP, another solver,
-    K, temperature or guidance weight; for the baseline, another step count, K or noise scale) and save it with the artifact's metadata (validation and
-    training history kept; the config records a changed temperature or guidance weight, so a
-    rebuild of the result keeps it)."""
+    K, temperature or guidance weight; for the baseline, another step count, K or noise scale) and
+    save it with the artifact's metadata (validation and training history kept; the config records
+    a changed temperature, guidance weight or noise scale, so a rebuild of the result keeps it)."""
     meta = artifact.metadata
     sampler = meta["sampler"]
     proposals = proposals or artifact.num_proposals
