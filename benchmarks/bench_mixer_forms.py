@@ -27,6 +27,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from lap_bench import quiet_torchscript  # noqa: E402
 from model.layers import MixerBlock  # noqa: E402
 
 
@@ -81,8 +82,9 @@ def main(argv: list[str] | None = None) -> int:
         for name, (n, p, c) in {"lanes": (70, 20, 64), "neighbours": (32, 21, 64), "route": (25, 20, 64)}.items():
             torch.manual_seed(0)
             block = MixerBlock(p, c, 2 * p, 2 * c).eval()
-            forms = {"transpose": torch.jit.script(block), "left_matmul": torch.jit.script(LeftMatmul(block)),
-                     "one_gemm": torch.jit.script(OneGemm(block))}
+            with quiet_torchscript():
+                forms = {"transpose": torch.jit.script(block), "left_matmul": torch.jit.script(LeftMatmul(block)),
+                         "one_gemm": torch.jit.script(OneGemm(block))}
             x = torch.randn(1, n, p, c)
             ref = block(x)
             diffs = {k: float((m(x) - ref).abs().max()) for k, m in forms.items()}
