@@ -510,9 +510,8 @@ def refine_stages(proposals: np.ndarray, agents: list[AgentHistory], drivable: D
     # Each agent and static object in reach forecast once, for the collision, TTC and gap checks.
     times = DT * np.arange(1, horizon + 1)
     moving_agents = forecasts(within_reach(agents, ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading, times, lanes)
-    obstacles = forecasts(within_reach(standing(static_objects), ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading,
-                          times)
-    lines = forecasts(within_reach(standing(stop_lines), ego_xy, reach, SCORE_HORIZON_S), ego_xy, ego_heading, times)
+    obstacles = forecasts(standing(static_objects, ego_xy, reach), ego_xy, ego_heading, times)
+    lines = forecasts(standing(stop_lines, ego_xy, reach), ego_xy, ego_heading, times)
     statics = obstacles + lines
     collision, first_hit, ttc_bad = agent_checks(*near, [], ego_xy, ego_heading, SCORE_HORIZON_S,
                                                  predicted=moving_agents)

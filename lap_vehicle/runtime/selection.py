@@ -209,7 +209,7 @@ def select_proposal(proposals: np.ndarray, agents: list[AgentHistory], drivable:
                                                  collision_horizon_s)
     horizon = min(steps, int(round(collision_horizon_s / DT)))
     reach = float(np.linalg.norm(seg[:, :horizon], axis=-1).sum(axis=1).max(initial=0.0)) + 15.0  # [m]
-    obstacles = within_reach(standing(static_objects), ego_xy, reach, collision_horizon_s)
+    obstacles = standing(static_objects, ego_xy, reach)
     if obstacles:
         hit, first_static, ttc_static = agent_checks(xy, seg, heading, obstacles, ego_xy, ego_heading,
                                                      collision_horizon_s, boxes=True)
@@ -255,33 +255,54 @@ def forecast(agent: AgentHistory, ego_xy, ego_heading: float, times: np.ndarray,
     when it was forecast along its lane (`lanes` places it on one and it moves:
     DrivableIndex.along_lane), its unit direction of travel [T, 2] along that path; else the
     forecast is at constant velocity and the direction None."""
-    pos = _to_ego(agent.xy[-1], ego_xy, ego_heading)
-    vel = _to_ego(agent.xy[-1] + agent.velocity[-1], ego_xy, ego_heading) - pos
-    speed = float(np.linalg.norm(agent.velocity[-1]))
-    if lanes is not None and speed > 1.0:
-        course = float(np.arctan2(agent.velocity[-1][1], agent.velocity[-1][0]))
-        path = lanes.along_lane(np.asarray(agent.xy[-1], float), course, speed, times)
-        if path is not None:
-            future = _to_ego(path, ego_xy, ego_heading)
-            direction = np.gradient(np.concatenate([pos[None], future]), axis=0)[1:]
-            direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
-            return future, vel, direction
-    return pos + times[:, None] * vel, vel, None
+    (_, future, vel, direction), = forecasts([agent], ego_xy, ego_heading, times, lanes)
+    return future, vel, direction
 
 
 def forecasts(agents: list[AgentHistory], ego_xy, ego_heading: float, times: np.ndarray,
               lanes: "DrivableIndex | None" = None) -> list[tuple]:
     """(agent, future [T, 2], velocity [2], direction [T, 2] or None) per valid agent (`forecast`):
-    computed once per cycle and shared by every check that needs them."""
-    return [(agent, *forecast(agent, ego_xy, ego_heading, times, lanes)) for agent in agents if agent.valid[-1]]
+    computed once per cycle and shared by every check that needs them. The constant-velocity
+    forecasts are one array operation over all agents: a crowded scene's hundred parked cars,
+    one at a time, were a quarter of a light refinement (`lap-bench refine`, 2026-12-25)."""
+    valid = [agent for agent in agents if agent.valid[-1]]
+    if not valid:
+        return []
+    last = np.array([agent.xy[-1] for agent in valid], float)  # [A, 2] map frame
+    velocity = np.array([agent.velocity[-1] for agent in valid], float)  # [A, 2] m/s, map frame
+    pos = _to_ego(last, ego_xy, ego_heading)
+    vel = _to_ego(last + velocity, ego_xy, ego_heading) - pos  # [A, 2] m/s, ego frame
+    future = pos[:, None, :] + times[None, :, None] * vel[:, None, :]  # [A, T, 2]
+    out = [(agent, future[i], vel[i], None) for i, agent in enumerate(valid)]
+    if lanes is None:
+        return out
+    speed = np.sqrt(velocity[:, 0] ** 2 + velocity[:, 1] ** 2)  # [m/s]
+    for i in np.flatnonzero(speed > 1.0):
+        course = float(np.arctan2(velocity[i, 1], velocity[i, 0]))
+        path = lanes.along_lane(last[i], course, float(speed[i]), times)
+        if path is not None:
+            along = _to_ego(path, ego_xy, ego_heading)
+            direction = np.gradient(np.concatenate([pos[i][None], along]), axis=0)[1:]
+            direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-9)
+            out[i] = (valid[i], along, vel[i], direction)
+    return out
 
 
-def standing(static_objects: list[StaticObject]) -> list[AgentHistory]:
-    """Static objects (cones, parked cars) as agents that do not move, for the collision checks."""
-    return [AgentHistory(id=-1 - i, kind=AGENT_VEHICLE, length=o.length, width=o.width,
-                         xy=np.array([[o.x, o.y]]), heading=np.array([o.heading]),
-                         velocity=np.zeros((1, 2)), valid=np.ones(1, bool))
-            for i, o in enumerate(static_objects)]
+def standing(static_objects: list[StaticObject], ego_xy=None, reach: float = np.inf) -> list[AgentHistory]:
+    """Static objects (cones, parked cars) as agents that do not move, for the collision checks;
+    with `ego_xy`, only those within `reach` [m] of it (box half diagonal included: what
+    `within_reach` keeps of them, each still numbered by its place in `static_objects`). Filtered
+    before they become agents, since a crowded map has a hundred and a plan reaches a few."""
+    indices = range(len(static_objects))
+    if ego_xy is not None and static_objects:
+        box = np.array([(o.x, o.y, o.length, o.width) for o in static_objects], float)  # [S, 4]
+        gap = np.hypot(box[:, 0] - ego_xy[0], box[:, 1] - ego_xy[1]) - 0.5 * np.hypot(box[:, 2], box[:, 3])
+        indices = np.flatnonzero(gap <= reach)
+    return [AgentHistory(id=-1 - int(i), kind=AGENT_VEHICLE, length=static_objects[i].length,
+                         width=static_objects[i].width, xy=np.array([[static_objects[i].x, static_objects[i].y]]),
+                         heading=np.array([static_objects[i].heading]), velocity=np.zeros((1, 2)),
+                         valid=np.ones(1, bool))
+            for i in indices]
 
 
 def within_reach(agents: list[AgentHistory], ego_xy, reach: float, horizon_s: float) -> list[AgentHistory]:
@@ -313,17 +334,22 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
     diagonal), or with `boxes` its own oriented box: a disc is a long car's length wide, so it
     blocks the lane beside a parked one."""
     k, steps, _ = xy.shape
+    # Only the horizon is checked, so nothing after it is computed: the pick passes whole 8 s
+    # plans, and checking all 80 steps doubled its arithmetic for results that drop the second half.
+    horizon = steps = min(steps, int(round(collision_horizon_s / DT)))
+    xy, seg, heading = xy[:, :horizon], seg[:, :horizon], heading[:, :horizon]
     offsets = np.array([-EGO_LENGTH / 3, 0.0, EGO_LENGTH / 3])
     discs = xy[:, :, None, :] + offsets[None, None, :, None] * np.stack(
         [np.cos(heading), np.sin(heading)], -1)[:, :, None, :]  # [K, T, 3, 2]
     ego_radius = np.hypot(EGO_LENGTH / 6, EGO_WIDTH / 2)
-    horizon = min(steps, int(round(collision_horizon_s / DT)))
-    times = DT * np.arange(1, steps + 1)
+    times = DT * np.arange(1, horizon + 1)
     collision = np.zeros(k, dtype=bool)
     first_hit = np.full(k, np.inf)  # [s] time of each proposal's first collision
     ttc_bad = np.zeros(k, dtype=bool)
     if predicted is None:
         predicted = forecasts(agents, ego_xy, ego_heading, times, lanes)
+    elif predicted and len(predicted[0][1]) > horizon:
+        predicted = [(a, f[:horizon], v, None if d is None else d[:horizon]) for a, f, v, d in predicted]
     # Vectorised over agents, in two groups: agents as their own boxes, and agents as discs.
     as_box = [(a, f, v, d) for a, f, v, d in predicted if boxes or d is not None]
     as_disc = [(a, f, v, d) for a, f, v, d in predicted if not (boxes or d is not None)]

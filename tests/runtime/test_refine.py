@@ -173,6 +173,70 @@ def test_only_agents_within_reach_are_checked():
     assert [a.xy[-1, 0] for a in kept] == [30.0, 200.0]
 
 
+def test_static_objects_are_filtered_by_reach_before_they_become_agents():
+    """`standing(objects, ego_xy, reach)` keeps exactly what `within_reach` keeps of all of them
+    as standing agents, each numbered by its place in the map's list (the crowded map's hundred
+    parked cars are filtered before any is turned into an agent)."""
+    from lap_vehicle.runtime.selection import standing
+
+    rng = np.random.default_rng(7)
+    objects = [StaticObject(x=float(x), y=float(y), heading=float(h), length=float(le), width=float(w))
+               for x, y, h, le, w in zip(rng.uniform(-120, 120, 60), rng.uniform(-120, 120, 60),
+                                         rng.uniform(-np.pi, np.pi, 60), rng.uniform(0.5, 12.0, 60),
+                                         rng.uniform(0.5, 3.0, 60))]
+    ego = (12.0, -5.0)
+    for reach in (0.0, 25.0, 60.0, 500.0):
+        want = R.within_reach(standing(objects), ego, reach, horizon_s=4.0)
+        got = standing(objects, ego, reach)
+        assert [a.id for a in got] == [a.id for a in want]
+        assert all(np.array_equal(g.xy, w.xy) and g.length == w.length and g.heading[0] == w.heading[0]
+                   for g, w in zip(got, want))
+    assert 0 < len(standing(objects, ego, 60.0)) < len(objects)  # the filter does filter
+    assert standing([], ego, 60.0) == []
+
+
+def test_forecasts_over_all_agents_at_once_follow_each_agents_own_motion():
+    """The batched forecasts: an invalid agent is left out; a standing or slow one (and any agent
+    without `lanes`) moves at its constant velocity, rotated into the ego frame; one that moves
+    along a lane follows the lane (a direction of travel), as DrivableIndex.along_lane places it."""
+    from lap_vehicle.runtime.selection import forecasts
+
+    def agent(i, xy, velocity, valid=True):
+        return AgentHistory(id=i, kind=0, length=4.5, width=1.9, xy=np.array([xy], float),
+                            heading=np.array([np.arctan2(velocity[1], velocity[0])]),
+                            velocity=np.array([velocity], float), valid=np.array([valid]))
+
+    times = DT * np.arange(1, 41)
+    index = DrivableIndex([_arc_lane()])
+    ego_xy, ego_heading = (-5.0, 2.0), 0.4
+    on_lane = agent(1, (0.0, 0.0), (10.0, 0.0))  # on the curve's start, along it
+    slow = agent(2, (3.0, 0.1), (0.5, 0.0))  # under 1 m/s: constant velocity even on the lane
+    off_lane = agent(3, (0.0, 30.0), (0.0, -6.0))  # crossing, off every lane
+    gone = agent(4, (1.0, 1.0), (5.0, 0.0), valid=False)
+    c, s = np.cos(ego_heading), np.sin(ego_heading)
+
+    def ego_frame(points):
+        d = np.asarray(points, float) - np.asarray(ego_xy)
+        return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+    for lanes in (None, index):
+        predicted = forecasts([on_lane, slow, off_lane, gone], ego_xy, ego_heading, times, lanes)
+        assert [a.id for a, _, _, _ in predicted] == [1, 2, 3]
+        for a, future, velocity, direction in predicted:
+            np.testing.assert_allclose(velocity, ego_frame(a.xy[-1] + a.velocity[-1]) - ego_frame(a.xy[-1]),
+                                       atol=1e-12)
+            if lanes is not None and a.id == 1:
+                assert direction is not None
+                np.testing.assert_allclose(future, ego_frame(index.along_lane(a.xy[-1], 0.0, 10.0, times)),
+                                           atol=1e-12)
+                # along the curve, not straight on: 4 s at 10 m/s on a 60 m radius bends the path
+                assert np.linalg.norm(future[-1] - (ego_frame(a.xy[-1]) + 4.0 * velocity)) > 5.0
+            else:
+                assert direction is None
+                np.testing.assert_allclose(future, ego_frame(a.xy[-1]) + times[:, None] * velocity, atol=1e-12)
+    assert forecasts([gone], ego_xy, ego_heading, times, index) == []
+
+
 def _arc_lane(radius=60.0, lane_id=1, half=1.75):
     """A left curve of `radius` [m] from the origin, heading +x."""
     phi = np.linspace(-0.3, 2.0, 200)

@@ -165,3 +165,23 @@ def test_agent_checks_match_their_definition_for_near_and_far_agents():
             hits += int(want[0].sum())
             ttcs += int(want[2].sum())
     assert hits > 5 and ttcs > 5  # the scenes do collide: the near agents were checked, not only the far
+
+
+def test_nothing_after_the_collision_horizon_is_checked():
+    """agent_checks judges the first `collision_horizon_s` only: whole 8 s plans give what the
+    same plans cut at the horizon give, and a car they reach only after it is no collision."""
+    from lap_vehicle.runtime.selection import agent_checks, forecasts, path_segments
+
+    cruise = np.stack([10 * T, 0 * T], -1)[None]  # 8 s at 10 m/s
+    late = _stopped_car(60.0)  # reached at about 5.5 s
+    early = _stopped_car(30.0)  # reached at about 2.5 s
+    for agents in ([late], [early], [late, early]):
+        whole = agent_checks(cruise, *path_segments(cruise), agents, (0.0, 0.0), 0.0, 4.0)
+        cut = cruise[:, :40]
+        want = agent_checks(cut, *path_segments(cut), agents, (0.0, 0.0), 0.0, 4.0)
+        given = agent_checks(cruise, *path_segments(cruise), [], (0.0, 0.0), 0.0, 4.0,
+                             predicted=forecasts(agents, (0.0, 0.0), 0.0, T))  # forecasts over 8 s
+        for w, g, p in zip(want, whole, given):
+            np.testing.assert_array_equal(g, w)
+            np.testing.assert_array_equal(p, w)
+        assert whole[0][0] == any(a is early for a in agents)
