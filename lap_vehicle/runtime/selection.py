@@ -249,22 +249,15 @@ def path_segments(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return seg, np.arctan2(seg[..., 1], seg[..., 0])
 
 
-def forecast(agent: AgentHistory, ego_xy, ego_heading: float, times: np.ndarray,
-             lanes: "DrivableIndex | None" = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """An agent's future positions [T, 2] in the ego frame, its velocity now [2] (ego frame) and,
-    when it was forecast along its lane (`lanes` places it on one and it moves:
-    DrivableIndex.along_lane), its unit direction of travel [T, 2] along that path; else the
-    forecast is at constant velocity and the direction None."""
-    (_, future, vel, direction), = forecasts([agent], ego_xy, ego_heading, times, lanes)
-    return future, vel, direction
-
-
 def forecasts(agents: list[AgentHistory], ego_xy, ego_heading: float, times: np.ndarray,
               lanes: "DrivableIndex | None" = None) -> list[tuple]:
-    """(agent, future [T, 2], velocity [2], direction [T, 2] or None) per valid agent (`forecast`):
-    computed once per cycle and shared by every check that needs them. The constant-velocity
+    """(agent, future [T, 2], velocity [2], direction [T, 2] or None) per valid agent: its future
+    positions in the ego frame, its velocity now (ego frame) and, when it was forecast along its
+    lane (`lanes` places it on one and it moves over 1 m/s: DrivableIndex.along_lane), its unit
+    direction of travel along that path; else the forecast is at constant velocity and the
+    direction None. Computed once per cycle and shared by every check that needs them. The constant-velocity
     forecasts are one array operation over all agents: a crowded scene's hundred parked cars,
-    one at a time, were a quarter of a light refinement (`lap-bench refine`, 2026-12-25)."""
+    one at a time, were a quarter of pick + light refinement (cProfile, crowded_low_speed, 2026-12-25)."""
     valid = [agent for agent in agents if agent.valid[-1]]
     if not valid:
         return []
@@ -298,11 +291,10 @@ def standing(static_objects: list[StaticObject], ego_xy=None, reach: float = np.
         box = np.array([(o.x, o.y, o.length, o.width) for o in static_objects], float)  # [S, 4]
         gap = np.hypot(box[:, 0] - ego_xy[0], box[:, 1] - ego_xy[1]) - 0.5 * np.hypot(box[:, 2], box[:, 3])
         indices = np.flatnonzero(gap <= reach)
-    return [AgentHistory(id=-1 - int(i), kind=AGENT_VEHICLE, length=static_objects[i].length,
-                         width=static_objects[i].width, xy=np.array([[static_objects[i].x, static_objects[i].y]]),
-                         heading=np.array([static_objects[i].heading]), velocity=np.zeros((1, 2)),
-                         valid=np.ones(1, bool))
-            for i in indices]
+    return [AgentHistory(id=-1 - int(i), kind=AGENT_VEHICLE, length=o.length, width=o.width,
+                         xy=np.array([[o.x, o.y]]), heading=np.array([o.heading]),
+                         velocity=np.zeros((1, 2)), valid=np.ones(1, bool))
+            for i, o in ((i, static_objects[i]) for i in indices)]
 
 
 def within_reach(agents: list[AgentHistory], ego_xy, reach: float, horizon_s: float) -> list[AgentHistory]:
@@ -328,7 +320,7 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
                  predicted: list[tuple] | None = None):
     """Per plan: collision within the horizon, time of the first one [s], and a TTC violation.
 
-    Agents are predicted at constant velocity, or along their lanes with `lanes` (`forecast`);
+    Agents are predicted at constant velocity, or along their lanes with `lanes` (`forecasts`);
     `predicted`: their `forecasts` over the plans' times, already made (then `agents` and `lanes`
     are not used). Three discs cover the ego box. Each agent is a disc too (0.8 of its half
     diagonal), or with `boxes` its own oriented box: a disc is a long car's length wide, so it
