@@ -9,6 +9,11 @@ Planners (all loaded with torch.jit.load through the runtime's loader, all timed
     lap_o1s1_k1   the same weights, order 1, 1 step, K = 1 (what "one proposal" costs)
     dp_10step     the shipped waypoint baseline (model/artifacts/dp.pt: DPM-Solver++(2M), 10 steps, K = 3)
 
+Each is loaded as lap-vehicle loads it, so `plan` cuts the scene's trailing padded slots where the
+artifact passes the load check (lap_vehicle/planner_artifact.py); `--full-padding` times every plan
+at the feature spec's full shapes instead, and `--compare-padding` adds full-shape twins
+(`lap_o1s1_full`, `lap_o1s2_full`, `dp_10step_full`) of the same modules to the same interleaving.
+
 The variants are real TorchScript artifacts: the eager modules are rebuilt from the config in the
 shipped artifact's metadata, its weights are loaded from the scripted module's state_dict, a new
 sampler is scripted and saved with `model.export.save_artifact`, and a parity check (the rebuilt
@@ -18,7 +23,8 @@ Method: warm-up iterations first (TorchScript's profiling executor optimises on 
 then per iteration every planner plans the same scene once, the order rotating (round robin), so a
 burst of other load hits all planners alike. torch threads are fixed (`--threads`, default 1 as on
 the vehicle). FLOPs are counted with torch.utils.flop_counter on the eager modules (matmuls,
-attention; elementwise work is not counted), per plan at batch 1. The CPU's fp32 peak is a timed
+attention; elementwise work is not counted), per plan at batch 1, on the inputs each plan gets,
+mean over the scenes. The CPU's fp32 peak is a timed
 large torch.mm at the same thread count (best of a few, before and after the plans); share of peak = FLOPs / p50 time / peak;
 the FLOP floor is FLOPs / peak.
 """
@@ -28,6 +34,7 @@ import gc
 import math
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +50,7 @@ DEFAULT_DP = REPO / "model" / "artifacts" / "dp.pt"
 # name: (steps, order, K) of the LAP variants built from the shipped artifact's weights
 VARIANTS = {"lap_o1s1": (1, 1, 3), "lap_k8": (1, 1, 8), "lap_o1s1_k1": (1, 1, 1)}
 ORDER = ("lap_o1s1", "lap_o1s2", "lap_k8", "lap_o1s1_k1", "dp_10step")
+COMPARED_AT_FULL_SHAPES = ("lap_o1s1", "lap_o1s2", "dp_10step")  # --compare-padding
 PARITY_TOL = 1e-4  # max |difference| [m] between the rebuilt and the shipped module, same noise
 
 
@@ -58,16 +66,25 @@ def derive_artifact(artifact, out_path: Path, steps: int, order: int, proposals:
     return derive(artifact, out_path, steps, order, proposals, note)
 
 
-def prepare_planners(lap_path: Path, dp_path: Path, workdir: Path, scene: dict) -> tuple[dict, dict]:
-    """{name: (PlannerArtifact, eager module)} for every planner, and the parity figures."""
+def prepare_planners(lap_path: Path, dp_path: Path, workdir: Path, scene: dict,
+                     cut_padding: bool = True, compare_padding: bool = False) -> tuple[dict, dict]:
+    """{name: (PlannerArtifact, eager module)} for every planner, and the parity figures.
+
+    cut_padding: as the runtime loads them (plan() cuts trailing padding where the artifact passes
+    the load check); False: every plan at the feature spec's full shapes. compare_padding adds a
+    full-shape twin `<name>_full` of each of COMPARED_AT_FULL_SHAPES: the same loaded module.
+    """
     from lap_vehicle.planner_artifact import load_planner
 
-    shipped = load_planner(lap_path)
-    dp = load_planner(dp_path)
+    def load(path):
+        return load_planner(path, cut_padding=cut_padding)
+
+    shipped = load(lap_path)
+    dp = load(dp_path)
     planners = {}
     for name, (steps, order, k) in VARIANTS.items():
         path = derive_artifact(shipped, workdir / f"{name}.pt", steps, order, k)
-        planners[name] = (load_planner(path), rebuild_lap(shipped, steps, order, k))
+        planners[name] = (load(path), rebuild_lap(shipped, steps, order, k))
     s = shipped.metadata["sampler"]
     planners["lap_o1s2"] = (shipped, rebuild_lap(shipped, int(s["steps"]), int(s["order"]), shipped.num_proposals))
     planners["dp_10step"] = (dp, rebuild_dp(dp))
@@ -76,7 +93,14 @@ def prepare_planners(lap_path: Path, dp_path: Path, workdir: Path, scene: dict) 
     for key, value in checks.items():
         if not value <= PARITY_TOL:
             raise RuntimeError(f"{key} = {value:.3g} > {PARITY_TOL}: the rebuilt modules do not hold the shipped weights")
-    return {n: planners[n] for n in ORDER}, checks
+    ordered = {n: planners[n] for n in ORDER}
+    if compare_padding:
+        for name in COMPARED_AT_FULL_SHAPES:
+            art, eager = planners[name]
+            full = replace(art, padding_check={"cut": False, "why": "full-shape twin (--compare-padding)",
+                                               "max_abs_diff_m": None})
+            ordered[f"{name}_full"] = (full, eager)
+    return ordered, checks
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -140,6 +164,20 @@ def count_flops(module: torch.nn.Module, scene: dict) -> tuple[int, dict]:
     return int(counter.get_total_flops()), by_module
 
 
+def mean_flops(art, module: torch.nn.Module, scenes: list[dict]) -> tuple[float, dict]:
+    """count_flops of the inputs each plan really gets (cut where the artifact cuts), mean over scenes."""
+    from lap_vehicle.features import cut_trailing_padding
+
+    totals, split = [], {}
+    for scene in scenes:
+        inputs = cut_trailing_padding(scene, art.predicted_neighbors) if art.cuts_padding else scene
+        total, by_module = count_flops(module, inputs)
+        totals.append(total)
+        for key, value in by_module.items():
+            split[key] = split.get(key, 0) + value / len(scenes)
+    return float(np.mean(totals)), split
+
+
 def interleaved(planners: dict, scenes: list[dict], iters: int, warmup: int) -> dict[str, list[float]]:
     """Per planner, the time [s] of each measured plan; index i of every list is iteration i."""
     names = list(planners)
@@ -177,9 +215,10 @@ def run(args) -> dict:
     with tempfile.TemporaryDirectory(prefix="lap-bench-") as tmp:
         workdir = Path(args.artifact_dir) if args.artifact_dir else Path(tmp)
         with quiet_torchscript():
-            planners, checks = prepare_planners(Path(args.lap), Path(args.dp), workdir, scenes[0])
+            planners, checks = prepare_planners(Path(args.lap), Path(args.dp), workdir, scenes[0],
+                                                cut_padding=not args.full_padding, compare_padding=args.compare_padding)
         peak_before = matmul_peak_gflops(args.peak_size, args.peak_repeats)
-        flops = {name: count_flops(eager, scenes[0]) for name, (_, eager) in planners.items()}
+        flops = {name: mean_flops(art, eager, scenes) for name, (art, eager) in planners.items()}
         arts = {name: art for name, (art, _) in planners.items()}
         times = interleaved(arts, scenes, args.iters, args.warmup)
         peak_after = matmul_peak_gflops(args.peak_size, args.peak_repeats)
@@ -188,7 +227,10 @@ def run(args) -> dict:
                             "scene_source": source, "threads": args.threads, "interop_threads": torch.get_num_interop_threads(),
                             "order": "round robin, start rotating per iteration", "call": "PlannerArtifact.plan (batch 1)",
                             "peak_matmul": f"fp32 torch.mm {args.peak_size}^2, best of {args.peak_repeats}",
-                            "flops": "torch.utils.flop_counter on the eager modules, batch 1"},
+                            "flops": "torch.utils.flop_counter on the eager modules, batch 1, on the inputs "
+                                     "each plan gets (trailing padding cut where the planner cuts it), mean over the scenes",
+                            "padding": "full shapes (--full-padding)" if args.full_padding else
+                                       "trailing padding cut where the artifact passes the load check, as lap-vehicle runs"},
                  "weights_check": checks, "cpu_peak_gflops": peak,
                  "cpu_peak_gflops_before_after": [peak_before, peak_after], "planners": {}}
     for name, (art, _) in planners.items():
@@ -199,7 +241,7 @@ def run(args) -> dict:
         achieved = total / (stats["p50"] / 1e3) / 1e9
         res["planners"][name] = {
             "artifact": str(art.path), "solver": s["solver"], "order": s["order"], "steps": s["steps"],
-            "network_calls": s["network_calls"], "K": art.num_proposals,
+            "network_calls": s["network_calls"], "K": art.num_proposals, "padding_check": art.padding_check,
             "parameters": int(sum(p.numel() for p in art.module.parameters())),
             "gflops_per_plan": total / 1e9, "gflops_by_module": {k: v / 1e9 for k, v in split.items()},
             "achieved_gflops_per_s": achieved, "share_of_peak": achieved / peak,
@@ -207,6 +249,9 @@ def run(args) -> dict:
             "ms": stats}
     pairs = {"speedup_o1s1_vs_dp": ("dp_10step", "lap_o1s1"), "speedup_o1s2_vs_dp": ("dp_10step", "lap_o1s2"),
              "cost_k8_vs_o1s1_k3": ("lap_k8", "lap_o1s1"), "cost_k8_vs_o1s1_k1": ("lap_k8", "lap_o1s1_k1")}
+    for name in COMPARED_AT_FULL_SHAPES:
+        if f"{name}_full" in times:
+            pairs[f"cost_cut_vs_full_{name}"] = (name, f"{name}_full")
     res["ratios"] = {key: _ratio(times[num], times[den]) for key, (num, den) in pairs.items()}
     for key, ratio in res["ratios"].items():
         res[key] = ratio["of_medians"]
@@ -225,11 +270,11 @@ def table(res: dict) -> str:
     lines = [f"lap-bench latency: {m['iterations']} interleaved iterations after {m['warmup_iterations']} warm-up, "
              f"{m['scenes']} scenes, {m['threads']} torch thread(s); CPU fp32 matmul peak {res['cpu_peak_gflops']:.1f} GFLOP/s",
              f"scenes: {m['scene_source']}",
-             f"{'planner':12s} {'solver':18s} {'st':>2s} {'K':>2s} {'params':>9s} {'GFLOP':>6s} {'p50 ms':>8s} "
+             f"{'planner':15s} {'solver':18s} {'st':>2s} {'K':>2s} {'params':>9s} {'GFLOP':>6s} {'p50 ms':>8s} "
              f"{'p90 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'floor ms':>8s} {'x floor':>7s} {'% peak':>6s}"]
     for name, p in res["planners"].items():
         ms = p["ms"]
-        lines.append(f"{name:12s} {p['solver']:18.18s} {p['steps']:2d} {p['K']:2d} {p['parameters']:9,d} "
+        lines.append(f"{name:15s} {p['solver']:18.18s} {p['steps']:2d} {p['K']:2d} {p['parameters']:9,d} "
                      f"{p['gflops_per_plan']:6.3f} {ms['p50']:8.2f} {ms['p90']:8.2f} {ms['p99']:8.2f} {ms['max']:8.2f} "
                      f"{p['flop_floor_ms']:8.2f} {p['p50_over_floor']:7.1f} {100 * p['share_of_peak']:6.1f}")
     r = res["ratios"]
@@ -239,6 +284,11 @@ def table(res: dict) -> str:
                        ("cost_k8_vs_o1s1_k3", "cost K=8 vs K=3 (o1s1)"),
                        ("cost_k8_vs_o1s1_k1", "cost K=8 vs K=1 (o1s1)")):
         lines.append(f"  {label:34s} {r[key]['of_medians']:6.2f}x  (paired {r[key]['paired_median']:.2f}x)")
+    for name in COMPARED_AT_FULL_SHAPES:
+        key = f"cost_cut_vs_full_{name}"
+        if key in r:
+            label = f"padding cut vs full ({name})"
+            lines.append(f"  {label:34s} {r[key]['of_medians']:6.2f}x  (paired {r[key]['paired_median']:.2f}x)")
     lines.append("targets (issue 8): " + "; ".join(f"{k}: {'met' if v else 'not met'}" for k, v in res["targets"].items()))
     return "\n".join(lines)
 
@@ -253,6 +303,12 @@ def add_args(p) -> None:
     p.add_argument("--dp", default=str(DEFAULT_DP), metavar="FILE", help="waypoint baseline artifact (default: shipped dp.pt)")
     p.add_argument("--artifact-dir", default=None, metavar="DIR",
                    help="keep the derived o1s1 / K=8 / K=1 artifacts here (default: a temporary directory)")
+    padding = p.add_mutually_exclusive_group()
+    padding.add_argument("--full-padding", action="store_true",
+                         help="plan at the feature spec's full shapes (lap-vehicle cuts trailing padding, "
+                              "[runtime] cut_padding; before 2026-12-25 every plan was at full shapes)")
+    padding.add_argument("--compare-padding", action="store_true",
+                         help="also time lap_o1s1, lap_o1s2 and dp_10step at full shapes, in the same interleaving")
     p.add_argument("--peak-size", type=int, default=2048, help="matrix size of the peak measurement (default 2048)")
     p.add_argument("--peak-repeats", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)

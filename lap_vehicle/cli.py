@@ -101,7 +101,7 @@ def _load_planner(path: Path, config: dict, seed: int):
         pass  # already set in this process (tests); it only can be set once
     torch.manual_seed(seed)
     try:
-        artifact = load_planner(path)
+        artifact = load_planner(path, cut_padding=bool(config["runtime"]["cut_padding"]))
     except ArtifactError as exc:
         raise StartupError(str(exc)) from exc
 
@@ -109,6 +109,11 @@ def _load_planner(path: Path, config: dict, seed: int):
         return artifact.plan(features)["trajectories"][:, 0]
 
     return artifact, plan
+
+
+def _padding_note(artifact) -> str:
+    check = artifact.padding_check
+    return "trailing padding cut" if check["cut"] else f"full input shapes: {check['why']}"
 
 
 class InferenceStall:
@@ -292,8 +297,8 @@ def run_lockstep(args) -> int:
         return args.duration is None or now < args.duration
 
     print(f"lap-vehicle: planner {model_path.name} ({artifact.metadata.get('planner', '?')}, "
-          f"K={artifact.num_proposals}) on {args.can}, budget {config['loop']['budget_ms']:.0f} ms, "
-          f"lock-step (stdin: tick T_US | quit)", flush=True)
+          f"K={artifact.num_proposals}, {_padding_note(artifact)}) on {args.can}, "
+          f"budget {config['loop']['budget_ms']:.0f} ms, lock-step (stdin: tick T_US | quit)", flush=True)
     why = "signal"
     try:
         why = driver.serve(sys.stdin, sys.stdout, on_tick)
@@ -305,6 +310,7 @@ def run_lockstep(args) -> int:
         stream.stop(disengage=True)  # no thread: one last frame withdraws the engage request
         bus.shutdown()
         path = watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, ended_by=why, cpu_affinity=placement.report(),
+                                                                planner_padding=artifact.padding_check,
                                                                 **driver.report()))
         wall = driver.report()["wall_inference"]
         print(f"lap-vehicle: lock-step, {driver.ticks} ticks ({(driver.now_us or 0) / 1e6:.2f} s simulated), "
@@ -342,8 +348,8 @@ def run(args) -> int:
     next_report = started + config["runtime"]["report_every_s"]
     next_console = started
     print(f"lap-vehicle: planner {model_path.name} ({artifact.metadata.get('planner', '?')}, "
-          f"K={artifact.num_proposals}) on {args.can}, budget {config['loop']['budget_ms']:.0f} ms, "
-          f"setpoint thread {stream.realtime}, transmit {stream.transmit}, planning thread on "
+          f"K={artifact.num_proposals}, {_padding_note(artifact)}) on {args.can}, "
+          f"budget {config['loop']['budget_ms']:.0f} ms, setpoint thread {stream.realtime}, transmit {stream.transmit}, planning thread on "
           f"{placement.planning_thread}", flush=True)
     try:
         while not stop.is_set():
@@ -372,6 +378,7 @@ def run(args) -> int:
         bus.shutdown()
         path = watchdog.write_report(report_dir, _report_extra(
             loop, inputs, stream, skipped_deadlines=scheduler.skipped_total, bus_receive=_receive_counters(bus),
+            planner_padding=artifact.padding_check,
             cpu_affinity=placement.report()))
         print(f"\nlap-vehicle: {len(watchdog.records)} cycles, {watchdog.deadline_misses} deadline "
               f"misses, {watchdog.rejected_plans} rejected plans; report in {path.parent}/report.html", flush=True)

@@ -11,6 +11,7 @@ from .builder import (
     build_features,
     build_targets,
 )
+from .padding import SLOT_GROUPS, cut_trailing_padding, occupied_slots
 from .snapshot import SceneSnapshot
 
 __all__ = [
@@ -20,9 +21,12 @@ __all__ = [
     "MODEL_INPUT_KEYS",
     "NEIGHBOR_IDS_KEY",
     "NUM_PREDICTED",
+    "SLOT_GROUPS",
     "TARGET_SHAPES",
     "LaneCache",
     "SceneSnapshot",
     "build_features",
     "build_targets",
+    "cut_trailing_padding",
+    "occupied_slots",
 ]

@@ -44,7 +44,7 @@ def test_latency_json_schema(tmp_path):
 
     out = tmp_path / "latency.json"
     assert main(["latency", "--iters", "2", "--warmup", "1", "--scenes", "1", "--peak-size", "256",
-                 "--peak-repeats", "1", "--json", str(out)]) == 0
+                 "--peak-repeats", "1", "--compare-padding", "--json", str(out)]) == 0
     res = json.loads(out.read_text())
     for key in ("lap_o1s1_ms", "lap_o1s2_ms", "lap_k8_ms", "dp_10step_ms"):
         assert set(res[key]) >= {"p50", "p90", "p99"}, key
@@ -58,6 +58,13 @@ def test_latency_json_schema(tmp_path):
     assert p["lap_o1s1"]["parameters"] == p["lap_k8"]["parameters"] > 0  # same network
     assert p["lap_k8"]["gflops_per_plan"] > p["lap_o1s1"]["gflops_per_plan"]  # counted, not looked up
     assert res["weights_check"]["lap_rebuilt_vs_shipped_max_abs_m"] <= 1e-4
+    # as lap-vehicle runs them the planners cut the scene's trailing padding; the full-shape twins
+    # of --compare-padding are the same modules at the spec's shapes, which cost more FLOPs
+    for name in ("lap_o1s1", "lap_o1s2", "dp_10step"):
+        assert p[name]["padding_check"]["cut"] and not p[f"{name}_full"]["padding_check"]["cut"], name
+        assert p[f"{name}_full"]["gflops_per_plan"] > p[name]["gflops_per_plan"], name
+        assert p[f"{name}_full"]["parameters"] == p[name]["parameters"], name
+        assert res["ratios"][f"cost_cut_vs_full_{name}"]["of_medians"] > 0, name
     m = res["machine"]
     assert m["nproc"] >= 1 and m["cpu_model"] and m["torch"] == torch.__version__ and m["torch_threads"] == 1
     assert m["date_utc"] and m["command"].startswith("lap-bench latency")

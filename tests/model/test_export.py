@@ -3,12 +3,14 @@ import json
 import subprocess
 import sys
 import warnings
+from typing import Dict, Optional
 
 import numpy as np
 import pytest
 import torch
 
 from lap_vehicle.features import FEATURE_SHAPES, FEATURE_SPEC_VERSION
+from lap_vehicle.features import occupied_slots
 from lap_vehicle.planner_artifact import ArtifactError, load_planner, read_metadata
 from model.dpm_solver import DPMSolver
 from model.export import METADATA_FILE, LAPSampler, WaypointSampler, build_metadata, noise_shape, save_artifact, script
@@ -85,6 +87,90 @@ def test_artifact_metadata(artifacts):
     assert art.metadata["sampler"]["solver"] == "dpm-solver++(2M)"
     out = art.plan({k: v for k, v in scenes(1)[0].items()})
     assert out["trajectories"].shape == (2, 11, 80, 4)
+
+
+def _max_diff(a: dict, b: dict) -> float:
+    return max(float(np.abs(a[k].astype(np.float64) - b[k]).max()) for k in a if a[k].dtype != bool)
+
+
+def _cut_and_full(path):
+    cut, full = load_planner(path), load_planner(path, cut_padding=False)
+    assert cut.cuts_padding and cut.padding_check["max_abs_diff_m"] <= 1e-4, cut.padding_check
+    assert not full.cuts_padding and full.padding_check["why"] == "turned off"
+    return cut, full
+
+
+@pytest.mark.parametrize("name", ["lap_o1s2", "dp"])
+def test_cutting_trailing_padding_changes_no_output_on_20_scenes(artifacts, name):
+    cut, full = _cut_and_full(artifacts[name])
+    spec = cut.metadata["noise"]["shape"]
+    for i, scene in enumerate(scenes(20, seed=11)):  # 0 ... 40 agents, 0 ... 6 static objects
+        noise = torch.randn([1, *spec[1:]], generator=torch.Generator().manual_seed(i))
+        a, b = cut.plan(scene, noise), full.plan(scene, noise)
+        assert a.keys() == b.keys() and all(a[k].shape == b[k].shape for k in a)
+        assert _max_diff(a, b) <= 1e-4, (i, occupied_slots(scene))
+        np.testing.assert_array_equal(a["agent_mask"], b["agent_mask"])
+
+
+@pytest.mark.parametrize("name", ["lap", "dp"])
+def test_the_shipped_artifacts_cut_padding_within_float_rounding(name):
+    # the trained networks on scenes of the world simulator (lap-bench latency's smoke snapshots),
+    # where the groups are cut hard (11 of 32 neighbours, 39 of 70 lanes on validation). Float32
+    # sums over fewer slots round differently: on positions tens of metres out that moves the
+    # baseline's 10-step plans by up to about 1e-4 m, so the bound is a few times that.
+    from lap_bench.latency import scene_features
+    from model.closed_loop import ARTIFACT_DIR
+
+    cut, full = _cut_and_full(ARTIFACT_DIR / f"{name}.pt")
+    spec = cut.metadata["noise"]["shape"]
+    trimmed = 0
+    for i, scene in enumerate(scene_features(10)[0]):
+        keep = occupied_slots(scene)
+        trimmed += keep["neighbors"] < 32 and keep["route_lanes"] < 25
+        noise = torch.randn([1, *spec[1:]], generator=torch.Generator().manual_seed(i))
+        assert _max_diff(cut.plan(scene, noise), full.plan(scene, noise)) <= 5e-4, (i, keep)
+    assert trimmed == 10
+
+
+def test_an_artifact_that_depends_on_the_slot_count_runs_at_full_shapes(artifacts, tmp_path):
+    class SlotCounting(torch.nn.Module):  # adds 1 cm per lane slot: a network that reads the count
+        def __init__(self, inner):
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, inputs: Dict[str, torch.Tensor], noise: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+            out = self.inner(inputs, noise)
+            out["trajectories"] = out["trajectories"] + 0.01 * inputs["lanes"].shape[1]
+            return out
+
+    class FixedShapes(torch.nn.Module):  # refuses any other shape, as a module traced at them may
+        def __init__(self, inner):
+            super().__init__()
+            self.inner = inner
+
+        def forward(self, inputs: Dict[str, torch.Tensor], noise: Optional[torch.Tensor] = None) -> Dict[str, torch.Tensor]:
+            if inputs["lanes"].shape[1] != 70:
+                raise RuntimeError("expected 70 lanes")
+            return self.inner(inputs, noise)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        files = {METADATA_FILE: ""}
+        inner = torch.jit.load(str(artifacts["lap_o1s2"]), _extra_files=files)
+        paths = {}
+        for wrapper in (SlotCounting, FixedShapes):
+            paths[wrapper.__name__] = tmp_path / f"{wrapper.__name__}.pt"
+            torch.jit.save(torch.jit.script(wrapper(inner)), str(paths[wrapper.__name__]), _extra_files=files)
+    counting = load_planner(paths["SlotCounting"])
+    assert not counting.cuts_padding and "slot count" in counting.padding_check["why"]
+    assert counting.padding_check["max_abs_diff_m"] == pytest.approx(0.01 * (70 - 6), abs=1e-4)  # check scene: 6 lanes
+    scene = scenes(1)[0]
+    noise = torch.randn([1, *counting.metadata["noise"]["shape"][1:]], generator=torch.Generator().manual_seed(0))
+    full = load_planner(paths["SlotCounting"], cut_padding=False)
+    assert _max_diff(counting.plan(scene, noise), full.plan(scene, noise)) == 0.0  # it plans at full shapes
+    fixed = load_planner(paths["FixedShapes"])
+    assert not fixed.cuts_padding and "expected 70 lanes" in fixed.padding_check["why"]
+    assert fixed.plan(scene)["trajectories"].shape == (3, 11, 80, 4)  # and plans at full shapes
 
 
 def test_mismatched_feature_version_is_rejected(artifacts, tmp_path):

@@ -129,3 +129,40 @@ def test_lane_cache_recuts_a_changed_lane_and_keeps_the_light_state_of_the_snaps
     f2 = build_features(SceneSnapshot(0.0, ego, lanes=[moved], route_lane_ids=[1]), cache)
     _same_features(f2, build_features(SceneSnapshot(0.0, ego, lanes=[moved], route_lane_ids=[1])))
     np.testing.assert_allclose(f2["lanes"][0, :, 1], 3.0, atol=1e-6)
+
+def test_cut_trailing_padding_keeps_up_to_the_last_occupied_slot_of_each_group():
+    from lap_vehicle.features import NUM_PREDICTED, cut_trailing_padding, occupied_slots
+
+    f = build_features(random_scene(np.random.default_rng(3), n_agents=14, n_static=2)[0])
+    nb_occupied = f["neighbor_agents_mask"].any(axis=1)
+    expect = {"neighbors": max(NUM_PREDICTED, int(np.flatnonzero(nb_occupied)[-1]) + 1),
+              "static_objects": int(np.flatnonzero(f["static_objects_mask"])[-1]) + 1,
+              "lanes": int(np.flatnonzero(f["lanes_mask"])[-1]) + 1,
+              "route_lanes": int(np.flatnonzero(f["route_lanes_mask"])[-1]) + 1}
+    assert occupied_slots(f) == expect
+    assert expect["neighbors"] > NUM_PREDICTED and expect["lanes"] < f["lanes_mask"].shape[0]
+    cut = cut_trailing_padding(f)
+    assert cut["neighbor_agents_past"].shape == (expect["neighbors"],) + f["neighbor_agents_past"].shape[1:]
+    assert cut["lanes_speed_limit"].shape == (expect["lanes"], 1)
+    assert cut["route_lanes"].shape[0] == expect["route_lanes"]
+    for key in FEATURE_SHAPES:  # a prefix of the same memory, nothing copied or reordered
+        assert np.shares_memory(cut[key], f[key])
+        np.testing.assert_array_equal(cut[key], f[key][: cut[key].shape[0]])
+        assert not f[key][cut[key].shape[0]:].any()  # only padding went (padded slots are exactly zero)
+    assert cut[NEIGHBOR_IDS_KEY] is f[NEIGHBOR_IDS_KEY]
+
+
+def test_cut_trailing_padding_floors_and_gaps():
+    from lap_vehicle.features import cut_trailing_padding, occupied_slots
+
+    f = {k: np.zeros(shape, dtype=dtype) for k, (shape, dtype) in FEATURE_SHAPES.items()}
+    # empty scene: the predicted neighbour slots stay, every other group keeps one slot
+    assert occupied_slots(f, min_neighbors=10) == {"neighbors": 10, "static_objects": 1, "lanes": 1, "route_lanes": 1}
+    # a neighbour seen only in its oldest history step is occupied; a padded slot between
+    # occupied lanes stays (only the tail is cut)
+    f["neighbor_agents_mask"][15, 0] = True
+    f["lanes_mask"][[0, 4]] = True
+    assert occupied_slots(f, min_neighbors=10) == {"neighbors": 16, "static_objects": 1, "lanes": 5, "route_lanes": 1}
+    assert occupied_slots(f, min_neighbors=0)["neighbors"] == 16
+    full = {k: np.ones(shape, dtype=dtype) for k, (shape, dtype) in FEATURE_SHAPES.items()}
+    assert {k: v.shape for k, v in cut_trailing_padding(full).items()} == {k: s for k, (s, _) in FEATURE_SHAPES.items()}
