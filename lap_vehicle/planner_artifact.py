@@ -8,8 +8,8 @@ artifact built for another feature version is refused with a message that says w
     out = art.plan(build_features(snapshot))   # {"trajectories": [K, 1+M, 80, 4], "agent_mask": [1+M]}
 
 Trailing padding: `plan` slices each slot group's trailing padded slots off before inference
-(lap_vehicle/features/padding.py), which saves their compute (LAP -17 %, the baseline -12 % per
-plan on the smoke scenes; docs/performance.md). It does so only for an artifact that passed a
+(lap_vehicle/features/padding.py), which saves their compute (LAP o1s2 -17 %, the baseline -11 %
+per plan on the smoke scenes, `lap-bench latency --compare-padding`; docs/performance.md). It does so only for an artifact that passed a
 check at load: one synthetic scene planned at full and at cut shapes, same noise, outputs within
 PADDING_CHECK_TOL_M. An artifact whose network depends on the slot count (or one traced at fixed
 shapes) fails the check and is run at the full shapes; `padding_check` says which and why.
