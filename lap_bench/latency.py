@@ -165,13 +165,10 @@ def count_flops(module: torch.nn.Module, scene: dict) -> tuple[int, dict]:
 
 
 def mean_flops(art, module: torch.nn.Module, scenes: list[dict]) -> tuple[float, dict]:
-    """count_flops of the inputs each plan really gets (cut where the artifact cuts), mean over scenes."""
-    from lap_vehicle.features import cut_trailing_padding
-
+    """count_flops of the inputs each plan really gets (`art.model_inputs`), mean over scenes."""
     totals, split = [], {}
     for scene in scenes:
-        inputs = cut_trailing_padding(scene, art.predicted_neighbors) if art.cuts_padding else scene
-        total, by_module = count_flops(module, inputs)
+        total, by_module = count_flops(module, art.model_inputs(scene))
         totals.append(total)
         for key, value in by_module.items():
             split[key] = split.get(key, 0) + value / len(scenes)

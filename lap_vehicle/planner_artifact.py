@@ -61,11 +61,13 @@ class PlannerArtifact:
         shape = self.metadata.get("outputs", {}).get("agent_mask", {}).get("shape")
         return int(shape[1]) - 1 if shape else NUM_PREDICTED
 
+    def model_inputs(self, features: Mapping[str, np.ndarray]) -> Mapping[str, np.ndarray]:
+        """The features as `plan` feeds them to the module: trailing padding cut where it may be."""
+        return cut_trailing_padding(features, self.predicted_neighbors) if self.cuts_padding else features
+
     def plan(self, features: Mapping[str, np.ndarray], noise: torch.Tensor | None = None) -> dict[str, np.ndarray]:
         """One scene (build_features output, no batch dim) -> numpy outputs without the batch dim."""
-        if self.cuts_padding:
-            features = cut_trailing_padding(features, self.predicted_neighbors)
-        return self._run(features, noise)
+        return self._run(self.model_inputs(features), noise)
 
     def _run(self, features: Mapping[str, np.ndarray], noise: torch.Tensor | None) -> dict[str, np.ndarray]:
         inputs = {k: torch.from_numpy(np.ascontiguousarray(features[k]))[None] for k in FEATURE_SHAPES}

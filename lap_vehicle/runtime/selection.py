@@ -291,10 +291,13 @@ def standing(static_objects: list[StaticObject], ego_xy=None, reach: float = np.
         box = np.array([(o.x, o.y, o.length, o.width) for o in static_objects], float)  # [S, 4]
         gap = np.hypot(box[:, 0] - ego_xy[0], box[:, 1] - ego_xy[1]) - 0.5 * np.hypot(box[:, 2], box[:, 3])
         indices = np.flatnonzero(gap <= reach)
-    return [AgentHistory(id=-1 - int(i), kind=AGENT_VEHICLE, length=o.length, width=o.width,
-                         xy=np.array([[o.x, o.y]]), heading=np.array([o.heading]),
-                         velocity=np.zeros((1, 2)), valid=np.ones(1, bool))
-            for i, o in ((i, static_objects[i]) for i in indices)]
+    return [_standing_agent(int(i), static_objects[i]) for i in indices]
+
+
+def _standing_agent(index: int, o: StaticObject) -> AgentHistory:
+    return AgentHistory(id=-1 - index, kind=AGENT_VEHICLE, length=o.length, width=o.width,
+                        xy=np.array([[o.x, o.y]]), heading=np.array([o.heading]),
+                        velocity=np.zeros((1, 2)), valid=np.ones(1, bool))
 
 
 def within_reach(agents: list[AgentHistory], ego_xy, reach: float, horizon_s: float) -> list[AgentHistory]:
