@@ -24,7 +24,9 @@ Figures:
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 from collections import Counter
 from datetime import datetime, timezone
 from pathlib import Path
@@ -180,6 +182,42 @@ def _sum_attribution(watchdogs: list[dict]) -> dict[str, int]:
     return total
 
 
+def _sum_threads(watchdogs: list[dict]) -> dict[str, dict]:
+    """Each thread's CPU and run-queue seconds summed over the runs, by name; a thread without a
+    Python name (torch's, the C transmit thread) is reported as kernel-name:tid, summed by its
+    kernel name, and python-can's 'Notifier for bus "<the run's bus>"' as one Notifier."""
+    total: dict[str, dict] = {}
+    for w in watchdogs:
+        for name, t in (w.get("threads") or {}).items():
+            kernel, _, tid = name.rpartition(":")
+            key = kernel if kernel and tid.isdigit() else re.sub(r'"[^"]*"', '"…"', name)
+            into = total.setdefault(key, {"cpu_s": 0.0, "queued_s": 0.0, "runs": 0})
+            into["cpu_s"] = round(into["cpu_s"] + t.get("cpu_s", 0.0), 3)
+            into["queued_s"] = round(into["queued_s"] + t.get("queued_s", 0.0), 3)
+            into["runs"] += 1
+    return total
+
+
+def _wait_spread(watchdogs: list[dict]) -> dict[str, dict]:
+    """The planning thread's waits (the watchdog's `waits`) over the runs: for the cycle's wait
+    and each part and stage, the median over the runs of each run's p99, and the longest."""
+    parts: dict[str, list[dict]] = {}
+    for w in watchdogs:
+        waits = w.get("waits") or {}
+        for name in ("cycle", "queued", "steal", "blocked"):
+            if waits.get(name):
+                parts.setdefault(name, []).append(waits[name])
+        for name, stats in (waits.get("stages") or {}).items():
+            parts.setdefault(f"stage:{name}", []).append(stats)
+    spread = {}
+    for name, stats in parts.items():
+        p99 = [s["p99_ms"] for s in stats if math.isfinite(s.get("p99_ms", math.nan))]
+        top = [s["max_ms"] for s in stats if math.isfinite(s.get("max_ms", math.nan))]
+        if p99:
+            spread[name] = {"p99_median_ms": round(float(np.median(p99)), 3), "max_ms": round(max(top), 3)}
+    return spread
+
+
 def _run_row(r: dict) -> dict:
     wd = r["watchdog"] or {}
     stages = wd.get("stages", {})
@@ -190,6 +228,7 @@ def _run_row(r: dict) -> dict:
             "watchdog_cycle_ms": stages.get("cycle"), "watchdog_inference_ms": stages.get("inference"),
             "watchdog_inference_cpu_ms": stages.get("inference_cpu"), "steal_ms": r.get("steal_ms"),
             "overrun_attribution": wd.get("overrun_attribution"), "overruns": wd.get("overruns", []),
+            "waits": wd.get("waits"), "threads": wd.get("threads"),
             "world_score": r.get("world_score"), "bus": r["bus"]}
 
 
@@ -313,6 +352,9 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         "rejected_plans": sum(w.get("rejected_plans", 0) for w in wds),
         "miss_causes": _sum_causes(wds),
         "overrun_attribution": _sum_attribution(wds),
+        # where the planning thread did not compute (the watchdog's waits), and who else ran
+        "planning_thread_waits_ms": _wait_spread(wds),
+        "threads": _sum_threads(wds),
         "longest_miss_streak": max((w["longest_miss_streak"] for w in wds), default=0),
         "cycle_ms": percentiles_ms(status),
         "cycle_max_ms_watchdog": max((w["stages"]["cycle"]["max_ms"] for w in wds), default=float("nan")),
@@ -395,6 +437,7 @@ def _arm_lines(res: dict) -> list[str]:
               + (f"; causes: {'; '.join(f'{k}: {v}' for k, v in res['miss_causes'].items())}" if res.get('miss_causes') else ""),
               "deadline misses by the planning thread's CPU time: "
               + attribution_text(res.get("overrun_attribution")),
+              waits_text(res),
               f"planning-cycle time (PLANNER_STATUS, inputs valid, n={c['n']}): p50 {c['p50']:.2f} ms, p99 {c['p99']:.2f} ms, "
               f"max {c['max']:.2f} ms; watchdog max {res['cycle_max_ms_watchdog']:.2f} ms",
               f"setpoint jitter |dt - 20 ms| over {res['setpoint_frames']} PLANNER_COMMAND frames: p50 {j['p50']:.3f} ms, "
@@ -412,6 +455,19 @@ def _arm_lines(res: dict) -> list[str]:
     return lines
 
 
+def waits_text(res: dict) -> str:
+    """One line: where the planning thread did not compute, and the threads' CPU time."""
+    spread = res.get("planning_thread_waits_ms") or {}
+    if not spread:
+        return "planning thread's waits: not recorded"
+    parts = ", ".join(f"{name.removeprefix('stage:')} {s['p99_median_ms']:.2f}/{s['max_ms']:.2f}"
+                      for name, s in spread.items())
+    threads = ", ".join(f"{name} {t['cpu_s']:.1f} s" for name, t in
+                        sorted((res.get("threads") or {}).items(), key=lambda item: -item[1]["cpu_s"]))
+    return (f"planning thread's wall - CPU time per cycle, p99 (median over runs) / max ms: {parts}; "
+            f"threads' CPU time: {threads or 'not recorded'}")
+
+
 def attribution_text(attribution: dict | None) -> str:
     if not attribution:
         return "not recorded"
@@ -420,7 +476,12 @@ def attribution_text(attribution: dict | None) -> str:
     if slowed:
         slowed_text = (f" ({slowed} of them with inference, the same arithmetic every cycle, at more than "
                        f"{SLOWED_FACTOR:g}x the run's median CPU time: the machine ran slower)")
-    return (f"{attribution.get('waited', 0)} waited for a core (its work fit the budget), "
+    split = ""
+    if any(attribution.get(f"waited_{part}") for part in ("queued", "steal", "blocked")):
+        split = (f" (by the largest part of the wait: {attribution.get('waited_queued', 0)} on a run queue, "
+                 f"{attribution.get('waited_steal', 0)} host steal, {attribution.get('waited_blocked', 0)} "
+                 f"blocked on the GIL or a lock)")
+    return (f"{attribution.get('waited', 0)} waited for a core (its work fit the budget){split}, "
             f"{attribution.get('work', 0)} computed for longer than the budget" + slowed_text
             + (f", {attribution['unknown']} unknown" if attribution.get("unknown") else ""))
 

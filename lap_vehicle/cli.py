@@ -35,7 +35,8 @@ from .runtime.planner_loop import LoopConfig, MapContext, PlanningLoop
 from .runtime.setpoints import SetpointStream
 from .runtime.smoothing import SmootherLimits, TrajectorySmoother
 from .runtime.timing import (CONTROL_PERIOD_S, PLANNING_PERIOD_S, DeadlineScheduler, FakeClock,
-                             MonotonicClock, apply_cpu_affinity, parse_cpu_list, split_cpus)
+                             NO_THREAD_TIMES, HostStealReader, MonotonicClock, ThreadTimesReader, apply_cpu_affinity,
+                             parse_cpu_list, split_cpus, thread_cpu_report)
 from .runtime.tracking import MultiObjectTracker, TrackerConfig
 from .runtime.watchdog import LatencyWatchdog
 
@@ -147,7 +148,7 @@ def _warm_up(plan, map_context: MapContext, ego_start: dict, count: int) -> None
         plan(features)
 
 
-def _components(config: dict, clock, bus, plan, map_context):
+def _components(config: dict, clock, bus, plan, map_context, steal_cpus=frozenset()):
     loop_cfg = config["loop"]
     inputs = InputCache(clock=clock.now, stale_factor=config["inputs"]["stale_factor"],
                         timeouts_s={"OBJECT_LIST_HEADER": config["inputs"]["object_list_timeout_s"],
@@ -178,12 +179,10 @@ def _components(config: dict, clock, bus, plan, map_context):
         smoother=TrajectorySmoother(SmootherLimits(**config["smoothing"])),
         # On simulated time (--lockstep) a cycle's CPU time against its simulated duration means
         # nothing: no reading, so the watchdog attributes no miss ("unknown").
-        cpu_clock=_no_cpu_reading if isinstance(clock, FakeClock) else time.thread_time)
+        thread_times=(lambda: NO_THREAD_TIMES) if isinstance(clock, FakeClock) else ThreadTimesReader(),
+        # the host's steal says something of the planning thread only where it has its CPU alone
+        steal_clock=None if isinstance(clock, FakeClock) else HostStealReader(steal_cpus))
     return inputs, stream, watchdog, loop
-
-
-def _no_cpu_reading() -> float:
-    return float("nan")
 
 
 def _receive_counters(bus) -> dict:
@@ -329,7 +328,7 @@ def run(args) -> int:
         stall = InferenceStall(plan, clock, config["loop"]["budget_ms"] / 1e3,
                                args.fault_stall_inference, args.fault_stall_at)
         plan = stall
-    inputs, stream, watchdog, loop = _components(config, clock, bus, plan, map_context)
+    inputs, stream, watchdog, loop = _components(config, clock, bus, plan, map_context, placement.planner)
     if stall is not None:
         stall.loop = loop
     recorder = BusRecorder(bus, args.log_bus, extra_listeners=[inputs]) if args.log_bus else None
@@ -370,6 +369,7 @@ def run(args) -> int:
                                                                 cpu_affinity=placement.report()))
                 next_report = now + config["runtime"]["report_every_s"]
     finally:
+        threads = thread_cpu_report()  # before the receive and setpoint threads end
         stream.stop(disengage=True)
         if recorder is not None:
             recorder.stop()
@@ -378,7 +378,7 @@ def run(args) -> int:
         bus.shutdown()
         path = watchdog.write_report(report_dir, _report_extra(
             loop, inputs, stream, skipped_deadlines=scheduler.skipped_total, bus_receive=_receive_counters(bus),
-            planner_padding=artifact.padding_check,
+            planner_padding=artifact.padding_check, threads=threads,
             cpu_affinity=placement.report()))
         print(f"\nlap-vehicle: {len(watchdog.records)} cycles, {watchdog.deadline_misses} deadline "
               f"misses, {watchdog.rejected_plans} rejected plans; report in {path.parent}/report.html", flush=True)

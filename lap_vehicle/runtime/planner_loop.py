@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import functools
 import math
-import time
 from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Callable
@@ -33,7 +32,7 @@ from .setpoints import (MODE_DRIVE, MODE_OFF, MODE_SAFE_STOP, STATE_ACTIVE, STAT
                         STATE_SAFE_STOP, STATE_STANDBY, PlannerStatus, SetpointStream)
 from .smoothing import (SmoothedTrajectory, SmoothStatus, TrajectorySmoother, VehicleNow,
                         safe_stop_trajectory)
-from .timing import PLANNING_PERIOD_S, Clock
+from .timing import PLANNING_PERIOD_S, Clock, ThreadTimes, ThreadTimesReader
 from .tracking import MultiObjectTracker, detections_from_ego_frame
 from .watchdog import MISS_MODEL_ERROR, MISS_OVERRUN, CycleRecord, LatencyWatchdog
 
@@ -179,12 +178,16 @@ class PlanningLoop:
                  tracker: MultiObjectTracker | None = None,
                  smoother: TrajectorySmoother | None = None,
                  features: Callable[[SceneSnapshot], dict] | None = None,
-                 cpu_clock: Callable[[], float] = time.thread_time):
+                 thread_times: Callable[[], ThreadTimes] | None = None,
+                 steal_clock: Callable[[], float] | None = None):
         self.clock = clock
-        # [s] the planning thread's own CPU time: a cycle's wall time minus it is the time the
-        # thread waited for a core (preempted, or the hypervisor ran something else). Injectable
-        # so the attribution is tested deterministically.
-        self.cpu_clock = cpu_clock
+        # The planning thread's own CPU time, run-queue time and wake-ups (ThreadTimesReader): a
+        # cycle's wall time minus its CPU time is the time the thread did not compute, and these
+        # say where that went, per stage. Injectable so the attribution is tested
+        # deterministically; `steal_clock` [s] is the host's steal on the planning thread's CPU
+        # (HostStealReader; nan: not pinned, or unknown).
+        self.thread_times = thread_times or ThreadTimesReader()
+        self.steal_clock = steal_clock or (lambda: math.nan)
         self.inputs = inputs
         self.planner = planner
         self.map = map_context
@@ -489,14 +492,15 @@ class PlanningLoop:
     def step(self) -> CycleRecord:
         clock = self.clock
         start = clock.now()
-        self._cycle_cpu_start = self.cpu_clock()
+        self._cycle_times, self._cycle_steal = self.thread_times(), self.steal_clock()
+        self._stage_times: dict[str, ThreadTimes] = {}
         self._cycle_refine, self._cycle_lite = {}, {}
         stages: dict[str, float] = {}
         ages = [self.inputs.age(name) for name in REQUIRED_INPUTS]
         stages["input_age"] = max(a for a in ages) if all(math.isfinite(a) for a in ages) else float("nan")
-        t = clock.now()
+        t, times = clock.now(), self.thread_times()
         self._track()
-        stages["tracking"] = clock.now() - t
+        self._timed(stages, "tracking", t, times)
         vehicle = self._vehicle_now()
         stale = self.inputs.stale()
         if stale or vehicle is None:
@@ -509,36 +513,35 @@ class PlanningLoop:
             self._publish(inputs_valid=False, reused=False)
             return self._record(start, stages, outcome=outcome)
 
-        t = clock.now()
+        t, times = clock.now(), self.thread_times()
         snapshot = self._snapshot(start, vehicle)
         feats = self.features(snapshot)
-        stages["features"] = clock.now() - t
-        t = clock.now()
-        cpu = self.cpu_clock()
+        self._timed(stages, "features", t, times)
+        t, times = clock.now(), self.thread_times()
         try:
             proposals = np.asarray(self.planner(feats), dtype=float)
             valid_output = proposals.ndim == 3 and proposals.shape[-1] >= 2 and np.all(np.isfinite(proposals))
         except Exception:  # noqa: BLE001 - a model failure is a status for the loop to act on
             proposals, valid_output = None, False
-        stages["inference"] = clock.now() - t
-        # The planning thread's own CPU time in it, on any clock: wall minus this is the time it
-        # waited for a core (preempted), and this against `lap-bench latency` is what sharing
-        # the core's caches with other work cost.
-        stages["inference_cpu"] = self.cpu_clock() - cpu
+        self._timed(stages, "inference", t, times)
+        # The planning thread's own CPU time in it, on any clock, as a stage of its own (the
+        # reports' tables): this against `lap-bench latency` is what sharing the core's caches
+        # with other work cost, and against its median whether the machine ran slower.
+        stages["inference_cpu"] = self._stage_times["inference"].cpu
         smoothed, status = None, SmoothStatus.INVALID_PLAN
         if valid_output:
-            t = clock.now()
+            t, times = clock.now(), self.thread_times()
             plan_start = self._plan_start(start, vehicle)
             chosen, chosen_how = self._choose(proposals, snapshot, plan_start, start)
-            stages["selection"] = clock.now() - t
+            self._timed(stages, "selection", t, times)
             # The refinements' share of the selection, stage by stage (a miss's record says which
             # stage ran long; a stage the guard stopped before is absent).
             stages.update({f"refine_{name}": cost for name, cost in self._cycle_refine.items()})
             stages.update({f"lite_{name}": cost for name, cost in self._cycle_lite.items()})
-            t = clock.now()
+            t, times = clock.now(), self.thread_times()
             plan = np.concatenate([np.zeros((1, 2)), chosen], axis=0)
             status, smoothed = self.smoother.smooth(plan, PLAN_DT, plan_start)
-            stages["smoothing"] = clock.now() - t
+            self._timed(stages, "smoothing", t, times)
             if chosen_how == CHOSE_REFINED:  # what the reserve must cover: refinement and smoothing
                 self.refine_costs.append(stages["selection"] + stages["smoothing"])
                 self.smooth_costs.append(stages["smoothing"])
@@ -578,19 +581,26 @@ class PlanningLoop:
             else:
                 self.state, outcome = STATE_DEGRADED, "reused"
             reused = outcome == "reused"
-        t = clock.now()
+        t, times = clock.now(), self.thread_times()
         self._publish(inputs_valid=True, reused=reused)
-        stages["transmit"] = clock.now() - t
+        self._timed(stages, "transmit", t, times)
         record = self._record(start, stages, outcome=outcome, cause=cause)
         self._probe_refinement(start, stages.get("smoothing", 0.0))
         return record
 
+    def _timed(self, stages: dict, name: str, wall_start: float, times_start: ThreadTimes) -> None:
+        """Close stage `name`: its wall time [s] into `stages`, the thread's times in it beside."""
+        stages[name] = self.clock.now() - wall_start
+        self._stage_times[name] = self.thread_times().since(times_start)
+
     def _record(self, start: float, stages: dict, outcome: str, cause: str = "") -> CycleRecord:
         end = self.clock.now()
         age = stages.get("input_age", float("nan"))
+        times = self.thread_times().since(self._cycle_times)
         record = CycleRecord(index=self.index, start=start, stages=stages, total=end - start,
                              missed=bool(cause), end_to_end_age=age + (end - start), outcome=outcome,
-                             cause=cause, cpu=self.cpu_clock() - self._cycle_cpu_start)
+                             cause=cause, cpu=times.cpu, queued=times.queued, slices=times.slices,
+                             steal=self.steal_clock() - self._cycle_steal, stage_times=self._stage_times)
         self.watchdog.record(record)
         self.index += 1
         return record

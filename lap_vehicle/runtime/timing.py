@@ -11,7 +11,7 @@ import os
 import threading
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 PLANNING_PERIOD_S = 0.1  # [s] 10 Hz planning cycle
 CONTROL_PERIOD_S = 0.02  # [s] 50 Hz setpoint stream (PLANNER_COMMAND cycle time)
@@ -34,6 +34,119 @@ class MonotonicClock:
         remaining = deadline - time.monotonic()
         if remaining > 0:
             time.sleep(remaining)
+
+
+class ThreadTimes(NamedTuple):
+    """One thread's scheduler accounting so far (ThreadTimesReader); `since` gives an interval's."""
+    cpu: float  # [s] CPU time the thread ran (host steal is not in it: paravirt steal accounting)
+    queued: float  # [s] time it was runnable but waited on a run queue: another task had its CPU
+    slices: float  # times it was put on a CPU: each wake-up from a sleep (a GIL wait, a lock) and
+    # each return after a preemption
+
+    def since(self, earlier: "ThreadTimes") -> "ThreadTimes":
+        return ThreadTimes(self.cpu - earlier.cpu, self.queued - earlier.queued, self.slices - earlier.slices)
+
+
+NO_THREAD_TIMES = ThreadTimes(math.nan, math.nan, math.nan)  # a clock with no thread (FakeClock runs)
+
+
+class ThreadTimesReader:
+    """The scheduler's accounting of the thread that first calls it.
+
+    Where a cycle's wall time went besides computing: `queued` is time on a run queue (another
+    task ran on the thread's CPU), and `slices` counts the thread's wake-ups, so a stage whose
+    wall time exceeds its CPU time with no queueing and extra slices slept (the GIL, held by
+    another thread of this process), and one with neither lost its CPU to the host (steal, see
+    HostStealReader). `cpu` is `time.thread_time()` (the kernel brings the running thread's time up
+    to date for it; schedstat's own figure lags up to a scheduler tick); `queued` and `slices`
+    come from /proc/thread-self/schedstat (Linux, CONFIG_SCHED_INFO), read with one pread on a
+    descriptor opened by the first call, so it follows that thread whoever reads it later. Where
+    the file is missing they are nan. About 3 us a reading.
+    """
+
+    PATH = "/proc/thread-self/schedstat"
+
+    def __init__(self, path: str = PATH):
+        self._path = path
+        self._fd: int | None = None
+        self._available = True
+
+    def __call__(self) -> ThreadTimes:
+        cpu = time.thread_time()
+        if self._fd is None and self._available:
+            try:
+                self._fd = os.open(self._path, os.O_RDONLY)
+            except OSError:  # not Linux, or no schedstats: CPU time only
+                self._available = False
+        if self._fd is None:
+            return ThreadTimes(cpu, math.nan, math.nan)
+        try:
+            _, queued_ns, slices = os.pread(self._fd, 128, 0).split()[:3]
+            return ThreadTimes(cpu, int(queued_ns) / 1e9, float(slices))
+        except (OSError, ValueError):  # a format this reader does not know: say nothing, not wrong
+            return ThreadTimes(cpu, math.nan, math.nan)
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+class HostStealReader:
+    """[s] the time the hypervisor ran something else while `cpus` wanted to run, so far
+    (/proc/stat's steal column, summed over `cpus`). Its unit is the kernel's USER_HZ tick
+    (10 ms on Linux), so one cycle reads 0 or a multiple of 10 ms: an attribution of single
+    misses, exact only summed over many. nan with no CPUs (an unpinned thread: whose steal?) or no
+    /proc/stat. About 10 us a reading.
+    """
+
+    PATH = "/proc/stat"
+
+    def __init__(self, cpus, path: str = PATH):
+        self._names = {f"cpu{int(c)}".encode() for c in cpus}
+        self._tick_s = 1.0 / os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 0.01
+        self._fd: int | None = None
+        if self._names:
+            try:
+                self._fd = os.open(path, os.O_RDONLY)
+            except OSError:
+                self._fd = None
+
+    def __call__(self) -> float:
+        if self._fd is None:
+            return math.nan
+        try:
+            text = os.pread(self._fd, 1 << 16, 0)
+            # "cpuN user nice system idle iowait irq softirq steal ...": steal is the 8th number
+            ticks = sum(int(fields[8]) for fields in (line.split() for line in text.splitlines())
+                        if fields and fields[0] in self._names)
+        except (OSError, ValueError, IndexError):
+            return math.nan
+        return ticks * self._tick_s
+
+
+def thread_cpu_report(pid: int | str = "self") -> dict[str, dict]:
+    """Every thread of this process (Python's by their names, the rest, torch's and the C transmit
+    thread among them, by kernel name and id) with its CPU time, run-queue time and slices so far:
+    which thread the planning thread shares the GIL and the CPUs with, and how much. {} off Linux."""
+    names = {t.native_id: t.name for t in threading.enumerate() if getattr(t, "native_id", None)}
+    report = {}
+    try:
+        tids = sorted(os.listdir(f"/proc/{pid}/task"), key=int)
+    except OSError:
+        return {}
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                cpu_ns, queued_ns, slices = f.read().split()[:3]
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                comm = f.read().strip()
+        except (OSError, ValueError):
+            continue  # it ended meanwhile
+        name = names.get(int(tid), f"{comm}:{tid}")
+        report[name] = {"cpu_s": round(int(cpu_ns) / 1e9, 3), "queued_s": round(int(queued_ns) / 1e9, 3),
+                        "slices": int(slices)}
+    return report
 
 
 class FakeClock:

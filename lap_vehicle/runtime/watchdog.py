@@ -13,21 +13,32 @@ what the loop's safe-stop rule sees.
 - `report.json`: {"cycles", "deadline_misses", "rejected_plans", "miss_causes": {CAUSE: n},
   "longest_miss_streak", "budget_ms",
   "stages": {NAME: {"p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms", "mean_ms"}},
-  "overruns": [{"index", "total_ms", "cpu_ms", "waited_ms", "stages_ms": {NAME: ms}, "outcome"}],
-  "overrun_attribution": {"waited": n, "work": n, "unknown": n, "work_slowed": n}, ...}
+  "waits": {"cycle", "queued", "steal", "blocked": {percentiles}, "slices": {...},
+            "stages": {NAME: {percentiles of the stage's wall - CPU time}}},
+  "overruns": [{"index", "total_ms", "cpu_ms", "waited_ms", "queued_ms", "steal_ms", "blocked_ms",
+                "slices", "waited_in", "stages_ms", "stages_cpu_ms", "stages_queued_ms",
+                "stages_slices", "outcome"}],
+  "overrun_attribution": {"waited": n, "work": n, "unknown": n, "work_slowed": n,
+                          "waited_queued": n, "waited_steal": n, "waited_blocked": n}, ...}
   Each deadline miss is kept whole (the first MAX_OVERRUN_RECORDS of them), so a miss can be
   attributed: the planning thread's own CPU time in the cycle (`cpu_ms`) against its wall time.
-  *waited*: the thread's work fit the budget (cpu <= budget) and the overrun was time it waited for
-  a core (another task ran, or the hypervisor did: with CONFIG_PARAVIRT_TIME_ACCOUNTING, as on
-  this project's VMs, steal is not counted as the thread's CPU time). *work*: the thread itself
-  computed for longer than the budget (a long stage, or a slow one: shared caches and the host's
-  clock speed still show here). *unknown*: no CPU clock. The CPU time is the planning thread's
-  alone, so the split holds for `torch_threads = 1` (the default): with more intra-op threads
-  their work is not in it and a miss reads as *waited*. *work_slowed* (a part of *work*): the
-  cycle's inference took more than SLOWED_FACTOR x its median CPU time over the run. The network
-  has static shapes, so every inference does the same arithmetic and its CPU time measures the
-  CPU's speed: such a miss is the machine running slower (a busy host, a throttled clock), not
-  more work.
+  *waited*: the thread's work fit the budget (cpu <= budget) and the overrun was time it did not
+  compute. *work*: the thread itself computed for longer than the budget (a long stage, or a slow
+  one: shared caches and the host's clock speed still show here). *unknown*: no CPU clock. The
+  CPU time is the planning thread's alone, so the split holds for `torch_threads = 1` (the
+  default): with more intra-op threads their work is not in it and a miss reads as *waited*.
+  *work_slowed* (a part of *work*): the cycle's inference took more than SLOWED_FACTOR x its
+  median CPU time over the run. Inference does nearly the same arithmetic every cycle (the
+  trailing-padding cut makes it follow the scene's occupancy, at most about 1.6x between an empty
+  and a full scene), so its CPU time measures the CPU's speed: such a miss is the machine running
+  slower (a busy host, a throttled clock), not more work.
+  Where a waited miss's time went (`waited_in`, and the waited_* counts, by its largest part;
+  timing.ThreadTimesReader): *queued*, runnable on a run queue while another task had the
+  thread's CPU; *steal*, the hypervisor ran something else (with paravirt steal accounting, as on
+  this project's VMs, steal is neither CPU time nor queueing; /proc/stat counts it in 10 ms
+  ticks); *blocked*, the rest: the thread slept, on the GIL held by another thread of this
+  process (the bus receive thread) or on a lock. Per stage, `stages_cpu_ms` against `stages_ms`
+  says in which stage it happened.
 - `report.html` with two PNGs (matplotlib): a histogram of cycle time and a timeline of cycle
   time against the budget.
 
@@ -68,10 +79,32 @@ class CycleRecord:
     outcome: str = "planned"  # planned / reused / safe_stop / idle
     cause: str = ""  # why it missed: MISS_OVERRUN, MISS_MODEL_ERROR or "smoother <status>: <limits>"
     cpu: float = float("nan")  # [s] the planning thread's own CPU time in the cycle (nan: not measured)
+    queued: float = float("nan")  # [s] of the rest, time it was runnable on a run queue (another task had its CPU)
+    slices: float = float("nan")  # times it was put on a CPU in the cycle (wake-ups and returns from preemption)
+    steal: float = float("nan")  # [s] host steal on the planning thread's CPU in the cycle (10 ms ticks)
+    stage_times: dict = field(default_factory=dict)  # stage name -> timing.ThreadTimes in that stage
+
+    @property
+    def blocked(self) -> float:
+        """[s] the time the thread neither computed, nor queued, nor lost to the host's steal: it
+        slept, on the GIL or a lock (nan if a part is unknown; steal's 10 ms ticks can make the
+        remainder negative, so it is floored at 0)."""
+        rest = self.total - self.cpu - self.queued - self.steal
+        return max(0.0, rest) if math.isfinite(rest) else math.nan
 
 
 MISS_OVERRUN = "overrun"  # the cycle took longer than the budget: a deadline miss
 MISS_MODEL_ERROR = "model error"  # the planner raised or returned a non-finite/ill-shaped output
+
+
+def _where_it_waited(record: CycleRecord) -> str | None:
+    """For a miss that waited: the largest part of its wait, "queued" (another task had the CPU),
+    "steal" (the host had it) or "blocked" (the thread slept: the GIL, held by another thread of
+    this process, or a lock); None where the readings are missing."""
+    parts = {"queued": record.queued, "steal": record.steal, "blocked": record.blocked}
+    if not all(math.isfinite(v) for v in parts.values()):
+        return None
+    return max(parts, key=parts.get)
 
 
 def _percentiles(values_s: np.ndarray) -> dict[str, float]:
@@ -128,12 +161,14 @@ class LatencyWatchdog:
                 "rejected_plans": self.rejected_plans, "miss_causes": dict(self.miss_causes),
                 "longest_miss_streak": self.longest_miss_streak,
                 "budget_ms": self.budget_s * 1e3, "stages": stages,
-                "end_to_end_age": _percentiles(ages), "outcomes": outcomes, **self._overruns()}
+                "end_to_end_age": _percentiles(ages), "outcomes": outcomes, "waits": self._waits(),
+                **self._overruns()}
 
     def _overruns(self) -> dict:
         """Every deadline miss as its record (the first MAX_OVERRUN_RECORDS), and how many
         waited for a core against how many computed for longer than the budget (module docstring)."""
-        attribution = {"waited": 0, "work": 0, "unknown": 0, "work_slowed": 0}
+        attribution = {"waited": 0, "work": 0, "unknown": 0, "work_slowed": 0,
+                       "waited_queued": 0, "waited_steal": 0, "waited_blocked": 0}
         inference_cpu = [r.stages["inference_cpu"] for r in self.records
                          if math.isfinite(r.stages.get("inference_cpu", math.nan))]
         slowed_above = SLOWED_FACTOR * float(np.median(inference_cpu)) if inference_cpu else math.inf  # [s]
@@ -145,12 +180,40 @@ class LatencyWatchdog:
             attribution[kind] += 1
             if kind == "work" and r.stages.get("inference_cpu", 0.0) > slowed_above:
                 attribution["work_slowed"] += 1
+            where = _where_it_waited(r) if kind == "waited" else None
+            if where:
+                attribution[f"waited_{where}"] += 1
             if len(kept) < MAX_OVERRUN_RECORDS:
                 kept.append({"index": r.index, "total_ms": r.total * 1e3, "cpu_ms": r.cpu * 1e3,
                              "waited_ms": (r.total - r.cpu) * 1e3, "attribution": kind,
+                             "queued_ms": r.queued * 1e3, "steal_ms": r.steal * 1e3, "blocked_ms": r.blocked * 1e3,
+                             "slices": r.slices, "waited_in": where,
                              "stages_ms": {k: v * 1e3 for k, v in r.stages.items() if k != "input_age"},
+                             "stages_cpu_ms": {k: t.cpu * 1e3 for k, t in r.stage_times.items()},
+                             "stages_queued_ms": {k: t.queued * 1e3 for k, t in r.stage_times.items()},
+                             "stages_slices": {k: t.slices for k, t in r.stage_times.items()},
                              "outcome": r.outcome})
         return {"overruns": kept, "overrun_attribution": attribution}
+
+    def _waits(self) -> dict:
+        """Where the planning thread's wall time went when it was not computing, over every cycle
+        with the readings: the cycle's waits (wall - CPU), their run-queue, steal and blocked
+        parts (CycleRecord.blocked), its slices, and each stage's wall - CPU. A waited miss is one
+        tail of these; the distributions say whether the tail is rare or the loop's usual."""
+        timed = [r for r in self.records if math.isfinite(r.cpu)]
+        split = [r for r in timed if math.isfinite(r.queued) and math.isfinite(r.steal)]
+        slices = np.array([r.slices for r in timed if math.isfinite(r.slices)])
+        stage_names = sorted({name for r in timed for name in r.stage_times})
+        return {"cycle": _percentiles(np.array([r.total - r.cpu for r in timed])),
+                "queued": _percentiles(np.array([r.queued for r in split])),
+                "steal": _percentiles(np.array([r.steal for r in split])),
+                "blocked": _percentiles(np.array([r.blocked for r in split])),
+                "slices": {"p50": float(np.median(slices)), "p99": float(np.percentile(slices, 99)),
+                           "max": float(slices.max())} if slices.size else {},
+                "stages": {name: _percentiles(np.array([r.stages[name] - r.stage_times[name].cpu for r in timed
+                                                        if name in r.stage_times
+                                                        and math.isfinite(r.stage_times[name].cpu)]))
+                           for name in stage_names}}
 
     def console_line(self) -> str:
         if not self.records:
@@ -225,7 +288,9 @@ class LatencyWatchdog:
         split = summary.get("overrun_attribution", {})
         if summary["deadline_misses"]:
             causes += (f" Deadline misses by the planning thread's CPU time: {split.get('waited', 0)} waited for a "
-                       f"core (their work fit the budget), {split.get('work', 0)} computed for longer than the budget "
+                       f"core (their work fit the budget; by the largest part of the wait {split.get('waited_queued', 0)} "
+                       f"on a run queue, {split.get('waited_steal', 0)} host steal, {split.get('waited_blocked', 0)} "
+                       f"blocked on the GIL or a lock), {split.get('work', 0)} computed for longer than the budget "
                        f"({split.get('work_slowed', 0)} of them with inference at over {SLOWED_FACTOR:g}x its median "
                        f"CPU time: the machine ran slower), {split.get('unknown', 0)} unknown; each is in "
                        f"report.json's overruns.")

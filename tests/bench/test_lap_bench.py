@@ -270,6 +270,39 @@ def test_loop_sums_each_runs_overrun_attribution_and_says_it():
     assert attribution_text(None) == "not recorded"
 
 
+def test_loop_says_where_the_waited_misses_waited_and_who_else_ran():
+    """The waited misses' split is summed and said; each thread's CPU time is summed over the
+    runs by name (python-can's per-bus Notifier names and kernel-name:tid as one); the planning
+    thread's waits are the median over runs of each run's p99, and the longest."""
+    from lap_bench.loop import _sum_attribution, _sum_threads, _wait_spread, attribution_text, waits_text
+
+    total = _sum_attribution([{"overrun_attribution": {"waited": 3, "work": 0, "unknown": 0, "work_slowed": 0,
+                                                       "waited_queued": 1, "waited_steal": 0, "waited_blocked": 2}}])
+    assert "3 waited for a core (its work fit the budget) (by the largest part of the wait: 1 on a run queue, " \
+           "0 host steal, 2 blocked on the GIL or a lock)" in attribution_text(total)
+    watchdogs = [{"threads": {"MainThread": {"cpu_s": 6.0, "queued_s": 0.1, "slices": 9},
+                              'Notifier for bus "socketcand on vcan0@127.0.0.1:36181"': {"cpu_s": 0.25, "queued_s": 0.0},
+                              "python:4875": {"cpu_s": 0.01, "queued_s": 0.0}},
+                  "waits": {"cycle": {"p99_ms": 1.0, "max_ms": 3.0}, "blocked": {"p99_ms": 0.5, "max_ms": 0.8},
+                            "stages": {"selection": {"p99_ms": 0.4, "max_ms": 0.7}}}},
+                 {"threads": {"MainThread": {"cpu_s": 5.0, "queued_s": 0.0, "slices": 7},
+                              'Notifier for bus "socketcand on vcan0@127.0.0.1:40001"': {"cpu_s": 0.5, "queued_s": 0.1},
+                              "python:5001": {"cpu_s": 0.02, "queued_s": 0.0}},
+                  "waits": {"cycle": {"p99_ms": 3.0, "max_ms": 18.0}, "blocked": {"p99_ms": 1.5, "max_ms": 2.0},
+                            "stages": {"selection": {"p99_ms": 0.6, "max_ms": 5.7}}}},
+                 {}]  # a run from before the readings
+    threads = _sum_threads(watchdogs)
+    assert threads == {"MainThread": {"cpu_s": 11.0, "queued_s": 0.1, "runs": 2},
+                       'Notifier for bus "…"': {"cpu_s": 0.75, "queued_s": 0.1, "runs": 2},
+                       "python": {"cpu_s": 0.03, "queued_s": 0.0, "runs": 2}}
+    spread = _wait_spread(watchdogs)
+    assert spread["cycle"] == {"p99_median_ms": 2.0, "max_ms": 18.0}
+    assert spread["stage:selection"] == {"p99_median_ms": 0.5, "max_ms": 5.7}
+    text = waits_text({"planning_thread_waits_ms": spread, "threads": threads})
+    assert "cycle 2.00/18.00" in text and text.index("MainThread 11.0 s") < text.index('Notifier for bus "…" 0.8 s')
+    assert waits_text({}) == "planning thread's waits: not recorded"
+
+
 def test_the_readme_section_says_how_the_loops_misses_split():
     """`lap-bench report` renders a loop run's miss attribution beside its table (a run from
     before the attribution renders without it)."""

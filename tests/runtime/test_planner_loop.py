@@ -47,7 +47,7 @@ class Rig:
     """Feeds the input cache with valid frames at the fake time, as the ECU and sensor would."""
 
     def __init__(self, planner_slow=(), nan_on=(), config=None, object_timeout_s=None, map_context=None,
-                 cpu_clock=None):
+                 thread_times=None, steal_clock=None):
         self.clock = FakeClock()
         self.encoder = Encoder()
         timeouts = {"OBJECT_LIST_HEADER": object_timeout_s} if object_timeout_s else None
@@ -58,7 +58,7 @@ class Rig:
         self.loop = PlanningLoop(self.clock, self.inputs, self.planner,
                                  map_context or MapContext(lanes=[_straight_lane()], route_lane_ids=[1]),
                                  self.stream, self.watchdog, config or LoopConfig(),
-                                 **({"cpu_clock": cpu_clock} if cpu_clock else {}))
+                                 thread_times=thread_times, steal_clock=steal_clock)
         self.x = 0.0
         self.feed_vehicle = True
         self.feed_objects = True
@@ -136,35 +136,76 @@ def test_reused_plan_is_time_shifted():
 
 def test_each_deadline_miss_is_kept_with_its_stages_and_attributed_by_the_threads_cpu_time(tmp_path):
     """Two cycles with an 80 ms inference overrun the 60 ms budget. In one the planning thread
-    computed for all 80 ms (work); in the other it computed for 5 ms and waited for a core for the
-    rest (waited). The report keeps both misses whole, with the refinement's stages of a refined
-    cycle beside the others; a cycle without a CPU clock reading is unknown."""
+    computed for all 80 ms (work); in the other it computed for 5 ms and spent 70 ms of the rest
+    on a run queue (waited, queued). The report keeps both misses whole, with the refinement's
+    stages of a refined cycle beside the others and the thread's times per stage; a cycle without
+    a CPU clock reading is unknown."""
     import json
 
-    cpu = {"s": 0.0}  # [s] the planning thread's CPU time, on the test's own clock
-    rig = Rig(planner_slow=[2, 4], cpu_clock=lambda: cpu["s"])
+    from lap_vehicle.runtime.timing import ThreadTimes
+
+    times = {"cpu": 0.0, "queued": 0.0, "slices": 0.0}  # the planning thread's, on the test's own clock
+    rig = Rig(planner_slow=[2, 4], thread_times=lambda: ThreadTimes(**times), steal_clock=lambda: 0.0)
     planner, cpu_per_call = rig.planner, {2: 0.080, 4: 0.005}
 
     def planner_using_cpu(features):
-        cpu["s"] += cpu_per_call.get(planner.calls, 0.001)
+        times["cpu"] += cpu_per_call.get(planner.calls, 0.001)
+        if planner.calls == 4:
+            times["queued"] += 0.070
+            times["slices"] += 9
         return planner(features)
 
     rig.loop.planner = planner_using_cpu
     records = [rig.cycle()[0] for _ in range(6)]
     assert [r.missed for r in records] == [False, False, True, False, True, False]
     assert records[2].cpu == pytest.approx(0.080) and records[4].cpu == pytest.approx(0.005)
+    assert records[4].queued == pytest.approx(0.070) and records[4].slices == 9 and records[4].steal == 0.0
+    assert records[4].stage_times["inference"].queued == pytest.approx(0.070)
+    assert records[4].stage_times["smoothing"].queued == 0.0
     assert {f"refine_{stage}" for stage in ("candidates", "agents", "road", "score")} <= set(records[0].stages)
     report = json.loads(rig.watchdog.write_report(tmp_path).read_text())
     # the work miss's inference used 80x the run's median CPU time: counted as the machine's too
-    assert report["overrun_attribution"] == {"waited": 1, "work": 1, "unknown": 0, "work_slowed": 1}
+    assert report["overrun_attribution"] == {"waited": 1, "work": 1, "unknown": 0, "work_slowed": 1,
+                                             "waited_queued": 1, "waited_steal": 0, "waited_blocked": 0}
     work, waited = report["overruns"]
     assert (work["index"], work["attribution"], waited["index"], waited["attribution"]) == (2, "work", 4, "waited")
     assert waited["cpu_ms"] == pytest.approx(5.0) and waited["waited_ms"] == pytest.approx(waited["total_ms"] - 5.0)
+    assert waited["waited_in"] == "queued" and waited["queued_ms"] == pytest.approx(70.0)
+    assert waited["blocked_ms"] == pytest.approx(waited["total_ms"] - 75.0)
+    assert waited["stages_cpu_ms"]["inference"] == pytest.approx(5.0) and waited["stages_slices"]["inference"] == 9
     assert work["stages_ms"]["inference"] == pytest.approx(80.0) and "input_age" not in work["stages_ms"]
     assert {"p50_ms", "max_ms"} <= set(report["stages"]["refine_candidates"])  # the loop's own stages too
+    assert report["waits"]["queued"]["max_ms"] == pytest.approx(70.0)
+    assert report["waits"]["stages"]["inference"]["max_ms"] == pytest.approx(waited["stages_ms"]["inference"] - 5.0)
     rig.watchdog.record(replace(records[2], index=6))  # a record from a loop without a CPU clock
     rig.watchdog.records[-1].cpu = float("nan")
-    assert rig.watchdog.summary()["overrun_attribution"] == {"waited": 1, "work": 1, "unknown": 1, "work_slowed": 1}
+    assert rig.watchdog.summary()["overrun_attribution"]["unknown"] == 1
+
+
+def test_a_waited_miss_is_put_where_most_of_its_wait_went():
+    """Wall - CPU splits into run-queue time, host steal and the rest (blocked: asleep on the GIL
+    or a lock). Each waited miss counts under its largest part; one without the split readings
+    (no schedstat, or a thread not pinned, so no steal) counts as waited only."""
+    from lap_vehicle.runtime.watchdog import CycleRecord, LatencyWatchdog
+
+    watchdog = LatencyWatchdog(budget_s=0.060)
+
+    def miss(index, queued, steal):
+        watchdog.record(CycleRecord(index=index, start=0.1 * index, stages={}, total=0.075, missed=True,
+                                    cpu=0.050, queued=queued, steal=steal))
+
+    miss(0, 0.020, 0.0)  # 25 ms waited: 20 queued
+    miss(1, 0.0, 0.020)  # 20 of it the host's
+    miss(2, 0.002, 0.0)  # 23 ms neither: blocked
+    miss(3, 0.0, 0.030)  # steal's 10 ms ticks overshoot the wait: blocked floors at 0
+    miss(4, float("nan"), float("nan"))
+    summary = watchdog.summary()
+    assert summary["overrun_attribution"] == {"waited": 5, "work": 0, "unknown": 0, "work_slowed": 0,
+                                              "waited_queued": 1, "waited_steal": 2, "waited_blocked": 1}
+    assert [o["waited_in"] for o in summary["overruns"]] == ["queued", "steal", "blocked", "steal", None]
+    assert summary["overruns"][2]["blocked_ms"] == pytest.approx(23.0)
+    assert summary["overruns"][3]["blocked_ms"] == 0.0
+    assert summary["waits"]["blocked"]["max_ms"] == pytest.approx(23.0)
 
 
 def test_a_work_miss_is_the_machines_only_where_inference_ran_at_over_twice_its_median_cpu_time():
@@ -185,7 +226,8 @@ def test_a_work_miss_is_the_machines_only_where_inference_ran_at_over_twice_its_
     cycle(10, 1.5 * median, 0.065, True)  # work, the inference a little long: the loop's own
     cycle(11, 3.0 * median, 0.095, True)  # work, the same inference at 3x: the machine's
     assert 1.5 < SLOWED_FACTOR < 3.0
-    assert watchdog.summary()["overrun_attribution"] == {"waited": 0, "work": 2, "unknown": 0, "work_slowed": 1}
+    split = watchdog.summary()["overrun_attribution"]
+    assert (split["waited"], split["work"], split["unknown"], split["work_slowed"]) == (0, 2, 0, 1)
 
 
 def test_invalid_model_output_is_never_executed():
