@@ -36,6 +36,7 @@ from .runtime.setpoints import SetpointStream
 from .runtime.smoothing import SmootherLimits, TrajectorySmoother
 from .runtime.timing import (CONTROL_PERIOD_S, PLANNING_PERIOD_S, DeadlineScheduler, FakeClock,
                              NO_THREAD_TIMES, HostStealReader, MonotonicClock, ThreadTimesReader, apply_cpu_affinity,
+                             apply_realtime_priority,
                              parse_cpu_list, split_cpus, thread_cpu_report)
 from .runtime.tracking import MultiObjectTracker, TrackerConfig
 from .runtime.watchdog import LatencyWatchdog
@@ -63,6 +64,7 @@ class ThreadPlacement:
         self.planner: frozenset[int] = frozenset()
         self.others: frozenset[int] = frozenset()
         self.planning_thread = self.other_threads = "any CPU (no pinning)"
+        self.planning_priority = "normal"
         if planner_cpus:
             try:
                 self.planner, self.others = split_cpus(planner_cpus, os.sched_getaffinity(0),
@@ -78,15 +80,26 @@ class ThreadPlacement:
             if self.others & self.planner:
                 self.other_threads += " (shared: no CPU left to isolate the planner on)"
 
-    def place_planning_thread(self) -> None:
+    def place_planning_thread(self, rt_priority: int = 0) -> None:
+        """Move the calling thread to the planner's CPUs and, with `rt_priority`, under SCHED_FIFO
+        ([runtime] planner_rt_priority): only there, on CPUs this process keeps its other threads
+        off, since a real-time planner computing 30-50 ms a cycle on a CPU it shares would hold
+        the processes there off for as long."""
         if self.planner:
             self.planning_thread = apply_cpu_affinity(self.planner)
             if self.planning_thread.startswith("not granted"):  # e.g. outside this process's cpuset
                 print(f"lap-vehicle: warning: planning thread not pinned to CPU(s) {sorted(self.planner)}: "
                       f"{self.planning_thread}", file=sys.stderr, flush=True)
+        if rt_priority <= 0:
+            self.planning_priority = "normal priority"
+        elif not self.planner or self.planning_thread.startswith("not granted") or self.others & self.planner:
+            self.planning_priority = "normal (planner_rt_priority needs the planning thread on CPUs of its own: --planner-cpus)"
+        else:
+            self.planning_priority = apply_realtime_priority(rt_priority)
 
     def report(self) -> dict:
-        return {"planning_thread": self.planning_thread, "other_threads": self.other_threads}
+        return {"planning_thread": self.planning_thread, "other_threads": self.other_threads,
+                "planning_thread_priority": self.planning_priority}
 
 
 def _load_planner(path: Path, config: dict, seed: int):
@@ -341,7 +354,8 @@ def run(args) -> int:
     report_dir = Path(args.report_dir)
     sys.setswitchinterval(config["runtime"]["gil_switch_interval_ms"] / 1e3)
     stream.start()
-    placement.place_planning_thread()  # the receive and setpoint threads stay where they started
+    # the receive and setpoint threads stay where they started
+    placement.place_planning_thread(config["runtime"]["planner_rt_priority"])
     scheduler = DeadlineScheduler(PLANNING_PERIOD_S, clock)
     started = clock.now()
     next_report = started + config["runtime"]["report_every_s"]
@@ -349,7 +363,7 @@ def run(args) -> int:
     print(f"lap-vehicle: planner {model_path.name} ({artifact.metadata.get('planner', '?')}, "
           f"K={artifact.num_proposals}, {_padding_note(artifact)}) on {args.can}, "
           f"budget {config['loop']['budget_ms']:.0f} ms, setpoint thread {stream.realtime}, transmit {stream.transmit}, planning thread on "
-          f"{placement.planning_thread}", flush=True)
+          f"{placement.planning_thread}, {placement.planning_priority}", flush=True)
     try:
         while not stop.is_set():
             if args.duration is not None and clock.now() - started >= args.duration:

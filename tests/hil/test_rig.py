@@ -180,8 +180,11 @@ def test_lap_rig_one_scenario_end_to_end_leaves_no_process(tmp_path):
     planner = {max(allowed)}
     assert run["cpus"] == {"planner": sorted(planner), "bench": sorted(allowed - planner)}
     placement = json.loads((run_dir / "watchdog" / "report.json").read_text())["cpu_affinity"]
+    priority = placement.pop("planning_thread_priority")
     assert placement == {"planning_thread": f"CPUs {max(allowed)}",
                          "other_threads": "CPUs " + ",".join(map(str, sorted(allowed - planner)))}
+    # alone on its CPU, the planning thread runs real-time (without CAP_SYS_NICE the report says so)
+    assert priority == "SCHED_FIFO 5" or priority.startswith("not granted"), priority
     vehicle_main = [m for (pid, cmd, main), m in masks.items() if "lap_vehicle.cli" in cmd and main]
     assert vehicle_main and frozenset(planner) in vehicle_main[0], masks  # it moved there
     for (pid, cmd, main), seen_masks in masks.items():

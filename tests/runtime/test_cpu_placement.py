@@ -83,3 +83,43 @@ def test_lap_vehicle_refuses_a_cpu_it_does_not_have(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "lap_vehicle.cli", "--can", "virtual:x", "--planner-cpus", "x"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "expected a CPU number" in bad.stderr
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="Linux only")
+def test_the_planning_thread_runs_real_time_only_on_cpus_of_its_own():
+    """[runtime] planner_rt_priority puts the planning thread under SCHED_FIFO where it has CPUs
+    that the process keeps its other threads off, and nowhere else: unpinned, a real-time planner
+    would hold off whatever shares its CPUs for its whole computation. Run on a worker thread, so
+    the test's own thread keeps its mask and policy."""
+    from lap_vehicle.cli import ThreadPlacement
+
+    allowed = os.sched_getaffinity(0)
+    seen = {}
+
+    def place(name, cpus, priority):
+        placement = ThreadPlacement(cpus)
+        placement.place_planning_thread(priority)
+        seen[name] = (placement.report()["planning_thread_priority"], os.sched_getscheduler(0))
+
+    cases = [("unpinned", frozenset(), 5), ("off", frozenset({max(allowed)}), 0)]
+    if len(allowed) >= 2:
+        cases.append(("pinned", frozenset({max(allowed)}), 5))
+    for case in cases:
+        worker = threading.Thread(target=place, args=case)
+        worker.start()
+        worker.join()
+    assert seen["unpinned"] == ("normal (planner_rt_priority needs the planning thread on CPUs of its own: "
+                                "--planner-cpus)", os.SCHED_OTHER)
+    assert seen["off"] == ("normal priority", os.SCHED_OTHER)
+    if "pinned" in seen:
+        status, policy = seen["pinned"]
+        assert (status, policy) == ("SCHED_FIFO 5", os.SCHED_FIFO) or status.startswith("not granted")
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER and os.sched_getaffinity(0) == allowed
+
+
+def test_config_planner_rt_priority_is_a_sched_fifo_priority(tmp_path):
+    assert load_config()["runtime"]["planner_rt_priority"] == 5
+    path = tmp_path / "c.toml"
+    path.write_text("[runtime]\nplanner_rt_priority = 100\n")
+    with pytest.raises(ConfigError, match=r"\[runtime\] planner_rt_priority: must be 0 .* 1..99, got 100"):
+        load_config(path)
