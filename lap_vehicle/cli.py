@@ -34,10 +34,9 @@ from .runtime.lockstep import LockstepDriver, WallTimer
 from .runtime.planner_loop import LoopConfig, MapContext, PlanningLoop
 from .runtime.setpoints import SetpointStream
 from .runtime.smoothing import SmootherLimits, TrajectorySmoother
-from .runtime.timing import (CONTROL_PERIOD_S, PLANNING_PERIOD_S, DeadlineScheduler, FakeClock,
-                             NO_THREAD_TIMES, HostStealReader, MonotonicClock, ThreadTimesReader, apply_cpu_affinity,
-                             apply_realtime_priority,
-                             parse_cpu_list, split_cpus, thread_cpu_report)
+from .runtime.timing import (CONTROL_PERIOD_S, NO_THREAD_TIMES, PLANNING_PERIOD_S, DeadlineScheduler, FakeClock,
+                             HostStealReader, MonotonicClock, ThreadTimesReader, apply_cpu_affinity,
+                             apply_realtime_priority, parse_cpu_list, split_cpus, thread_cpu_report)
 from .runtime.tracking import MultiObjectTracker, TrackerConfig
 from .runtime.watchdog import LatencyWatchdog
 
