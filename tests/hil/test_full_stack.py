@@ -450,8 +450,12 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
         # the flood's sender, the hub relaying it and the rig share the cores with the planner;
         # on 2026-12-24, 1 of 4 runs of the code before PLANNER_PATH and 2 of 4 after it had one
         # such miss (inference 78-92 ms of wall time on 35 ms of CPU), no steal recorded.
+        # Where they waited (the watchdog's split) goes into the reason: *blocked* is the GIL,
+        # held by this process's own receive thread, which under a flood is the planner's own.
+        split = ", ".join(f"{attribution.get(f'waited_{part}', 0)} {part}" for part in ("queued", "steal", "blocked"))
         pytest.skip(f"{watchdog['deadline_misses']} deadline miss(es), all of them waiting for a core "
-                    f"(their CPU time fit the budget; host steal {stolen:.2f} s): void on this run")
+                    f"(their CPU time fit the budget; by the largest part of the wait {split}; host steal "
+                    f"{stolen:.2f} s): void on this run")
     _engaged_unless_the_host_stalled(r.log, _scenario_end(r.log), r.counts.ecu["resumes"], stolen)
     assert watchdog["deadline_misses"] == 0, (watchdog["deadline_misses"], attribution, f"host steal {stolen:.2f} s")
 
