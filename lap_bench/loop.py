@@ -36,7 +36,7 @@ import numpy as np
 from firmware_sim.rig.bench import HUB_RT_PRIORITY
 from firmware_sim.rig.host import HOST_STEAL_VOIDS_TIMING_S
 from lap_vehicle.runtime.timing import DelayHistogram
-from lap_vehicle.runtime.watchdog import SLOWED_FACTOR
+from lap_vehicle.runtime.watchdog import SLOWED_FACTOR, waited_split_text
 
 from . import percentiles_ms, scenario_for_spec
 
@@ -478,9 +478,7 @@ def attribution_text(attribution: dict | None) -> str:
                        f"{SLOWED_FACTOR:g}x the run's median CPU time: the machine ran slower)")
     split = ""
     if any(attribution.get(f"waited_{part}") for part in ("queued", "steal", "blocked")):
-        split = (f" (by the largest part of the wait: {attribution.get('waited_queued', 0)} on a run queue, "
-                 f"{attribution.get('waited_steal', 0)} host steal, {attribution.get('waited_blocked', 0)} "
-                 f"blocked on the GIL or a lock)")
+        split = f" ({waited_split_text(attribution)})"
     return (f"{attribution.get('waited', 0)} waited for a core (its work fit the budget){split}, "
             f"{attribution.get('work', 0)} computed for longer than the budget" + slowed_text
             + (f", {attribution['unknown']} unknown" if attribution.get("unknown") else ""))

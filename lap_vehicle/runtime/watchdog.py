@@ -97,6 +97,14 @@ MISS_OVERRUN = "overrun"  # the cycle took longer than the budget: a deadline mi
 MISS_MODEL_ERROR = "model error"  # the planner raised or returned a non-finite/ill-shaped output
 
 
+def waited_split_text(attribution: dict) -> str:
+    """The waited misses by where their wait went (the overrun attribution's waited_* counts), as
+    the HTML report, `lap-bench loop` and the HIL tests' reasons say it."""
+    return (f"by the largest part of the wait: {attribution.get('waited_queued', 0)} on a run queue, "
+            f"{attribution.get('waited_steal', 0)} host steal, {attribution.get('waited_blocked', 0)} "
+            f"blocked on the GIL or a lock")
+
+
 def _where_it_waited(record: CycleRecord) -> str | None:
     """For a miss that waited: the largest part of its wait, "queued" (another task had the CPU),
     "steal" (the host had it) or "blocked" (the thread slept: the GIL, held by another thread of
@@ -288,9 +296,8 @@ class LatencyWatchdog:
         split = summary.get("overrun_attribution", {})
         if summary["deadline_misses"]:
             causes += (f" Deadline misses by the planning thread's CPU time: {split.get('waited', 0)} waited for a "
-                       f"core (their work fit the budget; by the largest part of the wait {split.get('waited_queued', 0)} "
-                       f"on a run queue, {split.get('waited_steal', 0)} host steal, {split.get('waited_blocked', 0)} "
-                       f"blocked on the GIL or a lock), {split.get('work', 0)} computed for longer than the budget "
+                       f"core (their work fit the budget; {waited_split_text(split)}), {split.get('work', 0)} "
+                       f"computed for longer than the budget "
                        f"({split.get('work_slowed', 0)} of them with inference at over {SLOWED_FACTOR:g}x its median "
                        f"CPU time: the machine ran slower), {split.get('unknown', 0)} unknown; each is in "
                        f"report.json's overruns.")

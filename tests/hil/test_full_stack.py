@@ -30,7 +30,7 @@ from firmware_sim.world.generator import SCENARIO_TYPES
 from firmware_sim.world.scenario import save_scenario
 from firmware_sim.world.cli import resolve_scenario
 from firmware_sim.rig.host import HOST_STEAL_VOIDS_TIMING_S, SLOW_HOST_PEAK_GFLOPS
-from lap_vehicle.runtime.watchdog import SLOWED_FACTOR
+from lap_vehicle.runtime.watchdog import SLOWED_FACTOR, waited_split_text
 
 from conftest import HilBench, assert_stops_resumed
 
@@ -452,9 +452,8 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
         # such miss (inference 78-92 ms of wall time on 35 ms of CPU), no steal recorded.
         # Where they waited (the watchdog's split) goes into the reason: *blocked* is the GIL,
         # held by this process's own receive thread, which under a flood is the planner's own.
-        split = ", ".join(f"{attribution.get(f'waited_{part}', 0)} {part}" for part in ("queued", "steal", "blocked"))
         pytest.skip(f"{watchdog['deadline_misses']} deadline miss(es), all of them waiting for a core "
-                    f"(their CPU time fit the budget; by the largest part of the wait {split}; host steal "
+                    f"(their CPU time fit the budget; {waited_split_text(attribution)}; host steal "
                     f"{stolen:.2f} s): void on this run")
     _engaged_unless_the_host_stalled(r.log, _scenario_end(r.log), r.counts.ecu["resumes"], stolen)
     assert watchdog["deadline_misses"] == 0, (watchdog["deadline_misses"], attribution, f"host steal {stolen:.2f} s")
