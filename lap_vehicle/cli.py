@@ -29,7 +29,7 @@ from .config import ConfigError, load_config
 from .features import build_features
 from .features.snapshot import EgoState, SceneSnapshot
 from .mapfile import MapFileError, load_map
-from .runtime.inputs import InputCache
+from .runtime.inputs import BatchReceiver, InputCache
 from .runtime.lockstep import LockstepDriver, WallTimer
 from .runtime.planner_loop import LoopConfig, MapContext, PlanningLoop
 from .runtime.setpoints import SetpointStream
@@ -197,10 +197,27 @@ def _components(config: dict, clock, bus, plan, map_context, steal_cpus=frozense
     return inputs, stream, watchdog, loop
 
 
-def _receive_counters(bus) -> dict:
-    """What the bus client filtered before parsing (FilteringSocketcandBus), when it counts."""
+def _start_receiver(bus, inputs: InputCache, batch_ms: float):
+    """The receive thread: the bus drained every `batch_ms` (BatchReceiver), or with 0 python-can's
+    Notifier, which wakes for every frame. Either starts here, before the planning thread is
+    placed, so it stays on the process's other CPUs."""
+    if batch_ms > 0:
+        receiver = BatchReceiver(bus, inputs, batch_s=batch_ms / 1e3)
+        receiver.start()
+        return receiver
+    return can.Notifier(bus, [inputs], timeout=0.1)
+
+
+def _receive_counters(bus, receiver=None) -> dict:
+    """What the bus client filtered before parsing (FilteringSocketcandBus), when it counts, and
+    how the receive thread took the frames."""
     names = ("frames_accepted", "frames_filtered", "malformed", "server_errors")
-    return {"client": type(bus).__name__, **{n: getattr(bus, n) for n in names if hasattr(bus, n)}}
+    out = {"client": type(bus).__name__, **{n: getattr(bus, n) for n in names if hasattr(bus, n)}}
+    if isinstance(receiver, BatchReceiver):
+        out.update(receiver.report())
+    elif receiver is not None:
+        out["receiver"] = "notifier"
+    return out
 
 
 def _report_extra(loop: PlanningLoop, inputs: InputCache, stream: SetpointStream, **more) -> dict:
@@ -344,7 +361,7 @@ def run(args) -> int:
     if stall is not None:
         stall.loop = loop
     recorder = BusRecorder(bus, args.log_bus, extra_listeners=[inputs]) if args.log_bus else None
-    notifier = None if recorder else can.Notifier(bus, [inputs], timeout=0.1)
+    receiver = None if recorder else _start_receiver(bus, inputs, config["runtime"]["receive_batch_ms"])
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
@@ -378,7 +395,7 @@ def run(args) -> int:
                 print(f"\r{watchdog.console_line()} state {loop.state}{note}   ", end="", flush=True)
                 next_console = now + 1.0
             if now >= next_report:
-                watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, bus_receive=_receive_counters(bus),
+                watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, bus_receive=_receive_counters(bus, receiver),
                                                                 cpu_affinity=placement.report()))
                 next_report = now + config["runtime"]["report_every_s"]
     finally:
@@ -386,11 +403,11 @@ def run(args) -> int:
         stream.stop(disengage=True)
         if recorder is not None:
             recorder.stop()
-        if notifier is not None:
-            notifier.stop()
+        if receiver is not None:
+            receiver.stop()
         bus.shutdown()
         path = watchdog.write_report(report_dir, _report_extra(
-            loop, inputs, stream, skipped_deadlines=scheduler.skipped_total, bus_receive=_receive_counters(bus),
+            loop, inputs, stream, skipped_deadlines=scheduler.skipped_total, bus_receive=_receive_counters(bus, receiver),
             planner_padding=artifact.padding_check, threads=threads,
             cpu_affinity=placement.report()))
         print(f"\nlap-vehicle: {len(watchdog.records)} cycles, {watchdog.deadline_misses} deadline "

@@ -43,6 +43,10 @@ def load_config(path: str | Path | None = None) -> dict:
         if not 0 <= config["runtime"][key] <= 99:
             raise ConfigError(f"{path}: [runtime] {key}: must be 0 (normal priority) or a SCHED_FIFO "
                               f"priority 1..99, got {config['runtime'][key]!r}")
+    if not 0 <= config["runtime"]["receive_batch_ms"] <= 10:
+        raise ConfigError(f"{path}: [runtime] receive_batch_ms: must be 0 (a wake-up per frame) or a drain "
+                          f"period of at most 10 ms (a third of the shortest input timeout, 30 ms), got "
+                          f"{config['runtime']['receive_batch_ms']!r}")
     if config["runtime"]["setpoint_transmit"] not in ("python", "timer"):
         raise ConfigError(f"{path}: [runtime] setpoint_transmit: must be \"python\" or \"timer\", got "
                           f"{config['runtime']['setpoint_transmit']!r}")

@@ -145,6 +145,28 @@ class FilteringSocketcandBus(can.BusABC):
                 return None, True
         return self._queue.popleft(), True  # filtered already: python-can must not filter again
 
+    def recv_pending(self) -> list[can.Message]:
+        """Every accepted frame the socket holds now, without waiting: one non-blocking read of all
+        that has arrived (one system call, so one GIL release, for a whole sensor cycle's burst)
+        and one parse. For a receive thread that drains the bus on a period
+        (runtime/inputs.py, BatchReceiver) instead of waking for each frame."""
+        while True:
+            try:
+                chunk = self._sock.recv(READ_BYTES, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
+            if not chunk:
+                raise can.CanOperationError(f"{self.channel_info}: the server closed the connection")
+            self._buffer += chunk
+            if len(chunk) < READ_BYTES:
+                break  # the socket is drained: no second system call to learn that
+        self._parse_buffer()
+        frames = list(self._queue)
+        self._queue.clear()
+        return frames
+
     @staticmethod
     def wire_bytes(msg: can.Message) -> bytes:
         """The exact bytes `send` writes for `msg`: one socketcand `< send ... >` command."""

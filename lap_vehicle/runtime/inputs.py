@@ -1,6 +1,7 @@
 """RX side of the runtime: a python-can Listener that keeps the latest value of every message.
 
-Frames are received on python-can's Notifier thread, never inside the planning loop. Each frame
+Frames are received on a thread of their own (BatchReceiver, below: the bus drained every few
+ms; or python-can's Notifier, one frame at a time), never inside the planning loop. Each frame
 is E2E-checked by the Decoder, then range-checked against the DBC (a value outside a signal's
 [min, max] or not finite is rejected and counted, never fed to the model). The cache keeps, per
 message, the latest accepted values with the monotonic receive time, and assembles sensor cycles
@@ -13,7 +14,9 @@ unknown (`dark_signals`).
 from __future__ import annotations
 
 import math
+import sys
 import threading
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
@@ -22,6 +25,10 @@ import can
 
 from ..bus.codec import Decoder, FreshnessMonitor
 from ..bus.dbc import load_database
+
+# [s] how much later than its period a BatchReceiver's drain may run (a GIL wait of one switch
+# interval, a preemption) and a frame's stamp still count as this host's clock
+STAMP_SLACK_S = 0.010
 
 # The inputs the planner needs fresh before it may engage or keep driving.
 REQUIRED_INPUTS = ("VEHICLE_STATE", "EGO_POSE", "OBJECT_LIST_HEADER", "ECU_STATUS")
@@ -76,30 +83,50 @@ class InputCache(can.Listener):
         self.incomplete_cycles = 0
         self.frames = 0
 
-    # --- Notifier thread -----------------------------------------------------------------------
+    # --- receive thread (python-can's Notifier or BatchReceiver) --------------------------------
     def on_message_received(self, msg: can.Message) -> None:
-        decoded = self.decoder.decode_message(msg)
+        self.on_messages_received((msg,))
+
+    def on_messages_received(self, msgs, wall_now: float | None = None, max_age_s: float = 0.0) -> None:
+        """Frames in their bus order, under one hold of the lock (a BatchReceiver's batch).
+
+        Every frame's receive time is the cache's clock now, unless `wall_now` (time.time() when
+        the batch was read) is given: then each is moved back by its age on its own stamp, the
+        arrival time the kernel (SocketCAN) or the hub (socketcand) wrote on the wall clock, where
+        that age lies in [0, max_age_s]. So a sensor cycle drained a few ms after it arrived keeps
+        its arrival as its time (the tracker's measurement time is that minus MEAS_LATENCY). A stamp
+        outside that window is not this host's clock (a remote server's), and now stands."""
+        decode = self.decoder.decode_message
         with self._lock:
-            self.frames += 1
-            if not decoded.usable:
-                return
-            name, values = decoded.name, decoded.values
-            bad = self._out_of_range(name, values)
-            if bad:
-                self.rejected_out_of_range[name] = self.rejected_out_of_range.get(name, 0) + 1
-                return
             now = self._clock()
-            self.freshness.mark(name)
-            self._latest[name] = Latest(values, now)
-            if name == "OBJECT_LIST_HEADER":
-                self._start_cycle(values, now)
-            elif name == "OBJECT_GENERAL":
-                self._pending_general[int(values["OBJ_ID"])] = values
-            elif name == "OBJECT_EXTENDED":
-                self._add_object(values)
-            elif name == "SIGNAL_STATE":
-                self._signals[int(values["LANE_ID"])] = (int(values["STATE"]), now)
-                self._signalled.add(int(values["LANE_ID"]))
+            for msg in msgs:
+                rx_time = now
+                if wall_now is not None:
+                    age = wall_now - msg.timestamp
+                    if 0.0 <= age <= max_age_s:
+                        rx_time = now - age
+                self._apply(decode(msg), rx_time)
+
+    def _apply(self, decoded, now: float) -> None:
+        self.frames += 1
+        if not decoded.usable:
+            return
+        name, values = decoded.name, decoded.values
+        bad = self._out_of_range(name, values)
+        if bad:
+            self.rejected_out_of_range[name] = self.rejected_out_of_range.get(name, 0) + 1
+            return
+        self.freshness.mark(name)
+        self._latest[name] = Latest(values, now)
+        if name == "OBJECT_LIST_HEADER":
+            self._start_cycle(values, now)
+        elif name == "OBJECT_GENERAL":
+            self._pending_general[int(values["OBJ_ID"])] = values
+        elif name == "OBJECT_EXTENDED":
+            self._add_object(values)
+        elif name == "SIGNAL_STATE":
+            self._signals[int(values["LANE_ID"])] = (int(values["STATE"]), now)
+            self._signalled.add(int(values["LANE_ID"]))
 
     def _out_of_range(self, name: str, values: dict) -> bool:
         ranges = self._ranges[name]
@@ -179,3 +206,83 @@ class InputCache(can.Listener):
     def age(self, name: str) -> float:
         with self._lock:
             return self.freshness.age(name)
+
+
+class BatchReceiver:
+    """The runtime's receive thread: it drains the bus every `batch_s` and hands `cache` each batch.
+
+    python-can's Notifier wakes for every frame: at about 1,000 frames a second each wake-up takes
+    the GIL from the planning thread while it runs Python (features, tracking, selection,
+    smoothing), and every hand-off costs both threads a wake-up on top of the frame's own work.
+    Draining on a period hands off once per period, with a whole sensor cycle's burst in one read
+    and one parse. The price is latency: a frame is applied up to `batch_s` after it arrived,
+    against the inputs' timeouts of 3 x their cycle time (30 ms and more). Its receive time stays
+    its arrival, from its own stamp (`InputCache.on_messages_received`).
+
+    A bus that cannot drain without waiting (`recv_pending`) is drained with `recv(timeout=0)` until
+    it is empty. An error of the bus ends the thread with `error` set, as the Notifier's did: the
+    inputs go stale, and the loop stops the vehicle on them.
+    """
+
+    thread_name = "bus-receive"
+
+    def __init__(self, bus, cache: "InputCache", batch_s: float = 0.005, wall_clock: Callable[[], float] = time.time):
+        if not batch_s > 0:
+            raise ValueError(f"batch_s must be > 0 s, got {batch_s}")
+        self.bus = bus
+        self.cache = cache
+        self.batch_s = batch_s
+        self.error: BaseException | None = None
+        self.batches = 0
+        self.frames = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._wall = wall_clock  # [s] the clock frames are stamped on: wall time, as the kernel and the hub stamp
+
+    def drain(self) -> int:
+        """One batch: every frame the bus holds now, to the cache. Frames handed over."""
+        pending = getattr(self.bus, "recv_pending", None)
+        if pending is not None:
+            frames = pending()
+        else:
+            frames = []
+            while (msg := self.bus.recv(timeout=0)) is not None:
+                frames.append(msg)
+        if frames:
+            # a frame waited at most one period for this drain, plus the drain's own lateness
+            self.cache.on_messages_received(frames, wall_now=self._wall(), max_age_s=self.batch_s + STAMP_SLACK_S)
+            self.batches += 1
+            self.frames += len(frames)
+        return len(frames)
+
+    def _run(self) -> None:
+        next_drain = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.drain()
+            except Exception as exc:  # noqa: BLE001 - a dead bus ends receiving; the inputs go stale
+                self.error = exc
+                print(f"lap-vehicle: bus receive stopped: {exc!r}; the inputs go stale and the loop stops "
+                      f"the vehicle", file=sys.stderr, flush=True)
+                return
+            # on a fixed grid, so the drains stay batch_s apart whatever one of them took
+            next_drain += self.batch_s
+            wait = next_drain - time.monotonic()
+            if wait < 0:  # a drain overran its period: start the grid again from now
+                next_drain = time.monotonic()
+                continue
+            self._stop.wait(wait)
+
+    def report(self) -> dict:
+        return {"receiver": "batch", "batch_ms": round(self.batch_s * 1e3, 3), "batches": self.batches,
+                "frames": self.frames, "frames_per_batch": round(self.frames / self.batches, 2) if self.batches else None,
+                "error": repr(self.error) if self.error else None}
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name=self.thread_name, daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 1.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)

@@ -1,9 +1,14 @@
-"""RX cache: range checks, E2E-rejected frames, object-cycle assembly, freshness."""
+"""RX cache: range checks, E2E-rejected frames, object-cycle assembly, freshness; the batch receiver."""
+import socket
+import time
+
 import can
+import pytest
 
 from lap_vehicle.bus import Encoder
 from lap_vehicle.bus.dbc import load_database
-from lap_vehicle.runtime.inputs import InputCache
+from lap_vehicle.config import ConfigError, load_config
+from lap_vehicle.runtime.inputs import BatchReceiver, InputCache
 from lap_vehicle.runtime.timing import FakeClock
 
 
@@ -138,3 +143,117 @@ def test_a_completed_object_cycle_sets_the_ready_event_until_the_loop_takes_it()
     cache.on_message_received(_objects(enc, [5])[0])  # a cycle cut short by the next header is
     cache.on_message_received(_objects(enc, [5])[0])  # delivered too
     assert cache.object_cycle_ready.is_set() and len(cache.take_object_cycles()) == 1
+
+
+def _state_of(cache):
+    cycles = cache.take_object_cycles()
+    return ({name: cache.latest(name).values for name in ("VEHICLE_STATE", "OBJECT_LIST_HEADER", "OBJECT_EXTENDED")},
+            [(c.meas_cycle, c.complete, c.objects) for c in cycles], cache.frames,
+            cache.decoder.summary(), cache.rejected_out_of_range)
+
+
+def _mixed_frames(enc):
+    state = enc.message("VEHICLE_STATE", {"ENGAGED": 0, "STANDSTILL": 0, "FAULT": 0, "SPEED": 7.5,
+                                          "ACCEL": 0.0, "CURVATURE": 0.0})
+    bad = can.Message(arbitration_id=state.arbitration_id, data=bytes([state.data[0] ^ 1]) + bytes(state.data[1:]),
+                      is_extended_id=False)  # a CRC error: counted, not applied
+    return [state, *_objects(enc, [7, 8]), bad, *_objects(enc, [9])]
+
+
+def test_a_batch_changes_the_cache_exactly_as_its_frames_one_by_one():
+    one_by_one, batched = InputCache(FakeClock().now), InputCache(FakeClock().now)
+    frames = _mixed_frames(Encoder())
+    for frame in frames:
+        one_by_one.on_message_received(frame)
+    batched.on_messages_received(frames)
+    assert _state_of(batched) == _state_of(one_by_one)
+    assert batched.frames == len(frames) == 10
+
+
+def test_a_batch_keeps_each_frames_arrival_from_its_own_stamp():
+    clock = FakeClock(start=500.0)
+    cache = InputCache(clock.now)
+    enc = Encoder()
+    wall = 1.8e9  # [s] time.time() when the batch was read
+    header, general, extended = _objects(enc, [4])
+    header.timestamp = wall - 0.004  # arrived 4 ms before the drain
+    general.timestamp = extended.timestamp = wall - 0.0035
+    pose = enc.message("EGO_POSE", {"X": 1.0, "Y": 2.0, "HEADING": 0.0}, timestamp=wall + 0.002)  # a clock ahead
+    state = enc.message("VEHICLE_STATE", {"ENGAGED": 0, "STANDSTILL": 0, "FAULT": 0, "SPEED": 1.0, "ACCEL": 0.0,
+                                          "CURVATURE": 0.0}, timestamp=wall - 0.2)  # older than a period can be
+    cache.on_messages_received([header, general, extended, pose, state], wall_now=wall, max_age_s=0.015)
+    (cycle,) = cache.take_object_cycles()
+    assert abs(cycle.rx_time - 499.996) < 1e-6  # the tracker's measurement time follows the arrival
+    assert abs(cache.latest("OBJECT_EXTENDED").rx_time - 499.9965) < 1e-6  # (wall-clock doubles: 0.2 us)
+    # stamps outside [0, max_age_s] are not this host's clock: the drain's time stands
+    assert cache.latest("EGO_POSE").rx_time == 500.0 and cache.latest("VEHICLE_STATE").rx_time == 500.0
+    cache.on_messages_received([enc.message("EGO_POSE", {"X": 1.0, "Y": 2.0, "HEADING": 0.0}, timestamp=wall - 0.004)])
+    assert cache.latest("EGO_POSE").rx_time == 500.0  # without wall_now, as the Notifier's frames: now
+
+
+def test_the_batch_receiver_drains_a_bus_without_recv_pending_in_one_batch():
+    sender = can.Bus(interface="virtual", channel="batch-drain", receive_own_messages=False)
+    bus = can.Bus(interface="virtual", channel="batch-drain")
+    cache = InputCache(FakeClock().now)
+    receiver = BatchReceiver(bus, cache, batch_s=0.005)
+    try:
+        assert receiver.drain() == 0 and receiver.batches == 0  # nothing there: no empty batch
+        frames = _mixed_frames(Encoder())
+        for frame in frames:
+            sender.send(frame)
+        assert receiver.drain() == len(frames)
+        assert receiver.batches == 1 and receiver.frames == len(frames) == cache.frames
+        reference = InputCache(FakeClock().now)
+        for frame in frames:
+            reference.on_message_received(frame)
+        assert _state_of(cache) == _state_of(reference)
+        report = receiver.report()
+        assert report["receiver"] == "batch" and report["frames_per_batch"] == len(frames) and report["error"] is None
+    finally:
+        sender.shutdown()
+        bus.shutdown()
+
+
+def test_the_batch_receiver_thread_takes_frames_from_the_hub_and_stops_on_a_dead_bus(hub, capsys):
+    from lap_vehicle.bus import open_bus
+    from lap_vehicle.bus.dbc import acceptance_filters
+    from lap_vehicle.bus.hub import JOIN_HOLD_S
+
+    sender = open_bus(hub.spec())
+    bus = open_bus(hub.spec(), can_filters=acceptance_filters("PLANNER"))
+    cache = InputCache(time.monotonic)
+    receiver = BatchReceiver(bus, cache, batch_s=0.005)
+    receiver.start()
+    try:
+        time.sleep(JOIN_HOLD_S + 0.05)
+        frames = _mixed_frames(Encoder())
+        for frame in frames:
+            sender.send(frame)
+        deadline = time.monotonic() + 5
+        while cache.frames < len(frames) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert cache.frames == len(frames)
+        cycles = cache.take_object_cycles()
+        assert [(c.meas_cycle, len(c.objects), c.complete) for c in cycles] == [(5, 2, True), (5, 1, True)]
+        assert all(0 <= time.monotonic() - c.rx_time < 5 for c in cycles)
+        bus._sock.shutdown(socket.SHUT_RDWR)  # the connection dies under the receiver
+        receiver._thread.join(5)
+        assert not receiver._thread.is_alive()
+        assert "connection" in repr(receiver.error) and "bus receive stopped" in capsys.readouterr().err
+    finally:
+        receiver.stop()
+        sender.shutdown()
+        bus.shutdown()
+
+
+@pytest.mark.parametrize("value", [-1.0, 10.5, 30])
+def test_config_receive_batch_ms_is_a_short_drain_period_or_zero(tmp_path, value):
+    assert load_config()["runtime"]["receive_batch_ms"] == 5.0
+    path = tmp_path / "c.toml"
+    path.write_text("[runtime]\nreceive_batch_ms = 0\n")
+    assert load_config(path)["runtime"]["receive_batch_ms"] == 0.0  # the Notifier, a wake-up per frame
+    path.write_text(f"[runtime]\nreceive_batch_ms = {value}\n")
+    with pytest.raises(ConfigError, match=rf"\[runtime\] receive_batch_ms: must be 0 .* at most 10 ms .*got {value}"):
+        load_config(path)
+    with pytest.raises(ValueError, match="batch_s must be > 0"):
+        BatchReceiver(None, InputCache(FakeClock().now), batch_s=0.0)
