@@ -29,7 +29,7 @@ from .config import ConfigError, load_config
 from .features import build_features
 from .features.snapshot import EgoState, SceneSnapshot
 from .mapfile import MapFileError, load_map
-from .runtime.inputs import BatchReceiver, InputCache
+from .runtime.inputs import BatchReceiver, InputCache, ReceiverUnavailable
 from .runtime.lockstep import LockstepDriver, WallTimer
 from .runtime.planner_loop import LoopConfig, MapContext, PlanningLoop
 from .runtime.setpoints import SetpointStream
@@ -198,14 +198,22 @@ def _components(config: dict, clock, bus, plan, map_context, steal_cpus=frozense
 
 
 def _start_receiver(bus, inputs: InputCache, batch_ms: float):
-    """The receive thread: the bus drained every `batch_ms` (BatchReceiver), or with 0 python-can's
-    Notifier, which wakes for every frame. Either starts here, before the planning thread is
-    placed, so it stays on the process's other CPUs."""
+    """The receive thread: batches read in C every `batch_ms` at most (BatchReceiver), or python-can's
+    Notifier, which returns to Python for every read: with 0, or where the batch receiver cannot
+    read this bus (the reason goes in the report). Either starts here, before the planning thread
+    is placed, so it stays on the process's other CPUs."""
+    why = "receive_batch_ms = 0"
     if batch_ms > 0:
-        receiver = BatchReceiver(bus, inputs, batch_s=batch_ms / 1e3)
-        receiver.start()
-        return receiver
-    return can.Notifier(bus, [inputs], timeout=0.1)
+        try:
+            receiver = BatchReceiver(bus, inputs, batch_s=batch_ms / 1e3)
+        except ReceiverUnavailable as exc:
+            why = str(exc)
+        else:
+            receiver.start()
+            return receiver
+    notifier = can.Notifier(bus, [inputs], timeout=0.1)
+    notifier.why = why
+    return notifier
 
 
 def _receive_counters(bus, receiver=None) -> dict:
@@ -216,7 +224,7 @@ def _receive_counters(bus, receiver=None) -> dict:
     if isinstance(receiver, BatchReceiver):
         out.update(receiver.report())
     elif receiver is not None:
-        out["receiver"] = "notifier"
+        out.update(receiver="notifier", why=getattr(receiver, "why", None))
     return out
 
 

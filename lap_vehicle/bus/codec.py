@@ -105,6 +105,45 @@ class Decoded:
         return self.status.usable
 
 
+def compile_unpacker(message) -> Callable[[bytes], dict] | None:
+    """`payload -> {signal: value}` for a DBC message, equal to cantools' `message.decode(payload,
+    decode_choices=False, scaling=True)` (the same values, of the same types: an identity-scaled
+    signal an int, a scaled one `raw * scale + offset`), or None where this fast path does not
+    apply (a big-endian, float or multiplexed signal: the caller keeps cantools for it).
+
+    Why: the receive thread decodes about 1,000 frames a second while holding the GIL that the
+    planning thread needs; cantools' general path (bitstruct, then a conversion object per signal)
+    costs about 3.7 us a frame, and these shifts and masks on one int about a third of that.
+    `tests/bus/test_codec.py` holds it to cantools on random payloads of every message."""
+    fields = []
+    for signal in message.signals:
+        if signal.byte_order != "little_endian" or signal.is_float or signal.is_multiplexer \
+                or signal.multiplexer_ids:
+            return None
+        # the conversion cantools itself applies: identity (the raw int), or scale and offset as
+        # it holds them (ints for an integer scale and offset, so the value stays an int)
+        conversion = getattr(signal.conversion, "_conversion", signal.conversion)  # choices wrap it
+        identity = type(conversion).__name__ == "IdentityConversion"
+        scale, offset = (1, 0) if identity else (conversion.scale, conversion.offset)
+        fields.append((signal.name, signal.start, (1 << signal.length) - 1,
+                       (1 << (signal.length - 1)) if signal.is_signed else 0, 1 << signal.length,
+                       identity, scale, offset))
+    fields = tuple(fields)
+    from_bytes = int.from_bytes
+
+    def unpack(payload: bytes) -> dict:
+        bits = from_bytes(payload, "little")
+        values = {}
+        for name, start, mask, sign_bit, span, identity, scale, offset in fields:
+            raw = (bits >> start) & mask
+            if sign_bit and raw & sign_bit:
+                raw -= span
+            values[name] = raw if identity else raw * scale + offset
+        return values
+
+    return unpack
+
+
 class Decoder:
     """Receive side. `decode()` classifies and decodes one frame and never raises."""
 
@@ -113,6 +152,11 @@ class Decoder:
         self._specs = message_specs(dbc_file)
         self._by_id = {m.frame_id: m for m in self._database.messages if not m.is_extended_frame}
         self._spec_by_id = {spec.frame_id: spec for spec in self._specs.values()}
+        self._unpack = {}
+        for frame_id, message in self._by_id.items():
+            # cantools' own decode where the fast path does not apply (compile_unpacker)
+            self._unpack[frame_id] = compile_unpacker(message) or \
+                (lambda payload, m=message: m.decode(payload, decode_choices=False, scaling=True))
         self.health = {name: MessageHealth() for name in self._specs}
         self.unknown_id_count = 0
         self.freshness = freshness
@@ -137,7 +181,7 @@ class Decoder:
         if spec.protected and frame_crc(spec.data_id, data) != data[0]:
             return self._fault(health, E2EStatus.BAD_CRC, spec)
         try:
-            values = message.decode(bytes(data), decode_choices=False, scaling=True)
+            values = self._unpack[arbitration_id](bytes(data))
         except Exception:  # noqa: BLE001 - a frame from the bus must never raise
             return self._fault(health, E2EStatus.BAD_LENGTH, spec)
         counter = None

@@ -145,23 +145,12 @@ class FilteringSocketcandBus(can.BusABC):
                 return None, True
         return self._queue.popleft(), True  # filtered already: python-can must not filter again
 
-    def recv_pending(self) -> list[can.Message]:
-        """Every accepted frame the socket holds now, without waiting: one non-blocking read of all
-        that has arrived (one system call, so one GIL release, for a whole sensor cycle's burst)
-        and one parse. For a receive thread that drains the bus on a period
-        (runtime/inputs.py, BatchReceiver) instead of waking for each frame."""
-        while True:
-            try:
-                chunk = self._sock.recv(READ_BYTES, socket.MSG_DONTWAIT)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError as exc:
-                raise can.CanOperationError(f"{self.channel_info}: receive failed: {exc}") from exc
-            if not chunk:
-                raise can.CanOperationError(f"{self.channel_info}: the server closed the connection")
-            self._buffer += chunk
-            if len(chunk) < READ_BYTES:
-                break  # the socket is drained: no second system call to learn that
+    def take_bytes(self, chunk: bytes) -> list[can.Message]:
+        """The accepted frames of `chunk`, bytes a reader outside this client took from its socket
+        (runtime/inputs.py, BatchReceiver: one read, in C, of all that arrived), in order, with
+        frames already queued by `recv` first. A message cut at the chunk's end waits for the next.
+        While such a reader reads, nothing calls `recv`, so the stream is never read twice."""
+        self._buffer += chunk
         self._parse_buffer()
         frames = list(self._queue)
         self._queue.clear()
@@ -174,8 +163,9 @@ class FilteringSocketcandBus(can.BusABC):
         return f"< send {_id_token(msg.arbitration_id, msg.is_extended_id).decode()} {msg.dlc:X} {data} >".encode()
 
     def fileno(self) -> int:
-        """The TCP socket, for a writer outside Python (runtime/tx_timer.py): while one writes, the
-        caller sends nothing through `send`, so two commands never interleave on the stream."""
+        """The TCP socket, for a writer outside Python (runtime/tx_timer.py: while one writes, the
+        caller sends nothing through `send`, so two commands never interleave on the stream) and a
+        reader (runtime/inputs.py, BatchReceiver, which hands what it reads to `take_bytes`)."""
         return self._sock.fileno()
 
     def send(self, msg: can.Message, timeout=None) -> None:

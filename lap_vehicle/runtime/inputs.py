@@ -13,12 +13,15 @@ unknown (`dark_signals`).
 """
 from __future__ import annotations
 
+import ctypes
 import math
+import os
 import sys
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable
 
 import can
@@ -26,8 +29,11 @@ import can
 from ..bus.codec import Decoder, FreshnessMonitor
 from ..bus.dbc import load_database
 
-# [s] how much later than its period a BatchReceiver's drain may run (a GIL wait of one switch
-# interval, a preemption) and a frame's stamp still count as this host's clock
+RX_SOURCE = Path(__file__).with_name("rx_wait.c")
+RX_CLOSED = -1000000  # rx_wait_read's return when the peer closed the stream
+
+# [s] how much longer than its settle time a BatchReceiver's frame may have waited (a GIL wait of
+# one switch interval, a preemption) and its stamp still count as this host's clock
 STAMP_SLACK_S = 0.010
 
 # The inputs the planner needs fresh before it may engage or keep driving.
@@ -57,6 +63,29 @@ class ObjectCycle:
         return len(self.objects) == self.expected
 
 
+RANGE_TOLERANCE = 1e-9  # a scaled value this far past its DBC bound is the bound, rounded
+
+
+def _range_checks(message) -> tuple[tuple[str, float | None, float | None], ...]:
+    """(signal, min, max) of the signals of `message` whose decoded value can be outside its DBC
+    range or not finite: a float signal, or one whose raw field spans more than [min, max] (SPEED:
+    16 bits at 0.01 m/s reach 655 m/s, the DBC stops at 100). The others decode from a bounded
+    integer into their range whatever the frame holds, so checking them could never reject a
+    frame (OBJECT_GENERAL, the busiest message, has none), and the check is skipped for them."""
+    checks = []
+    for signal in message.signals:
+        if signal.is_float:
+            checks.append((signal.name, signal.minimum, signal.maximum))
+            continue
+        bits = signal.length
+        low_raw, high_raw = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if signal.is_signed else (0, (1 << bits) - 1)
+        ends = (low_raw * signal.scale + signal.offset, high_raw * signal.scale + signal.offset)
+        if (signal.minimum is not None and min(ends) < signal.minimum - RANGE_TOLERANCE) or \
+                (signal.maximum is not None and max(ends) > signal.maximum + RANGE_TOLERANCE):
+            checks.append((signal.name, signal.minimum, signal.maximum))
+    return tuple(checks)
+
+
 class InputCache(can.Listener):
     def __init__(self, clock: Callable[[], float], decoder: Decoder | None = None,
                  stale_factor: float = 3.0, max_cycles: int = 8,
@@ -67,8 +96,7 @@ class InputCache(can.Listener):
         self.freshness = FreshnessMonitor(clock=clock, factor=stale_factor, timeouts_s=timeouts_s)
         self.decoder = decoder or Decoder()
         self.decoder.freshness = None  # freshness is marked here, after the range check
-        self._ranges = {m.name: {s.name: (s.minimum, s.maximum) for s in m.signals}
-                        for m in load_database().messages}
+        self._range_checks = {m.name: _range_checks(m) for m in load_database().messages}
         self._lock = threading.Lock()
         self._latest: dict[str, Latest] = {}
         self._cycle: ObjectCycle | None = None
@@ -129,11 +157,10 @@ class InputCache(can.Listener):
             self._signalled.add(int(values["LANE_ID"]))
 
     def _out_of_range(self, name: str, values: dict) -> bool:
-        ranges = self._ranges[name]
-        for signal, value in values.items():
-            low, high = ranges[signal]
-            if not math.isfinite(value) or (low is not None and value < low - 1e-9) \
-                    or (high is not None and value > high + 1e-9):
+        for signal, low, high in self._range_checks[name]:
+            value = values[signal]
+            if not math.isfinite(value) or (low is not None and value < low - RANGE_TOLERANCE) \
+                    or (high is not None and value > high + RANGE_TOLERANCE):
                 return True
         return False
 
@@ -208,75 +235,104 @@ class InputCache(can.Listener):
             return self.freshness.age(name)
 
 
+class ReceiverUnavailable(RuntimeError):
+    """The batch receiver cannot read this bus here; the message says why."""
+
+
+_rx_lib: ctypes.CDLL | None = None
+
+
+def _rx_library() -> ctypes.CDLL:
+    global _rx_lib
+    if _rx_lib is None:
+        from .tx_timer import build
+
+        lib = ctypes.CDLL(str(build(RX_SOURCE, ReceiverUnavailable)))  # CDLL: the call releases the GIL
+        lib.rx_wait_read.restype = ctypes.c_long
+        lib.rx_wait_read.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_char_p, ctypes.c_long]
+        _rx_lib = lib
+    return _rx_lib
+
+
 class BatchReceiver:
-    """The runtime's receive thread: it drains the bus every `batch_s` and hands `cache` each batch.
+    """The runtime's receive thread: at most one batch of frames every `batch_s`, each handed to
+    `cache` under one hold of the GIL.
 
-    python-can's Notifier wakes for every frame: at about 1,000 frames a second each wake-up takes
-    the GIL from the planning thread while it runs Python (features, tracking, selection,
-    smoothing), and every hand-off costs both threads a wake-up on top of the frame's own work.
-    Draining on a period hands off once per period, with a whole sensor cycle's burst in one read
-    and one parse. The price is latency: a frame is applied up to `batch_s` after it arrived,
-    against the inputs' timeouts of 3 x their cycle time (30 ms and more). Its receive time stays
-    its arrival, from its own stamp (`InputCache.on_messages_received`).
+    python-can's Notifier returns to Python for each select() and each recv(), often several times
+    per sensor cycle's burst. Each return takes the GIL back from the planning thread while it runs
+    Python (features, tracking, selection, smoothing), and the hand-off costs the planning thread
+    the time until this thread has been scheduled on its own (busy) CPU, on top of the frames'
+    own work. Here one call into C (`rx_wait.c`, the GIL released throughout) waits until the
+    socket is readable, sleeps `batch_s` so the rest of the burst arrives, and reads all the socket
+    holds; then one parse and one `InputCache.on_messages_received`. The price is latency: a
+    frame is applied up to `batch_s` after it arrived, against the inputs' timeouts of 3 x their
+    cycle time (30 ms and more). Its receive time stays its arrival, from its own stamp.
 
-    A bus that cannot drain without waiting (`recv_pending`) is drained with `recv(timeout=0)` until
-    it is empty. An error of the bus ends the thread with `error` set, as the Notifier's did: the
-    inputs go stale, and the loop stops the vehicle on them.
+    It reads a bus that offers `fileno()` and `take_bytes(chunk)`: our socketcand client. For
+    any other bus, or without a C compiler, the constructor raises ReceiverUnavailable and
+    lap-vehicle uses python-can's Notifier (the report says why). An error of the bus ends the
+    thread with `error` set, as the Notifier's did: the inputs go stale, and the loop stops the
+    vehicle on them.
     """
 
     thread_name = "bus-receive"
+    READ_BYTES = 256 * 1024  # one read: several seconds of this bus at its full rate
+    POLL_TIMEOUT_MS = 100  # how often the thread looks at its stop flag on a silent bus
 
     def __init__(self, bus, cache: "InputCache", batch_s: float = 0.005, wall_clock: Callable[[], float] = time.time):
         if not batch_s > 0:
             raise ValueError(f"batch_s must be > 0 s, got {batch_s}")
+        if not (callable(getattr(bus, "fileno", None)) and callable(getattr(bus, "take_bytes", None))):
+            raise ReceiverUnavailable(f"{type(bus).__name__} offers no fileno() and take_bytes(); the batch "
+                                      "receiver reads the socketcand client (lap_vehicle.bus)")
+        self._lib = _rx_library()
         self.bus = bus
         self.cache = cache
         self.batch_s = batch_s
         self.error: BaseException | None = None
         self.batches = 0
         self.frames = 0
+        self._fd = bus.fileno()
+        self._buffer = ctypes.create_string_buffer(self.READ_BYTES)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._wall = wall_clock  # [s] the clock frames are stamped on: wall time, as the kernel and the hub stamp
 
-    def drain(self) -> int:
-        """One batch: every frame the bus holds now, to the cache. Frames handed over."""
-        pending = getattr(self.bus, "recv_pending", None)
-        if pending is not None:
-            frames = pending()
-        else:
-            frames = []
-            while (msg := self.bus.recv(timeout=0)) is not None:
-                frames.append(msg)
+    def drain(self, timeout_s: float | None = None) -> int:
+        """One batch: wait up to `timeout_s` (default POLL_TIMEOUT_MS) for the socket to become
+        readable, let the burst settle for `batch_s`, read it all and hand its frames to the cache.
+        Frames handed over; raises can.CanOperationError when the bus is closed or fails."""
+        timeout_ms = self.POLL_TIMEOUT_MS if timeout_s is None else int(timeout_s * 1e3)
+        n = self._lib.rx_wait_read(self._fd, timeout_ms, int(self.batch_s * 1e6), self._buffer, self.READ_BYTES)
+        if n == 0:
+            return 0
+        if n == RX_CLOSED:
+            raise can.CanOperationError(f"{self.bus.channel_info}: the server closed the connection")
+        if n < 0:
+            raise can.CanOperationError(f"{self.bus.channel_info}: receive failed: {os.strerror(-n)}")
+        wall_now = self._wall()
+        frames = self.bus.take_bytes(ctypes.string_at(self._buffer, n))
         if frames:
-            # a frame waited at most one period for this drain, plus the drain's own lateness
-            self.cache.on_messages_received(frames, wall_now=self._wall(), max_age_s=self.batch_s + STAMP_SLACK_S)
+            # a frame waited at most the settle time and this thread's way back to the GIL
+            self.cache.on_messages_received(frames, wall_now=wall_now, max_age_s=self.batch_s + STAMP_SLACK_S)
             self.batches += 1
             self.frames += len(frames)
         return len(frames)
 
     def _run(self) -> None:
-        next_drain = time.monotonic()
         while not self._stop.is_set():
             try:
                 self.drain()
             except Exception as exc:  # noqa: BLE001 - a dead bus ends receiving; the inputs go stale
                 self.error = exc
-                print(f"lap-vehicle: bus receive stopped: {exc!r}; the inputs go stale and the loop stops "
+                print(f"lap-vehicle: bus receive stopped: {exc}; the inputs go stale and the loop stops "
                       f"the vehicle", file=sys.stderr, flush=True)
                 return
-            # on a fixed grid, so the drains stay batch_s apart whatever one of them took
-            next_drain += self.batch_s
-            wait = next_drain - time.monotonic()
-            if wait < 0:  # a drain overran its period: start the grid again from now
-                next_drain = time.monotonic()
-                continue
-            self._stop.wait(wait)
 
     def report(self) -> dict:
         return {"receiver": "batch", "batch_ms": round(self.batch_s * 1e3, 3), "batches": self.batches,
                 "frames": self.frames, "frames_per_batch": round(self.frames / self.batches, 2) if self.batches else None,
-                "error": repr(self.error) if self.error else None}
+                "error": str(self.error) if self.error else None}
 
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name=self.thread_name, daemon=True)

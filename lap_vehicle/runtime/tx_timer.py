@@ -33,27 +33,29 @@ class TxTimerUnavailable(RuntimeError):
     """The timed transmit cannot be used here; the message says why."""
 
 
-def library_path() -> Path:
-    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(CFLAGS).encode()).hexdigest()[:12]
-    return BUILD_DIR / f"libtxtimer-{digest}.so"
+def library_path(source: Path = SOURCE) -> Path:
+    digest = hashlib.sha256(source.read_bytes() + " ".join(CFLAGS).encode()).hexdigest()[:12]
+    return BUILD_DIR / f"lib{source.stem.replace('_', '')}-{digest}.so"
 
 
-def build() -> Path:
-    """The compiled library, built now if this source has not been (atomic: a build racing
-    another leaves one complete file)."""
-    target = library_path()
+def build(source: Path = SOURCE, error: type[RuntimeError] | None = None) -> Path:
+    """The compiled library of `source` (this runtime's C helpers: the timed transmit, the
+    receive's wait-and-read), built now if this source has not been (atomic: a build racing
+    another leaves one complete file). A failure raises `error` (TxTimerUnavailable) with why."""
+    error = error or TxTimerUnavailable
+    target = library_path(source)
     if target.is_file():
         return target
     compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
     if compiler is None:
-        raise TxTimerUnavailable("no C compiler (gcc or cc) to build the timed transmit")
+        raise error(f"no C compiler (gcc or cc) to build {source.name}")
     BUILD_DIR.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=BUILD_DIR, suffix=".so.tmp")
     os.close(fd)
     try:
-        result = subprocess.run([compiler, *CFLAGS, "-o", tmp, str(SOURCE)], capture_output=True, text=True)
+        result = subprocess.run([compiler, *CFLAGS, "-o", tmp, str(source)], capture_output=True, text=True)
         if result.returncode != 0:
-            raise TxTimerUnavailable(f"{compiler} rejected {SOURCE.name}: {result.stderr.strip()[:400]}")
+            raise error(f"{compiler} rejected {source.name}: {result.stderr.strip()[:400]}")
         os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):

@@ -171,3 +171,37 @@ def test_bad_frames_do_not_refresh():
     decoder.decode(0x210, frames[0])  # repeated: no new data
     assert freshness.is_stale("EGO_POSE")
     assert freshness.timeout_s["EGO_POSE"] == pytest.approx(0.040)
+
+
+def test_the_compiled_unpacker_decodes_every_message_exactly_as_cantools():
+    """Same values of the same types (an identity signal an int, a scaled one a float) on random
+    payloads of every DBC message, and of signals our DBC does not have yet: an integer scale, a
+    scale written 1.0, signed fields. A big-endian signal is left to cantools (None)."""
+    import random
+
+    import cantools
+
+    from lap_vehicle.bus.codec import compile_unpacker
+    from lap_vehicle.bus.dbc import load_database
+
+    rng = random.Random(11)
+    extra = cantools.database.load_string('''VERSION ""
+BU_: A
+BO_ 100 T: 8 A
+ SG_ a : 0|8@1+ (2,3) [0|600] "" A
+ SG_ b : 8|8@1- (1.0,0) [-128|127] "" A
+ SG_ c : 16|12@1- (0.5,-1) [-1000|1000] "" A
+ SG_ d : 28|36@1+ (1,0) [0|0] "" A
+BO_ 101 U: 8 A
+ SG_ e : 7|8@0+ (1,0) [0|255] "" A
+''', "dbc")
+    messages = [*load_database().messages, extra.get_message_by_name("T")]
+    for message in messages:
+        unpack = compile_unpacker(message)
+        assert unpack is not None, message.name
+        for _ in range(500):
+            payload = bytes(rng.randrange(256) for _ in range(message.length))
+            fast, reference = unpack(payload), message.decode(payload, decode_choices=False, scaling=True)
+            assert fast == reference, (message.name, payload.hex())
+            assert [type(v) for v in fast.values()] == [type(v) for v in reference.values()], message.name
+    assert compile_unpacker(extra.get_message_by_name("U")) is None

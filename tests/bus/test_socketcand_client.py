@@ -1,4 +1,5 @@
 """The filtering socketcand client: filters before parsing, same frames as python-can's client."""
+import os
 import socket
 import threading
 import time
@@ -116,30 +117,26 @@ def test_malformed_input_is_counted_never_a_crash(scripted_server):
         bus.shutdown()
 
 
-def test_recv_pending_returns_every_accepted_frame_there_without_waiting(hub):
+def test_take_bytes_parses_what_an_outside_reader_read_and_keeps_a_cut_message(hub):
+    """BatchReceiver reads the socket in C and hands the bytes over: the client parses them as its
+    own reads, filters and all, and a message cut at a read's end completes with the next."""
     sender = open_bus(hub.spec())
     filtered = open_bus(hub.spec(), can_filters=ACCEPT)
     try:
         time.sleep(JOIN_HOLD_S + 0.05)
-        t0 = time.monotonic()
-        assert filtered.recv_pending() == []  # nothing there yet: returns at once
-        assert time.monotonic() - t0 < 1.0
         sent = [can.Message(arbitration_id=0x120 if i % 3 else 0x555, data=bytes([i % 256]) * 8, is_extended_id=False)
-                for i in range(600)]  # a burst, more than one TCP read
+                for i in range(600)]
         for m in sent:
             sender.send(m)
         wanted = [_key(m) for m in sent if m.arbitration_id == 0x120]
-        got, deadline = [], time.monotonic() + 5
-        while len(got) < len(wanted) and time.monotonic() < deadline:
-            got += [_key(m) for m in filtered.recv_pending()]
-            time.sleep(0.01)
+        raw, deadline = b"", time.monotonic() + 5
+        while raw.count(b"< frame ") < len(sent) and time.monotonic() < deadline:
+            raw += socket.socket(fileno=os.dup(filtered.fileno())).recv(1 << 16)
+        cut = raw.index(b"< frame ", 1000) + 12  # inside a message
+        got = [_key(m) for m in filtered.take_bytes(raw[:cut])]
+        got += [_key(m) for m in filtered.take_bytes(raw[cut:])]
         assert got == wanted
         assert filtered.frames_filtered == 200 and filtered.malformed == 0
-        sender.send(can.Message(arbitration_id=0x120, data=b"\x01", is_extended_id=False))
-        assert [_key(m) for m in receive(filtered, 1)] == [(0x120, b"\x01", False)]  # recv still works after
-        filtered._sock.shutdown(socket.SHUT_RDWR)
-        with pytest.raises(can.CanOperationError, match="closed the connection"):
-            filtered.recv_pending()
     finally:
         sender.shutdown()
         filtered.shutdown()

@@ -8,7 +8,7 @@ import pytest
 from lap_vehicle.bus import Encoder
 from lap_vehicle.bus.dbc import load_database
 from lap_vehicle.config import ConfigError, load_config
-from lap_vehicle.runtime.inputs import BatchReceiver, InputCache
+from lap_vehicle.runtime.inputs import BatchReceiver, InputCache, ReceiverUnavailable
 from lap_vehicle.runtime.timing import FakeClock
 
 
@@ -145,6 +145,9 @@ def test_a_completed_object_cycle_sets_the_ready_event_until_the_loop_takes_it()
     assert cache.object_cycle_ready.is_set() and len(cache.take_object_cycles()) == 1
 
 
+PLANNER_COMMAND_ID = 0x100
+
+
 def _state_of(cache):
     cycles = cache.take_object_cycles()
     return ({name: cache.latest(name).values for name in ("VEHICLE_STATE", "OBJECT_LIST_HEADER", "OBJECT_EXTENDED")},
@@ -191,30 +194,16 @@ def test_a_batch_keeps_each_frames_arrival_from_its_own_stamp():
     assert cache.latest("EGO_POSE").rx_time == 500.0  # without wall_now, as the Notifier's frames: now
 
 
-def test_the_batch_receiver_drains_a_bus_without_recv_pending_in_one_batch():
-    sender = can.Bus(interface="virtual", channel="batch-drain", receive_own_messages=False)
-    bus = can.Bus(interface="virtual", channel="batch-drain")
-    cache = InputCache(FakeClock().now)
-    receiver = BatchReceiver(bus, cache, batch_s=0.005)
+def test_the_batch_receiver_refuses_a_bus_it_cannot_read_with_the_reason():
+    bus = can.Bus(interface="virtual", channel="batch-refused")
     try:
-        assert receiver.drain() == 0 and receiver.batches == 0  # nothing there: no empty batch
-        frames = _mixed_frames(Encoder())
-        for frame in frames:
-            sender.send(frame)
-        assert receiver.drain() == len(frames)
-        assert receiver.batches == 1 and receiver.frames == len(frames) == cache.frames
-        reference = InputCache(FakeClock().now)
-        for frame in frames:
-            reference.on_message_received(frame)
-        assert _state_of(cache) == _state_of(reference)
-        report = receiver.report()
-        assert report["receiver"] == "batch" and report["frames_per_batch"] == len(frames) and report["error"] is None
+        with pytest.raises(ReceiverUnavailable, match="offers no fileno.. and take_bytes"):
+            BatchReceiver(bus, InputCache(FakeClock().now))
     finally:
-        sender.shutdown()
         bus.shutdown()
 
 
-def test_the_batch_receiver_thread_takes_frames_from_the_hub_and_stops_on_a_dead_bus(hub, capsys):
+def test_the_batch_receiver_takes_the_hubs_frames_in_batches_and_stops_on_a_dead_bus(hub, capsys):
     from lap_vehicle.bus import open_bus
     from lap_vehicle.bus.dbc import acceptance_filters
     from lap_vehicle.bus.hub import JOIN_HOLD_S
@@ -223,23 +212,32 @@ def test_the_batch_receiver_thread_takes_frames_from_the_hub_and_stops_on_a_dead
     bus = open_bus(hub.spec(), can_filters=acceptance_filters("PLANNER"))
     cache = InputCache(time.monotonic)
     receiver = BatchReceiver(bus, cache, batch_s=0.005)
-    receiver.start()
     try:
         time.sleep(JOIN_HOLD_S + 0.05)
+        assert receiver.drain(timeout_s=0.05) == 0 and receiver.batches == 0  # a silent bus: no batch
         frames = _mixed_frames(Encoder())
-        for frame in frames:
+        foreign = can.Message(arbitration_id=PLANNER_COMMAND_ID, data=bytes(8), is_extended_id=False)
+        for frame in frames[:4]:
             sender.send(frame)
+        sender.send(foreign)  # the planner's own ID: filtered out before any parse
+        for frame in frames[4:]:
+            sender.send(frame)
+        taken = 0
         deadline = time.monotonic() + 5
-        while cache.frames < len(frames) and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert cache.frames == len(frames)
-        cycles = cache.take_object_cycles()
-        assert [(c.meas_cycle, len(c.objects), c.complete) for c in cycles] == [(5, 2, True), (5, 1, True)]
-        assert all(0 <= time.monotonic() - c.rx_time < 5 for c in cycles)
-        bus._sock.shutdown(socket.SHUT_RDWR)  # the connection dies under the receiver
+        while taken < len(frames) and time.monotonic() < deadline:
+            taken += receiver.drain(timeout_s=0.5)
+        assert taken == len(frames) == cache.frames == receiver.frames and receiver.batches <= 3
+        reference = InputCache(FakeClock().now)
+        for frame in frames:
+            reference.on_message_received(frame)
+        assert _state_of(cache)[0] == _state_of(reference)[0]  # the same values, in bus order
+        assert bus.frames_filtered == 1
+        receiver.start()  # the thread, until the connection dies under it
+        bus._sock.shutdown(socket.SHUT_RDWR)
         receiver._thread.join(5)
         assert not receiver._thread.is_alive()
-        assert "connection" in repr(receiver.error) and "bus receive stopped" in capsys.readouterr().err
+        assert "closed the connection" in str(receiver.error) and "bus receive stopped" in capsys.readouterr().err
+        assert receiver.report()["error"] == str(receiver.error)
     finally:
         receiver.stop()
         sender.shutdown()
@@ -257,3 +255,33 @@ def test_config_receive_batch_ms_is_a_short_drain_period_or_zero(tmp_path, value
         load_config(path)
     with pytest.raises(ValueError, match="batch_s must be > 0"):
         BatchReceiver(None, InputCache(FakeClock().now), batch_s=0.0)
+
+
+def test_the_range_check_skips_only_signals_that_cannot_leave_their_range():
+    """Every message, random payloads with a good CRC: the cache rejects exactly the frames a check
+    of every signal against its DBC range rejects."""
+    import math
+    import random
+
+    from lap_vehicle.bus.e2e import frame_crc
+    from lap_vehicle.runtime.inputs import RANGE_TOLERANCE
+
+    def any_out_of_range(message, values):
+        return any(not math.isfinite(v) or (s.minimum is not None and v < s.minimum - RANGE_TOLERANCE)
+                   or (s.maximum is not None and v > s.maximum + RANGE_TOLERANCE)
+                   for s in message.signals for v in [values[s.name]])
+
+    rng = random.Random(5)
+    database = load_database()
+    cache = InputCache(FakeClock().now)
+    checked = {m.name: {name for name, _, _ in cache._range_checks[m.name]} for m in database.messages}
+    assert checked["OBJECT_GENERAL"] == set() and checked["VEHICLE_STATE"] == {"SPEED", "ACCEL", "CURVATURE"}
+    rejected_somewhere = 0
+    for message in database.messages:
+        for _ in range(300):
+            payload = bytearray(rng.randrange(256) for _ in range(message.length))
+            values = message.decode(bytes(payload), decode_choices=False, scaling=True)
+            expected = any_out_of_range(message, values)
+            assert cache._out_of_range(message.name, values) == expected, (message.name, values)
+            rejected_somewhere += expected
+    assert rejected_somewhere > 100  # the random payloads did reach the ranges' edges
