@@ -17,9 +17,10 @@ time the stand-in waited for the GIL that the receive thread held or was handing
 Receivers (each runs `--seconds` per round, taking turns over `--rounds` so a drift of the host's
 speed falls on all alike):
 - `notifier`: python-can's Notifier calling `InputCache.on_message_received`, as shipped up to
-  session 31;
-- `batch`: `lap_vehicle.runtime.inputs.BatchReceiver`, which drains what the socket holds every
-  `--batch-ms` and hands the cache the whole batch under one lock.
+  session 31 (`[runtime] receive_batch_ms = 0`);
+- `batch:MS`: `lap_vehicle.runtime.inputs.BatchReceiver`, which waits for the socket, lets a burst
+  settle for MS and reads it all in one C call without the GIL, then parses it and hands the
+  cache the whole batch under one lock (the default, MS = 5).
 
 Printed and in the JSON: the stand-in's blocked time per second of its Python work (p50 / p99 of
 its units, and the total), the receive thread's CPU time per accepted frame and its wake-ups.

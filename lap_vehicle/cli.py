@@ -197,7 +197,7 @@ def _components(config: dict, clock, bus, plan, map_context, steal_cpus=frozense
     return inputs, stream, watchdog, loop
 
 
-def _start_receiver(bus, inputs: InputCache, batch_ms: float):
+def _start_receiver(bus, inputs: InputCache, batch_ms: float, rt_priority: int = 0):
     """The receive thread: batches read in C every `batch_ms` at most (BatchReceiver), or python-can's
     Notifier, which returns to Python for every read: with 0, or where the batch receiver cannot
     read this bus (the reason goes in the report). Either starts here, before the planning thread
@@ -205,7 +205,7 @@ def _start_receiver(bus, inputs: InputCache, batch_ms: float):
     why = "receive_batch_ms = 0"
     if batch_ms > 0:
         try:
-            receiver = BatchReceiver(bus, inputs, batch_s=batch_ms / 1e3)
+            receiver = BatchReceiver(bus, inputs, batch_s=batch_ms / 1e3, rt_priority=rt_priority)
         except ReceiverUnavailable as exc:
             why = str(exc)
         else:
@@ -369,7 +369,8 @@ def run(args) -> int:
     if stall is not None:
         stall.loop = loop
     recorder = BusRecorder(bus, args.log_bus, extra_listeners=[inputs]) if args.log_bus else None
-    receiver = None if recorder else _start_receiver(bus, inputs, config["runtime"]["receive_batch_ms"])
+    receiver = None if recorder else _start_receiver(bus, inputs, config["runtime"]["receive_batch_ms"],
+                                                     config["runtime"]["receive_rt_priority"])
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())

@@ -39,7 +39,7 @@ def load_config(path: str | Path | None = None) -> dict:
     if not config["runtime"]["gil_switch_interval_ms"] > 0:
         raise ConfigError(f"{path}: [runtime] gil_switch_interval_ms: must be > 0 ms, got "
                           f"{config['runtime']['gil_switch_interval_ms']!r}")
-    for key in ("setpoint_rt_priority", "planner_rt_priority"):
+    for key in ("setpoint_rt_priority", "planner_rt_priority", "receive_rt_priority"):
         if not 0 <= config["runtime"][key] <= 99:
             raise ConfigError(f"{path}: [runtime] {key}: must be 0 (normal priority) or a SCHED_FIFO "
                               f"priority 1..99, got {config['runtime'][key]!r}")

@@ -116,7 +116,7 @@ class InputCache(can.Listener):
         self.on_messages_received((msg,))
 
     def on_messages_received(self, msgs, wall_now: float | None = None, max_age_s: float = 0.0) -> None:
-        """Frames in their bus order, under one hold of the lock (a BatchReceiver's batch).
+        """Frames in their bus order (a BatchReceiver's batch), each as `on_message_received` would.
 
         Every frame's receive time is the cache's clock now, unless `wall_now` (time.time() when
         the batch was read) is given: then each is moved back by its age on its own stamp, the
@@ -124,16 +124,20 @@ class InputCache(can.Listener):
         that age lies in [0, max_age_s]. So a sensor cycle drained a few ms after it arrived keeps
         its arrival as its time (the tracker's measurement time is that minus MEAS_LATENCY). A stamp
         outside that window is not this host's clock (a remote server's), and now stands."""
+        # Decoded outside the lock, and the lock taken per frame: the planning thread reads this
+        # cache mid-cycle, and a lock held across a whole batch would make it wait for a receive
+        # thread that another task may have preempted on its CPU.
         decode = self.decoder.decode_message
-        with self._lock:
-            now = self._clock()
-            for msg in msgs:
-                rx_time = now
-                if wall_now is not None:
-                    age = wall_now - msg.timestamp
-                    if 0.0 <= age <= max_age_s:
-                        rx_time = now - age
-                self._apply(decode(msg), rx_time)
+        now = self._clock()
+        for msg in msgs:
+            rx_time = now
+            if wall_now is not None:
+                age = wall_now - msg.timestamp
+                if 0.0 <= age <= max_age_s:
+                    rx_time = now - age
+            decoded = decode(msg)
+            with self._lock:
+                self._apply(decoded, rx_time)
 
     def _apply(self, decoded, now: float) -> None:
         self.frames += 1
@@ -279,7 +283,8 @@ class BatchReceiver:
     READ_BYTES = 256 * 1024  # one read: several seconds of this bus at its full rate
     POLL_TIMEOUT_MS = 100  # how often the thread looks at its stop flag on a silent bus
 
-    def __init__(self, bus, cache: "InputCache", batch_s: float = 0.005, wall_clock: Callable[[], float] = time.time):
+    def __init__(self, bus, cache: "InputCache", batch_s: float = 0.005, rt_priority: int = 0,
+                 wall_clock: Callable[[], float] = time.time):
         if not batch_s > 0:
             raise ValueError(f"batch_s must be > 0 s, got {batch_s}")
         if not (callable(getattr(bus, "fileno", None)) and callable(getattr(bus, "take_bytes", None))):
@@ -292,6 +297,8 @@ class BatchReceiver:
         self.error: BaseException | None = None
         self.batches = 0
         self.frames = 0
+        self.rt_priority = rt_priority
+        self.priority = "not started"  # what the thread was granted (apply_realtime_priority)
         self._fd = bus.fileno()
         self._buffer = ctypes.create_string_buffer(self.READ_BYTES)
         self._stop = threading.Event()
@@ -320,6 +327,12 @@ class BatchReceiver:
         return len(frames)
 
     def _run(self) -> None:
+        from .timing import apply_realtime_priority
+
+        # Real-time, the thread is never preempted by the bench's other processes while it holds
+        # the GIL or the cache's lock, which the planning thread would then wait for (tens of ms
+        # on a busy CPU); it runs at most once per batch_s, and briefly (docs/performance.md).
+        self.priority = apply_realtime_priority(self.rt_priority)
         while not self._stop.is_set():
             try:
                 self.drain()
@@ -330,7 +343,8 @@ class BatchReceiver:
                 return
 
     def report(self) -> dict:
-        return {"receiver": "batch", "batch_ms": round(self.batch_s * 1e3, 3), "batches": self.batches,
+        return {"receiver": "batch", "batch_ms": round(self.batch_s * 1e3, 3), "priority": self.priority,
+                "batches": self.batches,
                 "frames": self.frames, "frames_per_batch": round(self.frames / self.batches, 2) if self.batches else None,
                 "error": str(self.error) if self.error else None}
 

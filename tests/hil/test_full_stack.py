@@ -415,6 +415,10 @@ def test_flood_planner_holds_deadlines(bench, tmp_path):
     if bench.spec.startswith("socketcand://"):  # the flood was dropped before parsing (socketcand_client.py)
         assert watchdog["bus_receive"]["client"] == "FilteringSocketcandBus"
         assert watchdog["bus_receive"]["frames_filtered"] >= frames, watchdog["bus_receive"]
+        # read in batches by the C wait-and-read (the default receive), the flood in them
+        assert watchdog["bus_receive"]["receiver"] == "batch" and watchdog["bus_receive"]["error"] is None, \
+            watchdog["bus_receive"]
+        assert watchdog["bus_receive"]["batches"] > 0
     # the setpoints went out through the timed transmit's C thread (the default), every one written
     setpoints = watchdog["setpoints"]
     assert setpoints["transmit"] == "timer", setpoints["transmit"]
