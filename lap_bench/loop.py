@@ -223,7 +223,8 @@ def _run_row(r: dict) -> dict:
     stages = wd.get("stages", {})
     return {"scenario": r["scenario"], "outcome": r["outcome"], "detail": r["detail"], "wall_s": r["wall_s"],
             "planning_cycles": r["planning_cycles"], "cycles": wd.get("cycles"),
-            "deadline_misses": wd.get("deadline_misses"), "rejected_plans": wd.get("rejected_plans", 0),
+            "deadline_misses": wd.get("deadline_misses"), "skipped_deadlines": wd.get("skipped_deadlines", 0),
+            "rejected_plans": wd.get("rejected_plans", 0),
             "miss_causes": wd.get("miss_causes", {}), "outcomes": wd.get("outcomes"),
             "watchdog_cycle_ms": stages.get("cycle"), "watchdog_inference_ms": stages.get("inference"),
             "watchdog_inference_cpu_ms": stages.get("inference_cpu"), "steal_ms": r.get("steal_ms"),
@@ -347,6 +348,9 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         "runs": len(runs),
         "cycles": sum(w["cycles"] for w in wds), "planning_cycles": planning,
         "deadline_misses": sum(w["deadline_misses"] for w in wds),
+        # planning deadlines the loop passed over without a cycle (the one before ran past the next
+        # deadline): no cycle, so no watchdog record, and a missed deadline all the same
+        "skipped_deadlines": sum(w.get("skipped_deadlines", 0) for w in wds),
         # On time, but the plan was unusable (model error, or the smoother found no trajectory
         # within the limits): not a timing figure, but a cycle without a fresh plan all the same.
         "rejected_plans": sum(w.get("rejected_plans", 0) for w in wds),
@@ -371,7 +375,8 @@ def _figures(runs: list[dict], budget_ms: float) -> dict:
         "per_run": [_run_row(r) for r in runs],
     }
     res["targets"] = {f"0 deadline misses over >= 3000 planning cycles, budget {budget_ms:.0f} ms":
-                      res["deadline_misses"] == 0 and planning >= 3000 and budget_ms <= 60.0,
+                      res["deadline_misses"] == 0 and res["skipped_deadlines"] == 0 and planning >= 3000
+                      and budget_ms <= 60.0,
                       "setpoint jitter p99 <= 2 ms": res["setpoint_jitter_ms"]["p99"] <= 2.0}
     low = [i for i, r in enumerate(runs) if _low_steal_run(r)]
     res["low_steal"] = {
@@ -432,7 +437,7 @@ def _arm_lines(res: dict) -> list[str]:
                      f"{r.get('rejected_plans') or 0:6d} "
                      f"{w['p50_ms']:7.2f} {w['p99_ms']:7.2f} {w['max_ms']:7.2f} {steal:9.0f}")
     lines += [f"planning cycles {res['planning_cycles']} (of {res['cycles']} watchdog cycles), deadline misses "
-              f"{res['deadline_misses']}, rejected plans {res.get('rejected_plans', 0)}, longest streak without a "
+              f"{res['deadline_misses']}, skipped deadlines {res.get('skipped_deadlines', 0)}, rejected plans {res.get('rejected_plans', 0)}, longest streak without a "
               f"fresh plan {res['longest_miss_streak']}"
               + (f"; causes: {'; '.join(f'{k}: {v}' for k, v in res['miss_causes'].items())}" if res.get('miss_causes') else ""),
               "deadline misses by the planning thread's CPU time: "

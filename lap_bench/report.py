@@ -111,7 +111,16 @@ def _loop(res: dict, path: Path) -> list[str]:
             f"the world simulator all on these cores, {_placement(res)}; "
             f"the hub {'under SCHED_FIFO ' + str(res['hub_rt_priority']) if res.get('hub_rt_priority') else 'at normal priority'}. "
             f"Rejected plans (on time, but not usable: {res.get('rejected_plans', 'not recorded')}) are not deadline misses."
-            + _attribution(arms) + _low_steal(arms), ""] + _targets(res) + [""]
+            + _skipped(arms) + _attribution(arms) + _low_steal(arms), ""] + _targets(res) + [""]
+
+
+def _skipped(arms: list) -> str:
+    """Planning deadlines passed over without a cycle, per arm (runs before session 32 lack them)."""
+    counts = [(name, a["skipped_deadlines"]) for name, a in arms if "skipped_deadlines" in a]
+    if not counts:
+        return ""
+    return (" Planning deadlines passed over without a cycle (skipped, counted against the zero-miss target): "
+            + ", ".join(f"{name} {n}" if name else str(n) for name, n in counts) + ".")
 
 
 def _low_steal(arms: list) -> str:

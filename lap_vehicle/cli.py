@@ -34,7 +34,7 @@ from .runtime.lockstep import LockstepDriver, WallTimer
 from .runtime.planner_loop import LoopConfig, MapContext, PlanningLoop
 from .runtime.setpoints import SetpointStream
 from .runtime.smoothing import SmootherLimits, TrajectorySmoother
-from .runtime.timing import (CONTROL_PERIOD_S, NO_THREAD_TIMES, PLANNING_PERIOD_S, DeadlineScheduler, FakeClock,
+from .runtime.timing import (CONTROL_PERIOD_S, NO_THREAD_TIMES, PLANNING_PERIOD_S, DeadlineScheduler, FakeClock, GcMonitor,
                              HostStealReader, MonotonicClock, ThreadTimesReader, apply_cpu_affinity,
                              apply_realtime_priority, parse_cpu_list, split_cpus, thread_cpu_report)
 from .runtime.tracking import MultiObjectTracker, TrackerConfig
@@ -197,6 +197,9 @@ def _components(config: dict, clock, bus, plan, map_context, steal_cpus=frozense
     return inputs, stream, watchdog, loop
 
 
+REPORT_COST_START_S = 0.010  # [s] what a periodic report.json is taken to cost until one was timed
+
+
 def _start_receiver(bus, inputs: InputCache, batch_ms: float, rt_priority: int = 0):
     """The receive thread: batches read in C every `batch_ms` at most (BatchReceiver), or python-can's
     Notifier, which returns to Python for every read: with 0, or where the batch receiver cannot
@@ -328,7 +331,7 @@ def run_lockstep(args) -> int:
             state["next_console"] = now + 10.0
         if now >= state["next_report"]:
             watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, cpu_affinity=placement.report(),
-                                                            **driver.report()))
+                                                            **driver.report()), html=False)
             state["next_report"] = now + report_every
         return args.duration is None or now < args.duration
 
@@ -376,6 +379,7 @@ def run(args) -> int:
         signal.signal(signum, lambda *_: stop.set())
     gc.collect()
     gc.freeze()  # everything allocated so far is permanent: the collector skips it each cycle
+    collector = GcMonitor().install()
     report_dir = Path(args.report_dir)
     sys.setswitchinterval(config["runtime"]["gil_switch_interval_ms"] / 1e3)
     stream.start()
@@ -384,6 +388,7 @@ def run(args) -> int:
     scheduler = DeadlineScheduler(PLANNING_PERIOD_S, clock)
     started = clock.now()
     next_report = started + config["runtime"]["report_every_s"]
+    report_cost_s = REPORT_COST_START_S
     next_console = started
     print(f"lap-vehicle: planner {model_path.name} ({artifact.metadata.get('planner', '?')}, "
           f"K={artifact.num_proposals}, {_padding_note(artifact)}) on {args.can}, "
@@ -397,15 +402,22 @@ def run(args) -> int:
                 loop.track_between_cycles(scheduler.next_deadline(), inputs.object_cycle_ready)
             scheduler.wait()
             loop.step()
+            if config["runtime"]["gc_settle_each_cycle"]:
+                collector.settle()
             now = clock.now()
             if now >= next_console:
                 stale = inputs.stale()
                 note = f" stale: {','.join(stale)}" if stale else ""
                 print(f"\r{watchdog.console_line()} state {loop.state}{note}   ", end="", flush=True)
                 next_console = now + 1.0
-            if now >= next_report:
+            # the periodic report.json only where the time left before the next cycle holds it
+            # (twice its last cost): written later, never at the cost of a planning deadline
+            if now >= next_report and scheduler.next_deadline() - now > 2.0 * report_cost_s:
+                written = clock.now()
                 watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, bus_receive=_receive_counters(bus, receiver),
-                                                                cpu_affinity=placement.report()))
+                                                                cpu_affinity=placement.report(), skipped_deadlines=scheduler.skipped_total),
+                                      html=False)
+                report_cost_s = max(REPORT_COST_START_S, clock.now() - written)
                 next_report = now + config["runtime"]["report_every_s"]
     finally:
         threads = thread_cpu_report()  # before the receive and setpoint threads end
@@ -418,6 +430,7 @@ def run(args) -> int:
         path = watchdog.write_report(report_dir, _report_extra(
             loop, inputs, stream, skipped_deadlines=scheduler.skipped_total, bus_receive=_receive_counters(bus, receiver),
             planner_padding=artifact.padding_check, threads=threads,
+            gc={**collector.report(), "cyclic_garbage_at_exit": collector.cyclic_garbage()},
             cpu_affinity=placement.report()))
         print(f"\nlap-vehicle: {len(watchdog.records)} cycles, {watchdog.deadline_misses} deadline "
               f"misses, {watchdog.rejected_plans} rejected plans; report in {path.parent}/report.html", flush=True)

@@ -6,6 +6,7 @@ skips to the next future deadline and is counted.
 """
 from __future__ import annotations
 
+import gc
 import math
 import os
 import threading
@@ -123,6 +124,104 @@ class HostStealReader:
         except (OSError, ValueError, IndexError):
             return math.nan
         return ticks * self._tick_s
+
+
+class GcMonitor:
+    """Time spent in Python's cyclic garbage collector, per generation and per thread.
+
+    A collection holds the GIL for its whole length, in whichever thread's allocation set it off:
+    in the planning thread it is CPU time of the stage that allocated, in another thread it is
+    time the planning thread waits (*blocked*). A full (generation 2) collection walks every
+    object that survived since startup's `gc.freeze()`. Installed as a `gc.callbacks` hook; the
+    call gives the total so far [s], as a clock the planning loop reads at each cycle's start
+    and end (`CycleRecord.gc`).
+    """
+
+    def __init__(self, clock=time.perf_counter):
+        self._clock = clock
+        self.count = [0, 0, 0]
+        self.total_s = [0.0, 0.0, 0.0]
+        self.max_s = [0.0, 0.0, 0.0]
+        self.by_thread: dict[str, float] = {}  # [s]
+        self._started: dict[int, float] = {}
+        self._sum_s = 0.0
+        self.settles = 0
+        self.settle_total_s = 0.0  # [s]
+        self.settle_max_s = 0.0  # [s]
+
+    def install(self) -> "GcMonitor":
+        if self._callback not in gc.callbacks:
+            gc.callbacks.append(self._callback)
+        return self
+
+    def uninstall(self) -> None:
+        if self._callback in gc.callbacks:
+            gc.callbacks.remove(self._callback)
+
+    def _callback(self, phase: str, info: dict) -> None:
+        now = self._clock()
+        ident = threading.get_ident()
+        if phase == "start":
+            self._started[ident] = now
+            return
+        began = self._started.pop(ident, None)
+        if began is None:
+            return
+        generation, took = int(info.get("generation", 2)), now - began
+        self.count[generation] += 1
+        self.total_s[generation] += took
+        self.max_s[generation] = max(self.max_s[generation], took)
+        self._sum_s += took
+        name = threading.current_thread().name
+        self.by_thread[name] = self.by_thread.get(name, 0.0) + took
+
+    def __call__(self) -> float:
+        return self._sum_s
+
+    def settle(self) -> float:
+        """After a cycle's plan is out: collect the young generations (this cycle's cyclic garbage)
+        and freeze what survived, so no later collection walks it again. A full collection then
+        only ever meets the survivors of one cycle, instead of everything since startup (35 ms
+        after 30 s of a crowded scene, in whichever thread set it off, holding the GIL). Objects
+        frozen so still go when their last reference does; a reference cycle among them that
+        becomes garbage later is never collected (`cyclic_garbage_at_exit` counts those). [s] taken."""
+        began = self._clock()
+        gc.collect()  # every generation, but only what is not frozen: this cycle's and little else
+        gc.freeze()
+        took = self._clock() - began
+        self.settles += 1
+        self.settle_total_s += took
+        self.settle_max_s = max(self.settle_max_s, took)
+        return took
+
+    def cyclic_garbage(self) -> dict:
+        """Objects in reference cycles that were garbage, found by one full collection of
+        everything, frozen or not (at exit: what settling left uncollected), and their most
+        common types: where a cycle is made that only the collector can free."""
+        gc.unfreeze()
+        gc.set_debug(gc.DEBUG_SAVEALL)
+        try:
+            found = gc.collect()
+            types: dict[str, int] = {}
+            for obj in gc.garbage:
+                name = f"{type(obj).__module__}.{type(obj).__qualname__}"
+                if type(obj).__name__ in ("function", "frame", "code"):
+                    code = getattr(obj, "__code__", None) or getattr(obj, "f_code", None) or obj
+                    name += f" {code.co_qualname if hasattr(code, 'co_qualname') else code.co_name}" \
+                            f" ({code.co_filename.rsplit('/', 2)[-1]})"
+                types[name] = types.get(name, 0) + 1
+        finally:
+            gc.set_debug(0)
+            gc.garbage.clear()
+        return {"objects": found, "top_types": dict(sorted(types.items(), key=lambda kv: -kv[1])[:12])}
+
+    def report(self) -> dict:
+        return {"collections": {f"gen{g}": {"n": self.count[g], "total_ms": round(self.total_s[g] * 1e3, 2),
+                                            "max_ms": round(self.max_s[g] * 1e3, 2)} for g in range(3)},
+                "by_thread_ms": {name: round(s * 1e3, 2) for name, s in sorted(self.by_thread.items())},
+                "settle": {"n": self.settles, "total_ms": round(self.settle_total_s * 1e3, 2),
+                           "max_ms": round(self.settle_max_s * 1e3, 2)},
+                "thresholds": list(gc.get_threshold()), "frozen_objects": gc.get_freeze_count()}
 
 
 def thread_cpu_report(pid: int | str = "self") -> dict[str, dict]:

@@ -233,8 +233,13 @@ class LatencyWatchdog:
                 f"misses {self.deadline_misses} rejected {self.rejected_plans} "
                 f"(streak {self.longest_miss_streak})" + (f" [{last.cause}]" if last.cause else ""))
 
-    def write_report(self, directory: str | os.PathLike, extra: dict | None = None) -> Path:
-        """Write report.json and report.html into `directory`; returns the JSON path."""
+    def write_report(self, directory: str | os.PathLike, extra: dict | None = None, html: bool = True) -> Path:
+        """Write report.json and, with `html`, report.html into `directory`; returns the JSON path.
+
+        The HTML's two figures take matplotlib 0.5-1.3 s to draw (its first import included), all
+        of it holding the GIL, so a running loop writes the JSON alone (`html=False`, about 10 ms
+        at 300 cycles) and the figures once, at the end: drawn every 10 s inside the loop they
+        cost 10-21 skipped planning cycles in each 30 s run (docs/performance.md, session 32)."""
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         summary = self.summary()
@@ -244,7 +249,8 @@ class LatencyWatchdog:
         tmp = json_path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(summary, indent=2, default=float))
         tmp.replace(json_path)  # atomic: a reader never sees half a report
-        (directory / "report.html").write_text(self._html(summary))
+        if html:
+            (directory / "report.html").write_text(self._html(summary))
         return json_path
 
     def _figures(self) -> tuple[str, str]:

@@ -366,3 +366,26 @@ def test_loop_merges_the_setpoint_threads_own_timing_over_runs_and_says_when_a_r
     assert sender_timing_text({"setpoint_send_period_error_ms": None}).endswith("not recorded")
     assert _count_by(w["setpoints"].get("transmit", "python") for w in [{"setpoints": {"transmit": "timer"}},
                                                                         {"setpoints": {}}]) == {"timer": 1, "python": 1}
+
+
+def test_skipped_planning_deadlines_count_against_the_zero_miss_target():
+    """A deadline the loop passed over without a cycle leaves no watchdog record, so it is summed
+    apart (`skipped_deadlines`), fails the target as a miss would, and the README section says it."""
+    from lap_bench.loop import _figures
+    from lap_bench.report import _skipped
+
+    def run(skipped):
+        return {"scenario": "s", "outcome": "completed", "detail": "", "wall_s": 31.0, "planning_cycles": 1500,
+                "steal_ms": {"cpu0": 0.0},
+                "watchdog": {"cycles": 1500, "deadline_misses": 0, "skipped_deadlines": skipped,
+                             "longest_miss_streak": 0, "stages": {"cycle": {"max_ms": 50.0}}},
+                "bus": {"period_errors_s": [0.0001] * 50, "status_cycle_times_s": [0.03], "setpoint_frames": 51,
+                        "late_ticks": 0}}
+
+    clean, skipping = _figures([run(0), run(0)], budget_ms=60.0), _figures([run(0), run(7)], budget_ms=60.0)
+    target = "0 deadline misses over >= 3000 planning cycles, budget 60 ms"
+    assert clean["targets"][target] and clean["skipped_deadlines"] == 0
+    assert skipping["skipped_deadlines"] == 7 and not skipping["targets"][target]
+    assert [r["skipped_deadlines"] for r in skipping["per_run"]] == [0, 7]
+    assert "skipped, counted against the zero-miss target): A 7, B 0." in _skipped([("A", skipping), ("B", clean)])
+    assert _skipped([("", {"deadline_misses": 0})]) == ""  # a run from before it was recorded

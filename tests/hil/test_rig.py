@@ -172,6 +172,10 @@ def test_lap_rig_one_scenario_end_to_end_leaves_no_process(tmp_path):
     assert "Host steal over the run" in (tmp_path / "report.html").read_text()
     assert seen, "the rig started no processes?"
     _assert_none_left(seen)
+    # the bus is read in batches by the receive thread, real-time (or the report says why not)
+    receive = json.loads((run_dir / "watchdog" / "report.json").read_text())["bus_receive"]
+    assert receive["receiver"] == "batch" and receive["batches"] > 0 and receive["error"] is None, receive
+    assert receive["priority"] == "SCHED_FIFO 8" or receive["priority"].startswith("not granted"), receive
 
     allowed = os.sched_getaffinity(0)
     if len(allowed) < 2:

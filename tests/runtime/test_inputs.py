@@ -238,6 +238,7 @@ def test_the_batch_receiver_takes_the_hubs_frames_in_batches_and_stops_on_a_dead
         assert not receiver._thread.is_alive()
         assert "closed the connection" in str(receiver.error) and "bus receive stopped" in capsys.readouterr().err
         assert receiver.report()["error"] == str(receiver.error)
+        assert receiver.report()["priority"] == "off"  # rt_priority 0: left at normal priority
     finally:
         receiver.stop()
         sender.shutdown()
@@ -285,3 +286,11 @@ def test_the_range_check_skips_only_signals_that_cannot_leave_their_range():
             assert cache._out_of_range(message.name, values) == expected, (message.name, values)
             rejected_somewhere += expected
     assert rejected_somewhere > 100  # the random payloads did reach the ranges' edges
+
+
+def test_config_receive_rt_priority_is_a_sched_fifo_priority(tmp_path):
+    assert load_config()["runtime"]["receive_rt_priority"] == 8
+    path = tmp_path / "c.toml"
+    path.write_text("[runtime]\nreceive_rt_priority = 100\n")
+    with pytest.raises(ConfigError, match=r"\[runtime\] receive_rt_priority: must be 0 .* 1..99, got 100"):
+        load_config(path)

@@ -303,6 +303,11 @@ def test_watchdog_report_contents(tmp_path):
     assert report["stages"]["inference"]["max_ms"] == pytest.approx(80.0, abs=1.0)
     html = (tmp_path / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 2
+    # the running loop's periodic report: the JSON alone, no matplotlib inside the loop
+    periodic = tmp_path / "periodic"
+    rig.watchdog.write_report(periodic, {"skipped_deadlines": 0}, html=False)
+    assert json.loads((periodic / "report.json").read_text())["cycles"] == 8
+    assert not (periodic / "report.html").exists()
 
 
 def test_a_silent_sensor_is_coasted_through_once_engaged_but_blocks_engaging():
