@@ -201,10 +201,10 @@ REPORT_COST_START_S = 0.010  # [s] what a periodic report.json is taken to cost 
 
 
 def _start_receiver(bus, inputs: InputCache, batch_ms: float, rt_priority: int = 0):
-    """The receive thread: batches read in C every `batch_ms` at most (BatchReceiver), or python-can's
-    Notifier, which returns to Python for every read: with 0, or where the batch receiver cannot
-    read this bus (the reason goes in the report). Either starts here, before the planning thread
-    is placed, so it stays on the process's other CPUs."""
+    """(receive thread, why it is python-can's Notifier or None). Batches read in C every
+    `batch_ms` at most (BatchReceiver), or the Notifier, which returns to Python for every read:
+    with 0, or where the batch receiver cannot read this bus. Either starts here, before the
+    planning thread is placed, so it stays on the process's other CPUs."""
     why = "receive_batch_ms = 0"
     if batch_ms > 0:
         try:
@@ -213,13 +213,11 @@ def _start_receiver(bus, inputs: InputCache, batch_ms: float, rt_priority: int =
             why = str(exc)
         else:
             receiver.start()
-            return receiver
-    notifier = can.Notifier(bus, [inputs], timeout=0.1)
-    notifier.why = why
-    return notifier
+            return receiver, None
+    return can.Notifier(bus, [inputs], timeout=0.1), why
 
 
-def _receive_counters(bus, receiver=None) -> dict:
+def _receive_counters(bus, receiver=None, why: str | None = None) -> dict:
     """What the bus client filtered before parsing (FilteringSocketcandBus), when it counts, and
     how the receive thread took the frames."""
     names = ("frames_accepted", "frames_filtered", "malformed", "server_errors")
@@ -227,7 +225,7 @@ def _receive_counters(bus, receiver=None) -> dict:
     if isinstance(receiver, BatchReceiver):
         out.update(receiver.report())
     elif receiver is not None:
-        out.update(receiver="notifier", why=getattr(receiver, "why", None))
+        out.update(receiver="notifier", why=why)
     return out
 
 
@@ -372,8 +370,8 @@ def run(args) -> int:
     if stall is not None:
         stall.loop = loop
     recorder = BusRecorder(bus, args.log_bus, extra_listeners=[inputs]) if args.log_bus else None
-    receiver = None if recorder else _start_receiver(bus, inputs, config["runtime"]["receive_batch_ms"],
-                                                     config["runtime"]["receive_rt_priority"])
+    receiver, notifier_why = (None, None) if recorder else _start_receiver(
+        bus, inputs, config["runtime"]["receive_batch_ms"], config["runtime"]["receive_rt_priority"])
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
@@ -414,7 +412,7 @@ def run(args) -> int:
             # (twice its last cost): written later, never at the cost of a planning deadline
             if now >= next_report and scheduler.next_deadline() - now > 2.0 * report_cost_s:
                 written = clock.now()
-                watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, bus_receive=_receive_counters(bus, receiver),
+                watchdog.write_report(report_dir, _report_extra(loop, inputs, stream, bus_receive=_receive_counters(bus, receiver, notifier_why),
                                                                 cpu_affinity=placement.report(), skipped_deadlines=scheduler.skipped_total),
                                       html=False)
                 report_cost_s = max(REPORT_COST_START_S, clock.now() - written)
@@ -428,7 +426,7 @@ def run(args) -> int:
             receiver.stop()
         bus.shutdown()
         path = watchdog.write_report(report_dir, _report_extra(
-            loop, inputs, stream, skipped_deadlines=scheduler.skipped_total, bus_receive=_receive_counters(bus, receiver),
+            loop, inputs, stream, skipped_deadlines=scheduler.skipped_total, bus_receive=_receive_counters(bus, receiver, notifier_why),
             planner_padding=artifact.padding_check, threads=threads,
             gc={**collector.report(), "cyclic_garbage_at_exit": collector.cyclic_garbage()},
             cpu_affinity=placement.report()))

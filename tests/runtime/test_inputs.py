@@ -294,3 +294,18 @@ def test_config_receive_rt_priority_is_a_sched_fifo_priority(tmp_path):
     path.write_text("[runtime]\nreceive_rt_priority = 100\n")
     with pytest.raises(ConfigError, match=r"\[runtime\] receive_rt_priority: must be 0 .* 1..99, got 100"):
         load_config(path)
+
+
+@pytest.mark.parametrize("batch_ms, why", [(5.0, "offers no fileno() and take_bytes()"), (0.0, "receive_batch_ms = 0")])
+def test_lap_vehicle_receives_with_pythons_notifier_where_batches_cannot_be_read_and_says_why(batch_ms, why):
+    from lap_vehicle.cli import _receive_counters, _start_receiver
+
+    bus = can.Bus(interface="virtual", channel=f"fallback-{batch_ms}")
+    receiver, reason = _start_receiver(bus, InputCache(FakeClock().now), batch_ms, rt_priority=0)
+    try:
+        assert isinstance(receiver, can.Notifier) and why in reason
+        report = _receive_counters(bus, receiver, reason)
+        assert report["receiver"] == "notifier" and report["why"] == reason
+    finally:
+        receiver.stop()
+        bus.shutdown()
