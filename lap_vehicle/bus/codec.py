@@ -113,7 +113,8 @@ def compile_unpacker(message) -> Callable[[bytes], dict] | None:
 
     Why: the receive thread decodes about 1,000 frames a second while holding the GIL that the
     planning thread needs; cantools' general path (bitstruct, then a conversion object per signal)
-    costs about 3.7 us a frame, and these shifts and masks on one int about a third of that.
+    costs about 3 us a frame, these shifts and masks on one int about half of that
+    (`benchmarks/bench_decode.py` on a crowded run's frames).
     `tests/bus/test_codec.py` holds it to cantools on random payloads of every message."""
     fields = []
     for signal in message.signals:

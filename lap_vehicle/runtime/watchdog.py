@@ -4,6 +4,11 @@ The loop hands over one `CycleRecord` per cycle (stage durations measured on its
 watchdog keeps them all (a 10 Hz loop makes 36,000 per hour, a few MB), counts deadline misses
 and the longest run of consecutive misses, and writes:
 
+Each record's figures also go, as it comes, into float arrays (`_Series`), one per distribution
+the report gives, so a report is numpy percentiles over arrays: gathering them from the records at
+each report cost 38 ms at 5 min of driving and 468 ms at an hour, all of it holding the GIL in the
+planning thread's loop (`benchmarks/bench_watchdog_history.py`, session 33).
+
 A cycle can end without a fresh plan for three reasons, kept apart because they have different
 fixes: it overran the budget (a *deadline miss*, the only timing figure), the model gave no usable
 output, or the smoother found no trajectory within the limits for the plan (a *rejected plan*).
@@ -124,22 +129,89 @@ def _percentiles(values_s: np.ndarray) -> dict[str, float]:
             "p99_9_ms": float(p999), "max_ms": float(ms.max()), "mean_ms": float(ms.mean())}
 
 
+class _Series:
+    """An append-only float array that doubles its storage when full: `values` is a view of
+    what was appended, in order."""
+
+    def __init__(self, capacity: int = 1024):
+        self._data = np.empty(capacity)
+        self._size = 0
+
+    def append(self, value: float) -> None:
+        if self._size == self._data.size:
+            self._data = np.concatenate([self._data, np.empty(self._data.size)])
+        self._data[self._size] = value
+        self._size += 1
+
+    @property
+    def values(self) -> np.ndarray:
+        return self._data[:self._size]
+
+
+class _Distributions:
+    """Every distribution the report gives, kept up to date record by record (`add`) with the
+    same selection of records that the report's definitions make (module docstring)."""
+
+    def __init__(self):
+        self.totals = _Series()
+        self.stages: dict[str, _Series] = {name: _Series() for name in STAGES}  # their finite values
+        self.ages = _Series()  # finite end-to-end ages
+        self.inference_cpu = _Series()
+        self.outcomes: dict[str, int] = {}
+        # the waits: over records with a CPU clock; queued / steal / blocked over those with the split
+        self.waited = _Series()
+        self.queued = _Series()
+        self.steal = _Series()
+        self.blocked = _Series()
+        self.slices = _Series()
+        self.stage_waits: dict[str, _Series] = {}
+
+    def add(self, r: CycleRecord) -> None:
+        self.totals.append(r.total)
+        for name, value in r.stages.items():
+            series = self.stages.setdefault(name, _Series())  # a stage is reported once it appears
+            if math.isfinite(value):
+                series.append(value)
+        if math.isfinite(r.end_to_end_age):
+            self.ages.append(r.end_to_end_age)
+        if math.isfinite(r.stages.get("inference_cpu", math.nan)):
+            self.inference_cpu.append(r.stages["inference_cpu"])
+        self.outcomes[r.outcome] = self.outcomes.get(r.outcome, 0) + 1
+        if not math.isfinite(r.cpu):
+            return
+        self.waited.append(r.total - r.cpu)
+        if math.isfinite(r.queued) and math.isfinite(r.steal):
+            self.queued.append(r.queued)
+            self.steal.append(r.steal)
+            self.blocked.append(r.blocked)
+        if math.isfinite(r.slices):
+            self.slices.append(r.slices)
+        for name, times in r.stage_times.items():
+            series = self.stage_waits.setdefault(name, _Series())
+            if math.isfinite(times.cpu):
+                series.append(r.stages[name] - times.cpu)
+
+
 @dataclass
 class LatencyWatchdog:
     budget_s: float
-    records: list[CycleRecord] = field(default_factory=list)
+    records: list[CycleRecord] = field(default_factory=list, init=False)  # every cycle, via record()
     deadline_misses: int = 0  # cycles over the budget
     rejected_plans: int = 0  # cycles on time whose plan was unusable (model error, smoother)
     longest_miss_streak: int = 0  # consecutive cycles without a fresh plan, any cause
     miss_causes: dict[str, int] = field(default_factory=dict)
     _streak: int = 0
+    _distributions: _Distributions = field(default_factory=_Distributions, init=False, repr=False)
+    _overrun_records: list[CycleRecord] = field(default_factory=list, init=False, repr=False)  # deadline misses
 
     def record(self, cycle: CycleRecord) -> None:
         self.records.append(cycle)
+        self._distributions.add(cycle)
         if cycle.missed:
             cause = cycle.cause or MISS_OVERRUN  # a record without a cause predates causes: timing
             if cause == MISS_OVERRUN:
                 self.deadline_misses += 1
+                self._overrun_records.append(cycle)
             else:
                 self.rejected_plans += 1
             self.miss_causes[cause] = self.miss_causes.get(cause, 0) + 1
@@ -153,37 +225,28 @@ class LatencyWatchdog:
         return self._streak
 
     def summary(self) -> dict:
-        totals = np.array([r.total for r in self.records])
+        d = self._distributions
         # The fixed stages first, then any a loop adds (the refinement's, refine_<stage>, and the
         # light refinement's, lite_<stage>).
-        extra = sorted({name for r in self.records for name in r.stages} - set(STAGES))
-        stages = {name: _percentiles(np.array([r.stages[name] for r in self.records
-                                               if name in r.stages and math.isfinite(r.stages[name])]))
-                  for name in (*STAGES, *extra)}
-        stages["cycle"] = _percentiles(totals)
-        ages = np.array([r.end_to_end_age for r in self.records if math.isfinite(r.end_to_end_age)])
-        outcomes: dict[str, int] = {}
-        for r in self.records:
-            outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
+        extra = sorted(set(d.stages) - set(STAGES))
+        stages = {name: _percentiles(d.stages[name].values) for name in (*STAGES, *extra)}
+        stages["cycle"] = _percentiles(d.totals.values)
         return {"cycles": len(self.records), "deadline_misses": self.deadline_misses,
                 "rejected_plans": self.rejected_plans, "miss_causes": dict(self.miss_causes),
                 "longest_miss_streak": self.longest_miss_streak,
                 "budget_ms": self.budget_s * 1e3, "stages": stages,
-                "end_to_end_age": _percentiles(ages), "outcomes": outcomes, "waits": self._waits(),
-                **self._overruns()}
+                "end_to_end_age": _percentiles(d.ages.values), "outcomes": dict(d.outcomes),
+                "waits": self._waits(), **self._overruns()}
 
     def _overruns(self) -> dict:
         """Every deadline miss as its record (the first MAX_OVERRUN_RECORDS), and how many
         waited for a core against how many computed for longer than the budget (module docstring)."""
         attribution = {"waited": 0, "work": 0, "unknown": 0, "work_slowed": 0,
                        "waited_queued": 0, "waited_steal": 0, "waited_blocked": 0}
-        inference_cpu = [r.stages["inference_cpu"] for r in self.records
-                         if math.isfinite(r.stages.get("inference_cpu", math.nan))]
-        slowed_above = SLOWED_FACTOR * float(np.median(inference_cpu)) if inference_cpu else math.inf  # [s]
+        inference_cpu = self._distributions.inference_cpu.values
+        slowed_above = SLOWED_FACTOR * float(np.median(inference_cpu)) if inference_cpu.size else math.inf  # [s]
         kept = []
-        for r in self.records:
-            if not r.missed or (r.cause or MISS_OVERRUN) != MISS_OVERRUN:
-                continue
+        for r in self._overrun_records:
             kind = "unknown" if not math.isfinite(r.cpu) else "waited" if r.cpu <= self.budget_s else "work"
             attribution[kind] += 1
             if kind == "work" and r.stages.get("inference_cpu", 0.0) > slowed_above:
@@ -208,20 +271,15 @@ class LatencyWatchdog:
         with the readings: the cycle's waits (wall - CPU), their run-queue, steal and blocked
         parts (CycleRecord.blocked), its slices, and each stage's wall - CPU. A waited miss is one
         tail of these; the distributions say whether the tail is rare or the loop's usual."""
-        timed = [r for r in self.records if math.isfinite(r.cpu)]
-        split = [r for r in timed if math.isfinite(r.queued) and math.isfinite(r.steal)]
-        slices = np.array([r.slices for r in timed if math.isfinite(r.slices)])
-        stage_names = sorted({name for r in timed for name in r.stage_times})
-        return {"cycle": _percentiles(np.array([r.total - r.cpu for r in timed])),
-                "queued": _percentiles(np.array([r.queued for r in split])),
-                "steal": _percentiles(np.array([r.steal for r in split])),
-                "blocked": _percentiles(np.array([r.blocked for r in split])),
+        d = self._distributions
+        slices = d.slices.values
+        return {"cycle": _percentiles(d.waited.values),
+                "queued": _percentiles(d.queued.values),
+                "steal": _percentiles(d.steal.values),
+                "blocked": _percentiles(d.blocked.values),
                 "slices": {"p50": float(np.median(slices)), "p99": float(np.percentile(slices, 99)),
                            "max": float(slices.max())} if slices.size else {},
-                "stages": {name: _percentiles(np.array([r.stages[name] - r.stage_times[name].cpu for r in timed
-                                                        if name in r.stage_times
-                                                        and math.isfinite(r.stage_times[name].cpu)]))
-                           for name in stage_names}}
+                "stages": {name: _percentiles(d.stage_waits[name].values) for name in sorted(d.stage_waits)}}
 
     def console_line(self) -> str:
         if not self.records:

@@ -177,8 +177,7 @@ def test_each_deadline_miss_is_kept_with_its_stages_and_attributed_by_the_thread
     assert {"p50_ms", "max_ms"} <= set(report["stages"]["refine_candidates"])  # the loop's own stages too
     assert report["waits"]["queued"]["max_ms"] == pytest.approx(70.0)
     assert report["waits"]["stages"]["inference"]["max_ms"] == pytest.approx(waited["stages_ms"]["inference"] - 5.0)
-    rig.watchdog.record(replace(records[2], index=6))  # a record from a loop without a CPU clock
-    rig.watchdog.records[-1].cpu = float("nan")
+    rig.watchdog.record(replace(records[2], index=6, cpu=float("nan")))  # from a loop without a CPU clock
     assert rig.watchdog.summary()["overrun_attribution"]["unknown"] == 1
 
 
