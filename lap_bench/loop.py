@@ -399,7 +399,7 @@ def low_steal_text(res: dict) -> str:
         return f"no run had under {q['steal_below_s']:g} s of host steal on every CPU"
     c, j = q["cycle_ms"], q["setpoint_jitter_ms"]
     return (f"the {q['runs']} of {res['runs']} runs with under {q['steal_below_s']:g} s of host steal on every CPU: "
-            f"{q['planning_cycles']} planning cycles, {q['deadline_misses']} deadline misses, planning-cycle time "
+            f"{q['planning_cycles']} planning cycles, {q['deadline_misses']} deadline miss{'' if q['deadline_misses'] == 1 else 'es'}, planning-cycle time "
             f"p99 {c['p99']:.1f} ms and max {c['max']:.1f} ms, setpoint jitter p99 {j['p99']:.3f} ms")
 
 
