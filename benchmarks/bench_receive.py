@@ -20,7 +20,10 @@ speed falls on all alike):
   session 31 (`[runtime] receive_batch_ms = 0`);
 - `batch:MS`: `lap_vehicle.runtime.inputs.BatchReceiver`, which waits for the socket, lets a burst
   settle for MS and reads it all in one C call without the GIL, then parses it and hands the
-  cache the whole batch under one lock (the default, MS = 5).
+  cache the batch (decoded outside its lock, the lock taken per frame), at normal priority;
+- `batch:MS:rtN`: the same thread under SCHED_FIFO N, as `lap-vehicle` runs it (`[runtime]
+  receive_rt_priority`; the shipped configuration is `batch:5:rt8`). Without the privilege the
+  JSON's `receive_priority` says it was not granted.
 
 Printed and in the JSON: the stand-in's blocked time per second of its Python work (p50 / p99 of
 its units, and the total), the receive thread's CPU time per accepted frame and its wake-ups.
@@ -93,7 +96,7 @@ def _python_unit() -> int:
     return total
 
 
-def run_receiver(kind: str, port: int, seconds: float, batch_ms: float) -> dict:
+def run_receiver(kind: str, port: int, seconds: float, batch_ms: float, rt_priority: int = 0) -> dict:
     """One receiver for `seconds`: the stand-in's blocked times and the receive thread's costs."""
     import can
 
@@ -109,7 +112,7 @@ def run_receiver(kind: str, port: int, seconds: float, batch_ms: float) -> dict:
         stop = receiver.stop
         thread_name = None
     elif kind == "batch":
-        receiver = BatchReceiver(bus, cache, batch_s=batch_ms / 1e3)
+        receiver = BatchReceiver(bus, cache, batch_s=batch_ms / 1e3, rt_priority=rt_priority)
         receiver.start()
         stop = receiver.stop
         thread_name = receiver.thread_name
@@ -152,8 +155,9 @@ def run_receiver(kind: str, port: int, seconds: float, batch_ms: float) -> dict:
     blocked_ms = np.array(blocked) * 1e3
     python_s = float(np.sum(cpu_units))
     return {
-        "receiver": kind if kind != "batch" else f"batch:{batch_ms:g}",
+        "receiver": kind if kind != "batch" else f"batch:{batch_ms:g}" + (f":rt{rt_priority}" if rt_priority else ""),
         "batch_ms": batch_ms if kind == "batch" else None,
+        "receive_priority": receiver.priority if kind == "batch" else "normal",
         "frames": frames,
         "frames_per_s": frames / seconds,
         "stand_in_units": len(blocked),
@@ -177,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="[s] per receiver and round (default 20)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--receivers", default="notifier,batch:5",
-                    help="comma-separated: notifier, batch:MS (drain period in ms)")
+                    help="comma-separated: notifier, batch:MS (settle time in ms), batch:MS:rtN (under SCHED_FIFO N, "
+                         "as [runtime] receive_rt_priority; the shipped default is batch:5:rt8)")
     ap.add_argument("--switch-interval-ms", type=float, default=1.0,
                     help="[ms] sys.setswitchinterval, as lap-vehicle sets it ([runtime] gil_switch_interval_ms, default 1)")
     ap.add_argument("--json", default=None, metavar="FILE")
@@ -203,11 +208,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for round_no in range(args.rounds):
             for spec in args.receivers.split(","):
-                kind, _, batch = spec.strip().partition(":")
-                row = run_receiver(kind, port, args.seconds, float(batch or 5))
+                kind, _, rest = spec.strip().partition(":")
+                batch, _, rt = rest.partition(":")
+                if rt and not rt.startswith("rt"):
+                    raise SystemExit(f"receiver {spec!r}: the third part is rtN (a SCHED_FIFO priority), e.g. batch:5:rt8")
+                row = run_receiver(kind, port, args.seconds, float(batch or 5), int(rt[2:] or 0) if rt else 0)
                 row["round"] = round_no
                 rows.append(row)
-                print(f"round {round_no} {row['receiver']:>8}: {row['frames_per_s']:.0f} frames/s, blocked "
+                print(f"round {round_no} {row['receiver']:>11}: {row['frames_per_s']:.0f} frames/s, blocked "
                       f"{row['blocked_ms_per_python_s']:.1f} ms per s of Python work (per cycle p50 "
                       f"{row['blocked_cycle_ms']['p50']:.2f} / p99 {row['blocked_cycle_ms']['p99']:.2f} / max "
                       f"{row['blocked_cycle_ms']['max']:.2f} ms), "
@@ -226,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
                                    "frames_per_s")}
         for q in ("p50", "p99", "max"):
             summary[kind][f"blocked_cycle_{q}_ms"] = float(np.median([r["blocked_cycle_ms"][q] for r in mine]))
-        print(f"{kind:>8} (median of {len(mine)}): blocked {summary[kind]['blocked_ms_per_python_s']:.1f} ms/s, "
+        print(f"{kind:>11} (median of {len(mine)}): blocked {summary[kind]['blocked_ms_per_python_s']:.1f} ms/s, "
               f"per cycle p50 {summary[kind]['blocked_cycle_p50_ms']:.2f} / p99 {summary[kind]['blocked_cycle_p99_ms']:.2f}"
               f" / max {summary[kind]['blocked_cycle_max_ms']:.2f} ms, "
               f"receive {summary[kind]['receive_cpu_us_per_frame']:.1f} us/frame, "
