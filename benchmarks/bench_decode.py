@@ -90,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         counts[name] = counts.get(name, 0) + 1
     result = {"bus_log": args.bus_log, "frames": len(frames), "repeats": args.repeats,
               "frames_by_message": counts, "same_cache_contents": same,
+              "rejected_out_of_range": {form: final[form][1] for form in forms},
               "range_checked_signals": {
                   "cantools": sum(len(_every_signal(m)) for m in load_database().messages),
                   "compiled": sum(len(inputs_module._range_checks(m)) for m in load_database().messages)},
