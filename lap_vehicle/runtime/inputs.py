@@ -259,8 +259,8 @@ def _rx_library() -> ctypes.CDLL:
 
 
 class BatchReceiver:
-    """The runtime's receive thread: at most one batch of frames every `batch_s`, each handed to
-    `cache` under one hold of the GIL.
+    """The runtime's receive thread: at most one batch of frames every `batch_s`, read without the
+    GIL and handed to `cache` in one return to Python.
 
     python-can's Notifier returns to Python for each select() and each recv(), often several times
     per sensor cycle's burst. Each return takes the GIL back from the planning thread while it runs

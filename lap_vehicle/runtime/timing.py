@@ -133,8 +133,7 @@ class GcMonitor:
     in the planning thread it is CPU time of the stage that allocated, in another thread it is
     time the planning thread waits (*blocked*). A full (generation 2) collection walks every
     object that survived since startup's `gc.freeze()`. Installed as a `gc.callbacks` hook; the
-    call gives the total so far [s], as a clock the planning loop reads at each cycle's start
-    and end (`CycleRecord.gc`).
+    call gives the total so far [s].
     """
 
     def __init__(self, clock=time.perf_counter):
@@ -144,7 +143,6 @@ class GcMonitor:
         self.max_s = [0.0, 0.0, 0.0]
         self.by_thread: dict[str, float] = {}  # [s]
         self._started: dict[int, float] = {}
-        self._sum_s = 0.0
         self.settles = 0
         self.settle_total_s = 0.0  # [s]
         self.settle_max_s = 0.0  # [s]
@@ -171,16 +169,15 @@ class GcMonitor:
         self.count[generation] += 1
         self.total_s[generation] += took
         self.max_s[generation] = max(self.max_s[generation], took)
-        self._sum_s += took
         name = threading.current_thread().name
         self.by_thread[name] = self.by_thread.get(name, 0.0) + took
 
     def __call__(self) -> float:
-        return self._sum_s
+        return sum(self.total_s)
 
     def settle(self) -> float:
-        """After a cycle's plan is out: collect the young generations (this cycle's cyclic garbage)
-        and freeze what survived, so no later collection walks it again. A full collection then
+        """After a cycle's plan is out: collect what is not frozen (this cycle's allocations, and
+        their cyclic garbage) and freeze what survived, so no later collection walks it again. A full collection then
         only ever meets the survivors of one cycle, instead of everything since startup (35 ms
         after 30 s of a crowded scene, in whichever thread set it off, holding the GIL). Objects
         frozen so still go when their last reference does; a reference cycle among them that

@@ -156,7 +156,6 @@ class _Distributions:
         self.totals = _Series()
         self.stages: dict[str, _Series] = {name: _Series() for name in STAGES}  # their finite values
         self.ages = _Series()  # finite end-to-end ages
-        self.inference_cpu = _Series()
         self.outcomes: dict[str, int] = {}
         # the waits: over records with a CPU clock; queued / steal / blocked over those with the split
         self.waited = _Series()
@@ -174,8 +173,6 @@ class _Distributions:
                 series.append(value)
         if math.isfinite(r.end_to_end_age):
             self.ages.append(r.end_to_end_age)
-        if math.isfinite(r.stages.get("inference_cpu", math.nan)):
-            self.inference_cpu.append(r.stages["inference_cpu"])
         self.outcomes[r.outcome] = self.outcomes.get(r.outcome, 0) + 1
         if not math.isfinite(r.cpu):
             return
@@ -243,7 +240,7 @@ class LatencyWatchdog:
         waited for a core against how many computed for longer than the budget (module docstring)."""
         attribution = {"waited": 0, "work": 0, "unknown": 0, "work_slowed": 0,
                        "waited_queued": 0, "waited_steal": 0, "waited_blocked": 0}
-        inference_cpu = self._distributions.inference_cpu.values
+        inference_cpu = self._distributions.stages["inference_cpu"].values
         slowed_above = SLOWED_FACTOR * float(np.median(inference_cpu)) if inference_cpu.size else math.inf  # [s]
         kept = []
         for r in self._overrun_records:
