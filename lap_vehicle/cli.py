@@ -351,7 +351,7 @@ def run_lockstep(args) -> int:
                                                                 **driver.report()))
         wall = driver.report()["wall_inference"]
         print(f"lap-vehicle: lock-step, {driver.ticks} ticks ({(driver.now_us or 0) / 1e6:.2f} s simulated), "
-              f"{len(watchdog.records)} cycles, wall inference p50 {wall['p50_ms']:.1f} ms max {wall['max_ms']:.1f} ms; "
+              f"{watchdog.cycles} cycles, wall inference p50 {wall['p50_ms']:.1f} ms max {wall['max_ms']:.1f} ms; "
               f"ended by {why}; report in {path.parent}/report.html", file=sys.stderr, flush=True)
     return 0
 
@@ -430,7 +430,7 @@ def run(args) -> int:
             planner_padding=artifact.padding_check, threads=threads,
             gc={**collector.report(), "cyclic_garbage_at_exit": collector.cyclic_garbage()},
             cpu_affinity=placement.report()))
-        print(f"\nlap-vehicle: {len(watchdog.records)} cycles, {watchdog.deadline_misses} deadline "
+        print(f"\nlap-vehicle: {watchdog.cycles} cycles, {watchdog.deadline_misses} deadline "
               f"misses, {watchdog.rejected_plans} rejected plans; report in {path.parent}/report.html", flush=True)
     return 0
 
@@ -493,7 +493,7 @@ def replay(args) -> int:
                          "planner_state", "frame_hex"])
         writer.writerows(rows)
     watchdog.write_report(out, _report_extra(loop, inputs, stream, replayed_frames=len(frames)))
-    print(f"lap-vehicle replay: {len(frames)} frames, {len(watchdog.records)} planning cycles, "
+    print(f"lap-vehicle replay: {len(frames)} frames, {watchdog.cycles} planning cycles, "
           f"{len(rows)} setpoints → {out / 'setpoints.csv'}", flush=True)
     return 0
 

@@ -468,7 +468,7 @@ class PlanningLoop:
         # Otherwise (inputs invalid, ECU ready) engagement stays as it was: never newly
         # requested on invalid inputs, and a running safe stop is driven to the end, not dropped.
         mode = MODE_SAFE_STOP if self.state == STATE_SAFE_STOP else (MODE_DRIVE if self.engaged else MODE_OFF)
-        last = self.watchdog.records[-1].total * 1e3 if self.watchdog.records else 0.0
+        last = self.watchdog.last.total * 1e3 if self.watchdog.last else 0.0
         self.stream.update(self.trajectory, PlannerStatus(
             state=self.state, engage_request=self.engaged, mode=mode,
             fallback_active=self.state == STATE_SAFE_STOP, inputs_valid=inputs_valid,

@@ -1,13 +1,18 @@
 """Latency watchdog: every planning cycle, per stage, against the budget.
 
 The loop hands over one `CycleRecord` per cycle (stage durations measured on its clock); the
-watchdog keeps them all (a 10 Hz loop makes 36,000 per hour, a few MB), counts deadline misses
-and the longest run of consecutive misses, and writes:
-
-Each record's figures also go, as it comes, into float arrays (`_Series`), one per distribution
-the report gives, so a report is numpy percentiles over arrays: gathering them from the records at
-each report cost 38 ms at 5 min of driving and 468 ms at an hour, all of it holding the GIL in the
-planning thread's loop (`benchmarks/bench_watchdog_history.py`, session 33).
+watchdog counts deadline misses and the longest run of consecutive misses, and writes the report
+below. A vehicle drives for hours at 10 Hz (36,000 cycles an hour), so what it keeps does not grow
+with the drive, except one float per cycle for the timeline figure:
+- each record's figures go, as it comes, into a fixed-size histogram per distribution the report
+  gives (`_Histogram`: log-spaced bins 0.1 % wide, so a percentile reads at most 0.1 % above the
+  exact nearest-rank one, never below it; max and mean are exact). Until session 33 it kept every
+  record, 1.9 kB each (68 MB an hour), and a report's percentiles over them cost 17 ms at an hour
+  of driving and grew with it; the running loop writes report.json only where a cycle's slack
+  holds twice that, so after a few hours it would have stopped writing
+  (`benchmarks/bench_watchdog_history.py`, docs/performance.md);
+- the last RECENT_RECORDS records whole (`recent`, for the console line), and the first
+  MAX_OVERRUN_RECORDS deadline misses whole (the report's `overruns`).
 
 A cycle can end without a fresh plan for three reasons, kept apart because they have different
 fixes: it overran the budget (a *deadline miss*, the only timing figure), the model gave no usable
@@ -44,6 +49,8 @@ what the loop's safe-stop rule sees.
   ticks); *blocked*, the rest: the thread slept, on the GIL held by another thread of this
   process (the bus receive thread) or on a lock. Per stage, `stages_cpu_ms` against `stages_ms`
   says in which stage it happened.
+- `memory`: the process's resident memory now, at the first cycle and at its peak, and its
+  growth per hour since the first cycle (`_memory`).
 - `report.html` with two PNGs (matplotlib): a histogram of cycle time and a timeline of cycle
   time against the budget.
 
@@ -57,6 +64,9 @@ import io
 import json
 import math
 import os
+import resource
+from array import array
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,6 +81,8 @@ MAX_OVERRUN_RECORDS = 200
 # steal or misses of 2026-12-20 (loop-s20.json) inference's p99 CPU time was 1.04-2.1x its median,
 # while the work misses of the slowed run after them (loop-s20b.json) ran at 0.9-9x, 2.7x at the median.
 SLOWED_FACTOR = 2.0
+# Records kept whole, the newest: the console line's window (10 s at 10 Hz).
+RECENT_RECORDS = 100
 
 
 @dataclass
@@ -110,6 +122,15 @@ def waited_split_text(attribution: dict) -> str:
             f"blocked on the GIL or a lock")
 
 
+def resident_mb() -> float:
+    """[MB] this process's resident memory now (Linux's /proc/self/statm; nan where it is missing)."""
+    try:
+        with open("/proc/self/statm", "rb") as statm:
+            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except (OSError, ValueError, IndexError):
+        return math.nan
+
+
 def _where_it_waited(record: CycleRecord) -> str | None:
     """For a miss that waited: the largest part of its wait, "queued" (another task had the CPU),
     "steal" (the host had it) or "blocked" (the thread slept: the GIL, held by another thread of
@@ -120,13 +141,91 @@ def _where_it_waited(record: CycleRecord) -> str | None:
     return max(parts, key=parts.get)
 
 
+PERCENTILES = (50, 90, 99, 99.9)  # the report's, with max and mean
+
+
 def _percentiles(values_s: np.ndarray) -> dict[str, float]:
+    """The report's figures [ms] of a list of values [s], exactly: the definition `_Histogram`
+    reads to within its bin (nearest-rank percentiles, numpy's "inverted_cdf")."""
     if values_s.size == 0:
         return {k: float("nan") for k in ("p50_ms", "p90_ms", "p99_ms", "p99_9_ms", "max_ms", "mean_ms")}
     ms = values_s * 1e3
-    p50, p90, p99, p999 = np.percentile(ms, [50, 90, 99, 99.9])
+    p50, p90, p99, p999 = np.percentile(ms, PERCENTILES, method="inverted_cdf")
     return {"p50_ms": float(p50), "p90_ms": float(p90), "p99_ms": float(p99),
             "p99_9_ms": float(p999), "max_ms": float(ms.max()), "mean_ms": float(ms.mean())}
+
+
+class _Histogram:
+    """Counts of values [s] in log-spaced bins, each BIN_RATIO times as wide as the last, from
+    FLOOR_S to CEILING_S, with one bin below (zero and negative values too: a wait's two clocks
+    can disagree by a microsecond) and one above. Its size and a percentile's cost are fixed
+    however long the drive (20,700 bins, 166 kB; a report's 30-odd of them take about 1 ms).
+
+    A percentile is the upper edge of the bin that holds the exact nearest-rank one, capped at the
+    largest value: it never reads better than the values were, and at most 0.1 % worse (0.06 ms at
+    the 60 ms budget). Max and mean are kept exactly."""
+
+    FLOOR_S = 1e-6  # [s] below: one bin, read as at most 1 us
+    CEILING_S = 1e3  # [s] above: one bin, read as the max
+    BIN_RATIO = 1.001
+    _SCALE = 1.0 / math.log(BIN_RATIO)
+    BINS = math.ceil(math.log(CEILING_S / FLOOR_S) * _SCALE)
+    # [s] each bin's upper edge; the last bin's is the max (inf here, capped at it)
+    _EDGES = np.concatenate([FLOOR_S * BIN_RATIO ** np.arange(BINS + 1), [np.inf]])
+
+    def __init__(self):
+        # a machine-int array, not numpy's: one count added from Python is 30 % cheaper (a record
+        # adds about 35), and numpy reads it in place (`np.frombuffer`) at a report
+        self.counts = array("q", bytes(8 * (self.BINS + 2)))
+        self.n = 0
+        self.sum = 0.0  # [s]
+        self.max = -math.inf  # [s]
+
+    def add(self, value: float) -> None:
+        if value < self.FLOOR_S:
+            index = 0
+        else:
+            index = min(int(math.log(value / self.FLOOR_S) * self._SCALE) + 1, self.BINS + 1)
+        self.counts[index] += 1
+        self.n += 1
+        self.sum += value
+        if value > self.max:
+            self.max = value
+
+    def values_at(self, quantiles: tuple[float, ...]) -> np.ndarray:
+        """[s] the values at percentiles `quantiles` (0-100), as the class docstring says."""
+        ranks = np.maximum(1, np.ceil(np.asarray(quantiles) / 100.0 * self.n))
+        bins = np.searchsorted(np.cumsum(np.frombuffer(self.counts, dtype=np.int64)), ranks)  # the first bin whose count reaches the rank
+        return np.minimum(self._EDGES[bins], self.max)
+
+    def report_ms(self) -> dict[str, float]:
+        """The report's figures [ms]; nan without values."""
+        if self.n == 0:
+            return _percentiles(np.empty(0))
+        p50, p90, p99, p999 = self.values_at(PERCENTILES) * 1e3
+        return {"p50_ms": float(p50), "p90_ms": float(p90), "p99_ms": float(p99),
+                "p99_9_ms": float(p999), "max_ms": self.max * 1e3, "mean_ms": self.sum / self.n * 1e3}
+
+
+class _Counts:
+    """Exact counts of a whole-number value (a cycle's slices: a few hundred values at most)."""
+
+    def __init__(self):
+        self.counts: dict[float, int] = {}
+        self.n = 0
+
+    def add(self, value: float) -> None:
+        self.counts[value] = self.counts.get(value, 0) + 1
+        self.n += 1
+
+    def report(self) -> dict[str, float]:
+        """p50, p99 (nearest rank) and max; empty without values."""
+        if self.n == 0:
+            return {}
+        values = sorted(self.counts)
+        cumulative = np.cumsum([self.counts[v] for v in values])
+        at = lambda q: float(values[int(np.searchsorted(cumulative, max(1, math.ceil(q / 100.0 * self.n))))])
+        return {"p50": at(50), "p99": at(99), "max": float(values[-1])}
 
 
 class _Series:
@@ -153,62 +252,85 @@ class _Distributions:
     same selection of records that the report's definitions make (module docstring)."""
 
     def __init__(self):
-        self.totals = _Series()
-        self.stages: dict[str, _Series] = {name: _Series() for name in STAGES}  # their finite values
-        self.ages = _Series()  # finite end-to-end ages
+        self.totals = _Histogram()
+        self.stages: dict[str, _Histogram] = {name: _Histogram() for name in STAGES}  # their finite values
+        self.ages = _Histogram()  # finite end-to-end ages
         self.outcomes: dict[str, int] = {}
         # the waits: over records with a CPU clock; queued / steal / blocked over those with the split
-        self.waited = _Series()
-        self.queued = _Series()
-        self.steal = _Series()
-        self.blocked = _Series()
-        self.slices = _Series()
-        self.stage_waits: dict[str, _Series] = {}
+        self.waited = _Histogram()
+        self.queued = _Histogram()
+        self.steal = _Histogram()
+        self.blocked = _Histogram()
+        self.slices = _Counts()
+        self.stage_waits: dict[str, _Histogram] = {}
 
     def add(self, r: CycleRecord) -> None:
-        self.totals.append(r.total)
+        self.totals.add(r.total)
         for name, value in r.stages.items():
-            series = self.stages.setdefault(name, _Series())  # a stage is reported once it appears
+            histogram = self.stages.get(name)
+            if histogram is None:  # a stage is reported once it appears
+                histogram = self.stages[name] = _Histogram()
             if math.isfinite(value):
-                series.append(value)
+                histogram.add(value)
         if math.isfinite(r.end_to_end_age):
-            self.ages.append(r.end_to_end_age)
+            self.ages.add(r.end_to_end_age)
         self.outcomes[r.outcome] = self.outcomes.get(r.outcome, 0) + 1
         if not math.isfinite(r.cpu):
             return
-        self.waited.append(r.total - r.cpu)
+        self.waited.add(r.total - r.cpu)
         if math.isfinite(r.queued) and math.isfinite(r.steal):
-            self.queued.append(r.queued)
-            self.steal.append(r.steal)
-            self.blocked.append(r.blocked)
+            self.queued.add(r.queued)
+            self.steal.add(r.steal)
+            self.blocked.add(r.blocked)
         if math.isfinite(r.slices):
-            self.slices.append(r.slices)
+            self.slices.add(r.slices)
         for name, times in r.stage_times.items():
-            series = self.stage_waits.setdefault(name, _Series())
+            histogram = self.stage_waits.get(name)
+            if histogram is None:
+                histogram = self.stage_waits[name] = _Histogram()
             if math.isfinite(times.cpu):
-                series.append(r.stages[name] - times.cpu)
+                histogram.add(r.stages[name] - times.cpu)
 
 
 @dataclass
 class LatencyWatchdog:
     budget_s: float
-    records: list[CycleRecord] = field(default_factory=list, init=False)  # every cycle, via record()
+    cycles: int = field(default=0, init=False)  # recorded so far
+    # the newest RECENT_RECORDS records, whole
+    recent: deque = field(default_factory=lambda: deque(maxlen=RECENT_RECORDS), init=False)
     deadline_misses: int = 0  # cycles over the budget
     rejected_plans: int = 0  # cycles on time whose plan was unusable (model error, smoother)
     longest_miss_streak: int = 0  # consecutive cycles without a fresh plan, any cause
     miss_causes: dict[str, int] = field(default_factory=dict)
     _streak: int = 0
     _distributions: _Distributions = field(default_factory=_Distributions, init=False, repr=False)
-    _overrun_records: list[CycleRecord] = field(default_factory=list, init=False, repr=False)  # deadline misses
+    # The deadline misses: the first MAX_OVERRUN_RECORDS whole; all of them counted by kind
+    # (`_overruns`), and each work miss's inference CPU time [s], which the run's median, known
+    # only at a report, makes work_slowed or not.
+    _overrun_records: list[CycleRecord] = field(default_factory=list, init=False, repr=False)
+    _attribution: dict[str, int] = field(default_factory=lambda: {
+        "waited": 0, "work": 0, "unknown": 0, "waited_queued": 0, "waited_steal": 0, "waited_blocked": 0},
+        init=False, repr=False)
+    _work_miss_inference_cpu: _Series = field(default_factory=lambda: _Series(16), init=False, repr=False)
+    _totals: _Series = field(default_factory=_Series, init=False, repr=False)  # [s] every cycle's, for the timeline
+    _miss_indices: list[int] = field(default_factory=list, init=False, repr=False)  # of cycles, for the timeline
+    # [MB] resident memory and [s] start at the first cycle (after the model's load and warm-up):
+    # the report's `memory` measures the drive's growth from there
+    _first_resident_mb: float = field(default=math.nan, init=False, repr=False)
+    _first_start: float = field(default=math.nan, init=False, repr=False)
 
     def record(self, cycle: CycleRecord) -> None:
-        self.records.append(cycle)
+        if self.cycles == 0:
+            self._first_resident_mb, self._first_start = resident_mb(), cycle.start
         self._distributions.add(cycle)
+        self._totals.append(cycle.total)
+        self.recent.append(cycle)
         if cycle.missed:
+            self._miss_indices.append(self.cycles)
             cause = cycle.cause or MISS_OVERRUN  # a record without a cause predates causes: timing
             if cause == MISS_OVERRUN:
                 self.deadline_misses += 1
-                self._overrun_records.append(cycle)
+                self._attribute(cycle)
             else:
                 self.rejected_plans += 1
             self.miss_causes[cause] = self.miss_causes.get(cause, 0) + 1
@@ -216,6 +338,27 @@ class LatencyWatchdog:
             self.longest_miss_streak = max(self.longest_miss_streak, self._streak)
         else:
             self._streak = 0
+        self.cycles += 1
+
+    def _kind(self, r: CycleRecord) -> str:
+        """A deadline miss's attribution: waited, work or unknown (module docstring)."""
+        return "unknown" if not math.isfinite(r.cpu) else "waited" if r.cpu <= self.budget_s else "work"
+
+    def _attribute(self, r: CycleRecord) -> None:
+        kind = self._kind(r)
+        self._attribution[kind] += 1
+        if kind == "work":
+            self._work_miss_inference_cpu.append(r.stages.get("inference_cpu", 0.0))
+        where = _where_it_waited(r) if kind == "waited" else None
+        if where:
+            self._attribution[f"waited_{where}"] += 1
+        if len(self._overrun_records) < MAX_OVERRUN_RECORDS:
+            self._overrun_records.append(r)
+
+    @property
+    def last(self) -> CycleRecord | None:
+        """The newest record, None before the first."""
+        return self.recent[-1] if self.recent else None
 
     @property
     def current_miss_streak(self) -> int:
@@ -226,41 +369,47 @@ class LatencyWatchdog:
         # The fixed stages first, then any a loop adds (the refinement's, refine_<stage>, and the
         # light refinement's, lite_<stage>).
         extra = sorted(set(d.stages) - set(STAGES))
-        stages = {name: _percentiles(d.stages[name].values) for name in (*STAGES, *extra)}
-        stages["cycle"] = _percentiles(d.totals.values)
-        return {"cycles": len(self.records), "deadline_misses": self.deadline_misses,
+        stages = {name: d.stages[name].report_ms() for name in (*STAGES, *extra)}
+        stages["cycle"] = d.totals.report_ms()
+        return {"cycles": self.cycles, "deadline_misses": self.deadline_misses,
                 "rejected_plans": self.rejected_plans, "miss_causes": dict(self.miss_causes),
                 "longest_miss_streak": self.longest_miss_streak,
                 "budget_ms": self.budget_s * 1e3, "stages": stages,
-                "end_to_end_age": _percentiles(d.ages.values), "outcomes": dict(d.outcomes),
-                "waits": self._waits(), **self._overruns()}
+                "end_to_end_age": d.ages.report_ms(), "outcomes": dict(d.outcomes),
+                "waits": self._waits(), "memory": self._memory(), **self._overruns()}
+
+    def _memory(self) -> dict:
+        """The process's resident memory [MB]: now, at the first cycle, its peak, and the growth
+        since the first cycle per hour of the loop's clock (once 5 min have passed: before that
+        the allocator's first pages swamp any leak). A vehicle runs for hours: a steady growth
+        here is a leak, whatever the latency figures say."""
+        now = resident_mb()
+        elapsed_h = ((self.recent[-1].start - self._first_start) / 3600.0) if self.recent else 0.0
+        return {"resident_mb": round(now, 1), "resident_at_first_cycle_mb": round(self._first_resident_mb, 1),
+                "peak_resident_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6, 1),  # KiB on Linux
+                "growth_mb_per_h": round((now - self._first_resident_mb) / elapsed_h, 1)
+                if elapsed_h >= 5 / 60 else None}
 
     def _overruns(self) -> dict:
-        """Every deadline miss as its record (the first MAX_OVERRUN_RECORDS), and how many
-        waited for a core against how many computed for longer than the budget (module docstring)."""
-        attribution = {"waited": 0, "work": 0, "unknown": 0, "work_slowed": 0,
-                       "waited_queued": 0, "waited_steal": 0, "waited_blocked": 0}
-        inference_cpu = self._distributions.stages["inference_cpu"].values
-        slowed_above = SLOWED_FACTOR * float(np.median(inference_cpu)) if inference_cpu.size else math.inf  # [s]
+        """The first MAX_OVERRUN_RECORDS deadline misses whole, and how many of all of them waited
+        for a core against how many computed for longer than the budget (module docstring)."""
+        inference_cpu = self._distributions.stages["inference_cpu"]
+        slowed_above = SLOWED_FACTOR * float(inference_cpu.values_at((50,))[0]) if inference_cpu.n else math.inf  # [s]
+        attribution = dict(self._attribution)
+        attribution["work_slowed"] = int(np.count_nonzero(self._work_miss_inference_cpu.values > slowed_above))
         kept = []
         for r in self._overrun_records:
-            kind = "unknown" if not math.isfinite(r.cpu) else "waited" if r.cpu <= self.budget_s else "work"
-            attribution[kind] += 1
-            if kind == "work" and r.stages.get("inference_cpu", 0.0) > slowed_above:
-                attribution["work_slowed"] += 1
+            kind = self._kind(r)
             where = _where_it_waited(r) if kind == "waited" else None
-            if where:
-                attribution[f"waited_{where}"] += 1
-            if len(kept) < MAX_OVERRUN_RECORDS:
-                kept.append({"index": r.index, "total_ms": r.total * 1e3, "cpu_ms": r.cpu * 1e3,
-                             "waited_ms": (r.total - r.cpu) * 1e3, "attribution": kind,
-                             "queued_ms": r.queued * 1e3, "steal_ms": r.steal * 1e3, "blocked_ms": r.blocked * 1e3,
-                             "slices": r.slices, "waited_in": where,
-                             "stages_ms": {k: v * 1e3 for k, v in r.stages.items() if k != "input_age"},
-                             "stages_cpu_ms": {k: t.cpu * 1e3 for k, t in r.stage_times.items()},
-                             "stages_queued_ms": {k: t.queued * 1e3 for k, t in r.stage_times.items()},
-                             "stages_slices": {k: t.slices for k, t in r.stage_times.items()},
-                             "outcome": r.outcome})
+            kept.append({"index": r.index, "total_ms": r.total * 1e3, "cpu_ms": r.cpu * 1e3,
+                         "waited_ms": (r.total - r.cpu) * 1e3, "attribution": kind,
+                         "queued_ms": r.queued * 1e3, "steal_ms": r.steal * 1e3, "blocked_ms": r.blocked * 1e3,
+                         "slices": r.slices, "waited_in": where,
+                         "stages_ms": {k: v * 1e3 for k, v in r.stages.items() if k != "input_age"},
+                         "stages_cpu_ms": {k: t.cpu * 1e3 for k, t in r.stage_times.items()},
+                         "stages_queued_ms": {k: t.queued * 1e3 for k, t in r.stage_times.items()},
+                         "stages_slices": {k: t.slices for k, t in r.stage_times.items()},
+                         "outcome": r.outcome})
         return {"overruns": kept, "overrun_attribution": attribution}
 
     def _waits(self) -> dict:
@@ -269,20 +418,16 @@ class LatencyWatchdog:
         parts (CycleRecord.blocked), its slices, and each stage's wall - CPU. A waited miss is one
         tail of these; the distributions say whether the tail is rare or the loop's usual."""
         d = self._distributions
-        slices = d.slices.values
-        return {"cycle": _percentiles(d.waited.values),
-                "queued": _percentiles(d.queued.values),
-                "steal": _percentiles(d.steal.values),
-                "blocked": _percentiles(d.blocked.values),
-                "slices": {"p50": float(np.median(slices)), "p99": float(np.percentile(slices, 99)),
-                           "max": float(slices.max())} if slices.size else {},
-                "stages": {name: _percentiles(d.stage_waits[name].values) for name in sorted(d.stage_waits)}}
+        return {"cycle": d.waited.report_ms(), "queued": d.queued.report_ms(),
+                "steal": d.steal.report_ms(), "blocked": d.blocked.report_ms(),
+                "slices": d.slices.report(),
+                "stages": {name: d.stage_waits[name].report_ms() for name in sorted(d.stage_waits)}}
 
     def console_line(self) -> str:
-        if not self.records:
+        if not self.recent:
             return "watchdog: no cycles yet"
-        last = self.records[-1]
-        recent = np.array([r.total for r in self.records[-100:]]) * 1e3
+        last = self.recent[-1]
+        recent = np.array([r.total for r in self.recent]) * 1e3
         return (f"cycle {last.index:6d} {last.outcome:9s} {last.total * 1e3:6.1f} ms "
                 f"(p50 {np.median(recent):5.1f}, max {recent.max():6.1f} of {self.budget_s * 1e3:.0f} ms) "
                 f"misses {self.deadline_misses} rejected {self.rejected_plans} "
@@ -314,7 +459,7 @@ class LatencyWatchdog:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        totals = np.array([r.total for r in self.records]) * 1e3
+        totals = self._totals.values * 1e3
         budget = self.budget_s * 1e3
         pictures = []
         fig, ax = plt.subplots(figsize=(7, 3.2), dpi=100)
@@ -329,8 +474,8 @@ class LatencyWatchdog:
         fig, ax = plt.subplots(figsize=(7, 3.2), dpi=100)
         if totals.size:
             ax.plot(np.arange(totals.size), totals, lw=0.8, color="#4477aa", label="cycle")
-            missed = np.array([r.missed for r in self.records])
-            ax.scatter(np.flatnonzero(missed), totals[missed], s=10, color="#cc3311", label="miss")
+            missed = np.array(self._miss_indices, dtype=int)
+            ax.scatter(missed, totals[missed], s=10, color="#cc3311", label="miss")
         ax.axhline(budget, color="#cc3311", ls="--", lw=1)
         ax.set_xlabel("cycle")
         ax.set_ylabel("time [ms]")

@@ -57,8 +57,9 @@ def test_bench_decode_gives_both_forms_the_same_cache_and_the_range_check_reject
     assert set(result["per_frame_us"]) == {"cantools", "compiled"}
 
 
-def test_bench_watchdog_history_times_a_report_and_a_collection_at_each_length(capsys):
-    assert _script("bench_watchdog_history").main(["--hours", "0.01"]) == 0  # 360 cycles, after 300 and 3000
+def test_bench_watchdog_history_times_a_report_a_collection_and_the_memory_at_each_length(capsys):
+    assert _script("bench_watchdog_history").main(["--hours", "0.01", "--record-cycles", "50"]) == 0  # 360 cycles, after 300 and 3000
     out = capsys.readouterr().out
     assert "  3000 cycles (   5.0 min): one full collection" in out
     assert "the same records frozen" in out and "report.json and report.html" in out
+    assert "  3000 cycles: the watchdog holds" in out and "record(): " in out

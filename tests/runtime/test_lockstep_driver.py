@@ -83,12 +83,12 @@ def test_work_runs_exactly_when_due_on_simulated_time():
             names.append([rt.dec.decode_message(m).name for m in rt.out()])
         assert all(n.count("PLANNER_COMMAND") == 1 for n in names)  # one 20 ms tick per tick
         assert [i for i, n in enumerate(names) if "PLANNER_STATUS" in n] == [0, 5, 10]  # 10 Hz heartbeat
-        assert len(rt.watchdog.records) == 3  # planning at 0, 100, 200 ms
-        assert [r.start for r in rt.watchdog.records] == [0.0, 0.1, 0.2]
+        assert rt.watchdog.cycles == 3  # planning at 0, 100, 200 ms
+        assert [r.start for r in rt.watchdog.recent] == [0.0, 0.1, 0.2]
         # a tick that skips ahead runs every 20 ms tick it passed over, at the new time
         rt.driver.tick(300_000)
         assert [rt.dec.decode_message(m).name for m in rt.out()].count("PLANNER_COMMAND") == 5
-        assert len(rt.watchdog.records) == 4
+        assert rt.watchdog.cycles == 4
     finally:
         rt.close()
 

@@ -502,7 +502,7 @@ def test_a_skipped_refinement_is_probed_after_the_plan_is_out(monkeypatch):
     assert record.outcome == "planned" and not record.missed and record.total == pytest.approx(0.030)
     assert rig.loop.refine_skipped == 3 and rig.loop.refine_probes == 3 and rig.loop.last_refined is not None
     # the next cycle still started on its 100 ms deadline: every probe fit in the slack
-    starts = [r.start - rig.watchdog.records[0].start for r in rig.watchdog.records]
+    starts = [r.start - rig.watchdog.recent[0].start for r in rig.watchdog.recent]
     assert starts == pytest.approx([0.0, 0.1, 0.2, 0.3])
 
 
@@ -906,7 +906,7 @@ def test_a_light_refinement_that_never_fits_its_start_value_is_probed_after_the_
     record, _ = rig.cycle()
     assert not record.missed and record.total == pytest.approx(0.050) and rig.loop.lite_refined == 1
     # every probe fit in the slack: each cycle still started on its 100 ms deadline
-    starts = [r.start - rig.watchdog.records[0].start for r in rig.watchdog.records]
+    starts = [r.start - rig.watchdog.recent[0].start for r in rig.watchdog.recent]
     assert starts == pytest.approx([0.0, 0.1, 0.2, 0.3])
 
     off = Rig(config=LoopConfig(budget_s=0.06, refine_lite_probe=False))

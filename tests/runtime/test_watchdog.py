@@ -1,4 +1,5 @@
-"""The watchdog's report distributions, kept record by record, against their definitions."""
+"""The watchdog's report distributions, kept record by record in bounded histograms, against
+their definitions over the records."""
 import math
 import random
 
@@ -6,7 +7,8 @@ import numpy as np
 import pytest
 
 from lap_vehicle.runtime.timing import ThreadTimes
-from lap_vehicle.runtime.watchdog import STAGES, CycleRecord, LatencyWatchdog, _percentiles
+from lap_vehicle.runtime.watchdog import (MAX_OVERRUN_RECORDS, RECENT_RECORDS, STAGES, CycleRecord, LatencyWatchdog,
+                                          _Histogram, _percentiles)
 
 NAN = float("nan")
 
@@ -32,8 +34,8 @@ def _random_record(rng: random.Random, index: int) -> CycleRecord:
 
 
 def _summary_from_records(records: list[CycleRecord]) -> dict:
-    """The report's distributions by their definitions, computed from the records at once (as the
-    watchdog did up to session 32)."""
+    """The report's distributions by their definitions, exactly, computed from the records at once
+    (as the watchdog did up to session 32)."""
     names = list(STAGES) + sorted({n for r in records for n in r.stages} - set(STAGES))
     stages = {n: _percentiles(np.array([r.stages[n] for r in records if math.isfinite(r.stages.get(n, NAN))]))
               for n in names}
@@ -45,7 +47,8 @@ def _summary_from_records(records: list[CycleRecord]) -> dict:
              "queued": _percentiles(np.array([r.queued for r in split])),
              "steal": _percentiles(np.array([r.steal for r in split])),
              "blocked": _percentiles(np.array([r.blocked for r in split])),
-             "slices": {"p50": float(np.median(slices)), "p99": float(np.percentile(slices, 99)),
+             "slices": {"p50": float(np.percentile(slices, 50, method="inverted_cdf")),
+                        "p99": float(np.percentile(slices, 99, method="inverted_cdf")),
                         "max": float(slices.max())} if slices.size else {},
              "stages": {n: _percentiles(np.array([r.stages[n] - r.stage_times[n].cpu for r in timed
                                                   if n in r.stage_times and math.isfinite(r.stage_times[n].cpu)]))
@@ -58,15 +61,23 @@ def _summary_from_records(records: list[CycleRecord]) -> dict:
                                                      if math.isfinite(r.end_to_end_age)]))}
 
 
-def _same(actual, expected):
+BINNED = {"p50_ms", "p90_ms", "p99_ms", "p99_9_ms"}  # read from a histogram's bins; the rest exactly
+BIN_WIDTH = _Histogram.BIN_RATIO - 1.0
+FLOOR_MS = _Histogram.FLOOR_S * 1e3
+
+
+def _same(actual, expected, key=""):
+    """Exact, except a binned percentile: never below the exact one, and at most a bin above it."""
     if isinstance(expected, dict):
         assert set(actual) == set(expected)
-        for key in expected:
-            _same(actual[key], expected[key])
+        for k in expected:
+            _same(actual[k], expected[k], k)
     elif isinstance(expected, float) and math.isnan(expected):
         assert math.isnan(actual)
+    elif key in BINNED:
+        assert expected - 1e-12 <= actual <= max(expected, 0.0) * (1 + BIN_WIDTH) + FLOOR_MS, key
     else:
-        assert actual == pytest.approx(expected, rel=1e-12, abs=1e-12)
+        assert actual == pytest.approx(expected, rel=1e-12, abs=1e-12), key
 
 
 @pytest.mark.parametrize("cycles", [1, 7, 3000])  # 3000: past the series' first doublings of storage
@@ -84,7 +95,37 @@ def test_the_distributions_kept_record_by_record_are_the_ones_the_records_define
     misses = [r for r in records if r.missed]
     assert summary["deadline_misses"] == len(misses) == sum(summary["overrun_attribution"][k]
                                                              for k in ("waited", "work", "unknown"))
-    assert [o["index"] for o in summary["overruns"]] == [r.index for r in misses][:200]
+    assert [o["index"] for o in summary["overruns"]] == [r.index for r in misses][:MAX_OVERRUN_RECORDS]
+    assert [r.index for r in watchdog.recent] == [r.index for r in records][-RECENT_RECORDS:]
+
+
+def test_a_percentile_reads_the_upper_edge_of_its_bin_and_never_past_the_max():
+    histogram = _Histogram()
+    for value in (0.010, 0.020, 0.030, 0.040):  # [s]
+        histogram.add(value)
+    p50, p99, p100 = histogram.values_at((50, 99, 100))
+    assert 0.020 <= p50 <= 0.020 * _Histogram.BIN_RATIO  # nearest rank: the 2nd of 4
+    assert p99 == p100 == 0.040  # the top bin's edge is above the max: capped at it
+    for below in (0.0, -2e-6, 1e-7):  # a wait of nothing, or less than nothing (two clocks)
+        histogram.add(below)
+    assert histogram.values_at((10,))[0] == pytest.approx(_Histogram.FLOOR_S)
+    histogram.add(5000.0)  # past the ceiling: the overflow bin, read as the max
+    assert histogram.values_at((100,))[0] == 5000.0 and histogram.n == 8
+
+
+def test_what_the_watchdog_keeps_does_not_grow_with_the_drive_but_for_the_timeline():
+    """A 10 Hz loop makes 36,000 records an hour: beyond the timeline's float per cycle, the
+    histograms and the windows of whole records stay the same size however long it runs."""
+    rng = random.Random(1)
+    watchdog = LatencyWatchdog(budget_s=0.06)
+    for i in range(2 * MAX_OVERRUN_RECORDS + 50):
+        watchdog.record(_random_record(rng, i))
+    sizes = {name: len(h.counts) for name, h in watchdog._distributions.stages.items()}
+    for i in range(2 * MAX_OVERRUN_RECORDS + 50, 6000):
+        watchdog.record(_random_record(rng, i))
+    assert {name: len(watchdog._distributions.stages[name].counts) for name in sizes} == sizes
+    assert len(watchdog.recent) == RECENT_RECORDS and len(watchdog._overrun_records) == MAX_OVERRUN_RECORDS
+    assert watchdog.cycles == 6000 and watchdog.deadline_misses > MAX_OVERRUN_RECORDS
 
 
 def test_a_report_mid_drive_and_one_later_each_cover_the_cycles_recorded_by_then(tmp_path):
@@ -97,3 +138,17 @@ def test_a_report_mid_drive_and_one_later_each_cover_the_cycles_recorded_by_then
     summary = watchdog.summary()
     assert summary["stages"]["inference"]["max_ms"] == pytest.approx(50.0)
     assert summary["stages"]["cycle"]["max_ms"] == pytest.approx(70.0) and summary["deadline_misses"] == 1
+
+
+def test_the_report_shows_memory_the_process_took_since_the_first_cycle_as_growth_per_hour():
+    """A leak on a long drive shows in the report whatever the latency figures say: here 50 MB
+    taken between a first cycle and one half an hour of loop clock later reads as >= 90 MB/h."""
+    watchdog = LatencyWatchdog(budget_s=0.06)
+    watchdog.record(CycleRecord(index=0, start=0.0, stages={}, total=0.03, missed=False))
+    assert watchdog.summary()["memory"]["growth_mb_per_h"] is None  # no rate from an instant
+    leak = b"\x01" * 50_000_000  # resident: every page written
+    watchdog.record(CycleRecord(index=1, start=1800.0, stages={}, total=0.03, missed=False))
+    memory = watchdog.summary()["memory"]
+    assert memory["resident_mb"] >= memory["resident_at_first_cycle_mb"] + 45
+    assert memory["growth_mb_per_h"] >= 90 and memory["peak_resident_mb"] >= memory["resident_mb"] - 1
+    del leak
