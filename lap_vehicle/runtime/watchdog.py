@@ -6,11 +6,12 @@ below. A vehicle drives for hours at 10 Hz (36,000 cycles an hour), so what it k
 with the drive, except one float per cycle for the timeline figure:
 - each record's figures go, as it comes, into a fixed-size histogram per distribution the report
   gives (`_Histogram`: log-spaced bins 0.1 % wide, so a percentile reads at most 0.1 % above the
-  exact nearest-rank one, never below it; max and mean are exact). Until session 33 it kept every
+  exact nearest-rank one, never below it; max and mean are exact). Up to session 33 it kept every
   record, 1.9 kB each (68 MB an hour), and a report's percentiles over them cost 17 ms at an hour
-  of driving and grew with it; the running loop writes report.json only where a cycle's slack
-  holds twice that, so after a few hours it would have stopped writing
-  (`benchmarks/bench_watchdog_history.py`, docs/performance.md);
+  of driving and grew with it. The running loop writes report.json only where a cycle's slack
+  holds twice the last write's cost, and a 100 ms cycle leaves 40-70 ms, so by that arithmetic
+  it would have stopped writing after one to two hours (not observed: no run here is that long;
+  `benchmarks/bench_watchdog_history.py`, docs/performance.md);
 - the last RECENT_RECORDS records whole (`recent`, for the console line), and the first
   MAX_OVERRUN_RECORDS deadline misses whole (the report's `overruns`).
 
@@ -178,14 +179,20 @@ class _Histogram:
         # adds about 35), and numpy reads it in place (`np.frombuffer`) at a report
         self.counts = array("q", bytes(8 * (self.BINS + 2)))
         self.n = 0
+        self.not_a_number = 0  # values given as nan, not counted
         self.sum = 0.0  # [s]
         self.max = -math.inf  # [s]
 
     def add(self, value: float) -> None:
         if value < self.FLOOR_S:
             index = 0
-        else:
-            index = min(int(math.log(value / self.FLOOR_S) * self._SCALE) + 1, self.BINS + 1)
+        elif value < self.CEILING_S:
+            index = min(int(math.log(value / self.FLOOR_S) * self._SCALE) + 1, self.BINS)
+        elif value >= self.CEILING_S:  # infinity too
+            index = self.BINS + 1
+        else:  # nan: no value to count; a stage the clock could not time must not stop the loop
+            self.not_a_number += 1
+            return
         self.counts[index] += 1
         self.n += 1
         self.sum += value

@@ -111,6 +111,9 @@ def test_a_percentile_reads_the_upper_edge_of_its_bin_and_never_past_the_max():
     assert histogram.values_at((10,))[0] == pytest.approx(_Histogram.FLOOR_S)
     histogram.add(5000.0)  # past the ceiling: the overflow bin, read as the max
     assert histogram.values_at((100,))[0] == 5000.0 and histogram.n == 8
+    histogram.add(NAN)  # a stage no clock timed: not counted, and no exception in the loop
+    histogram.add(math.inf)
+    assert histogram.n == 9 and histogram.not_a_number == 1 and histogram.values_at((100,))[0] == math.inf
 
 
 def test_what_the_watchdog_keeps_does_not_grow_with_the_drive_but_for_the_timeline():
