@@ -14,10 +14,13 @@ is ours, built on the map the runtime already has; it never invents a plan of it
 - score: collision x drivable x (5 progress + 5 TTC + 4 speed limit + 2 comfort) / 16, the world
   metric's weights, over the first 4 s as PDM-Closed does; drivable checks the ego box's corners
   against the drivable area as the metric defines it (the lane polygons' union, a raster built
-  once per map), not its centre; static objects count as obstacles like the tracks;
+  once per map), not its centre; static objects count as obstacles like the tracks; a moving
+  agent that comes into the ego from behind is not the plan's collision, as in the metric's
+  at-fault rule (`selection.agent_checks`);
 - signals: a red (or a yellow it can still stop for) on a route lane ahead puts a stop line
   where that lane begins, a standing obstacle like a static object, as PDM-Closed treats a red
-  light (RoutePath.signal_stops).
+  light (RoutePath.signal_stops); a route that ends where the road does (a dead end) has one at
+  its end, always.
 
 Everything is vectorised over candidates: K = 3 proposals give 28 candidates (the route lane's four
 included), scored in about 9 ms at the median (`lap-bench refine`, docs/performance.md).
@@ -74,6 +77,14 @@ STOP_LINE_DEPTH = 1.0  # [m] along the lane: the stop line's standing obstacle
 # STOP_BRAKE_START; the braking profiles keep their own rates. Without this every candidate that
 # reached the line was vetoed and the ego stood wherever a braking profile ended, 5 m short.
 STOP_MARGIN = 1.0  # [m]
+# A dead end: the route's last lane ends and no lane starts within DEAD_END_JOIN of its end (a
+# successor shares its predecessor's last point). There is no road beyond, so the route's end is a
+# stop line that always holds, DEAD_END_DEPTH short of the end and DEAD_END_LANES lane widths wide
+# (the road ends, not the lane: in a 10 min rig drive, 2026-12-25, the ego crept past a lane's end
+# through the start of the oncoming lane beside it, 3.2 m off the road).
+DEAD_END_JOIN = 1.0  # [m]
+DEAD_END_DEPTH = 1.0  # [m] the stop line's obstacle ends at the road's end
+DEAD_END_LANES = 3.0
 STOP_BRAKE_START = 1.0  # [m/s^2]
 STOP_HOLD = 2.0  # [m] this close to its stop a profile does not speed up
 
@@ -90,7 +101,7 @@ class RefinedChoice:
     # {braking profile: (speed [m/s], age [s])} the braking targets fell from this cycle; the
     # chosen one's is carried on to the next cycle (FOLLOW_TAU's comment)
     brake_anchors: dict = None
-    stop_lines: int = 0  # signal stop lines the candidates were checked against (RoutePath.signal_stops)
+    stop_lines: int = 0  # stop lines the candidates were checked against: signals', a dead end's (RoutePath.signal_stops)
     # {term: [N] array} what each candidate's score is made of (refine_stages' last lines): why one
     # won, for the trace of a recorded drive (benchmarks/refine_trace.py); references, nothing copied
     terms: dict = None
@@ -143,6 +154,11 @@ class RoutePath:
             xy = xy[keep]
         self.xy = xy
         self.empty = len(xy) < 2
+        route = set(route_ids)
+        self.dead_end = not self.empty and not any(
+            ln.id not in route and len(ln.centerline) and np.hypot(*(np.asarray(ln.centerline, float)[0] - xy[-1])) < DEAD_END_JOIN
+            for ln in lanes)
+        self.end_width = starts[-1][2] if starts else 0.0  # [m] the last route lane's width
         self.lane_starts: list[tuple] = []  # (lane id, arc length of its first point [m], width [m])
         if not self.empty:
             self.cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
@@ -167,17 +183,21 @@ class RoutePath:
         offset = float((np.asarray(ego_xy, float) - nearest[i]) @ normal)
         return i, float(self.cum[i] + t[i] * np.sqrt(length2[i])), offset
 
-    def holding_lines(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> list[tuple]:
-        """(arc length of the stop line [m], lane width [m], the ego front bumper's arc length [m])
-        of every route lane ahead whose signal holds the ego (the rules above STOP_LINE_ENTERED)."""
-        if self.empty or not signals:
+    def holding_lines(self, signals: Mapping | None, ego_xy, ego_heading: float, ego_speed: float) -> list[tuple]:
+        """(arc length of the stop line [m], width [m], the ego front bumper's arc length [m])
+        of every route lane ahead whose signal holds the ego (the rules above STOP_LINE_ENTERED),
+        and of the route's end where it is a dead end (the constants above DEAD_END_JOIN)."""
+        if self.empty or not (signals or self.dead_end):
             return []
         where = self.locate(ego_xy, ego_heading)
         if where is None:
             return []
         front = where[1] + EGO_LENGTH / 2  # [m] the front bumper's arc length
         lines = []
-        for lane_id, s_line, width in self.lane_starts:
+        # the dead end, once a plan can reach it (the lane path's reach, `ahead`)
+        if self.dead_end and self.cum[-1] - front < max(8.0 * ego_speed + 48.0, 20.0):
+            lines.append((float(self.cum[-1]) - DEAD_END_DEPTH, DEAD_END_LANES * self.end_width, front))
+        for lane_id, s_line, width in self.lane_starts if signals else ():
             state = signals.get(lane_id)
             gap = s_line - front  # [m] front bumper to the stop line
             if state == LIGHT_RED:
@@ -193,8 +213,8 @@ class RoutePath:
     def signal_stops(self, signals: Mapping, ego_xy, ego_heading: float, ego_speed: float) -> list[StaticObject]:
         """A standing obstacle, STOP_LINE_DEPTH deep and as wide as the lane, at the start of every
         route lane ahead whose signal holds the ego (`signals`: {lane id: LIGHT_*}; the rules above
-        STOP_LINE_ENTERED). Never where the ego already is: a vehicle over the line stands, it
-        does not collide."""
+        STOP_LINE_ENTERED), and one DEAD_END_LANES lanes wide at a dead end in reach. Never where
+        the ego already is: a vehicle over the line stands, it does not collide."""
         return self.stop_objects(self.holding_lines(signals, ego_xy, ego_heading, ego_speed))
 
     def stop_objects(self, lines: list[tuple]) -> list[StaticObject]:
@@ -492,7 +512,7 @@ def refine_stages(proposals: np.ndarray, agents: list[AgentHistory], drivable: D
         kept = previous.speed[previous.index]
         speed, age = previous.brake_anchors[kept]
         anchors[kept] = (speed, age + DT)  # one planning cycle later
-    holding = route.holding_lines(signals, ego_xy, ego_heading, ego_speed) if route is not None and signals else []
+    holding = route.holding_lines(signals, ego_xy, ego_heading, ego_speed) if route is not None else []
     stop_lines = route.stop_objects(holding) if holding else []
     stop_gap = min((s_line - front for s_line, _, front in holding), default=np.inf)  # [m] to the nearest line
     cands, heading, source, on_road, names = candidates(proposals, drivable, ego_xy, ego_heading, ego_speed,

@@ -3,7 +3,11 @@
 score = collision x drivable x (5 progress + 5 ttc + 2 comfort) / 12, all in the ego frame:
 - collision (multiplier): ego footprint (three discs) against each agent predicted at constant
   velocity, and against each of the map's static objects as its box, over the first
-  `collision_horizon_s`;
+  `collision_horizon_s`; as in the metric's at-fault rule (nuPlan), not a moving agent that comes
+  into the ego from behind (its centre behind the ego's rear bumper at the first contact): no plan
+  can avoid that one, and counting it made every plan that stands "collide" with a cyclist
+  closing from behind, so the least bad plan was one that drove away from it, off the end of the
+  road (a 10 min rig drive, 2026-12-25);
 - drivable (multiplier): every point within the half lane width + 0.3 m of some lane centreline;
 - progress (weight 5): arc length, relative to the longest proposal;
 - ttc (weight 5): no agent within 0.95 s at constant velocity along the plan;
@@ -27,6 +31,7 @@ from ..features.snapshot import AGENT_VEHICLE, AgentHistory, LanePolyline, Stati
 
 DT = 0.1  # [s] plan step
 EGO_LENGTH, EGO_WIDTH = 4.6, 1.9  # [m]
+MOVING_SPEED = 0.05  # [m/s] an agent this fast or faster moves (the metric's STOPPED_SPEED)
 
 
 @dataclass(frozen=True)
@@ -388,12 +393,26 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
         dist = gap(discs[None], future[:, None, :, None, :], None if axis is None else axis[:, None, :, None, :],
                    size, radius, 4).min(axis=3)  # [A, K, T]
         hit = dist[:, :, :horizon] < 0.0
-        hits = hit.any(axis=2)  # [A, K]
+        hits = hit.any(axis=2) & ~_from_behind(hit, xy, heading, future, group)  # [A, K]
         collision |= hits.any(axis=0)
         first_hit = np.minimum(first_hit, np.where(hits, times[np.argmax(hit, axis=2)], np.inf).min(axis=0))
         ttc = gap(ahead[None], future_ttc[:, None], None if axis is None else axis[:, None], size, radius, 3)
         ttc_bad |= (ttc[:, :, :horizon] < 0.0).any(axis=(0, 2))
     return collision, first_hit, ttc_bad
+
+
+def _from_behind(hit: np.ndarray, xy: np.ndarray, heading: np.ndarray, future: np.ndarray, group: list) -> np.ndarray:
+    """[A, K] the agent first touches the plan from behind: at the first step of `hit` [A, K, T]
+    it moves (MOVING_SPEED) and its centre is behind the ego's rear bumper, along the plan's
+    heading then. The metric does not count such a hit against the ego; a static object never
+    comes from behind."""
+    first = np.argmax(hit, axis=2)  # [A, K] the first contact's step (0 where none: masked by the caller)
+    plans = np.arange(xy.shape[0])[None, :]
+    rel = future[np.arange(len(future))[:, None], first] - xy[plans, first]  # [A, K, 2]
+    h = heading[plans, first]  # [1, K] broadcast against [A, K]
+    along = rel[..., 0] * np.cos(h) + rel[..., 1] * np.sin(h)  # [m] agent centre ahead of the ego's
+    moving = np.array([float(np.hypot(*v)) >= MOVING_SPEED for _, _, v, _ in group])[:, None]
+    return moving & (along < -EGO_LENGTH / 2)
 
 
 def _centre_distance(xy: np.ndarray, future: np.ndarray) -> np.ndarray:

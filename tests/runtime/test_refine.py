@@ -411,3 +411,38 @@ def test_the_terms_recompose_every_candidates_score():
     np.testing.assert_allclose(choice.scores, expected, atol=1e-12)
     model = np.array(choice.speed) == "model"
     assert t["collision"][model].all() and not t["collision"][choice.index]
+
+
+def _dead_end(end_x=60.0, half=1.75):
+    """Lane 1 ends at x = end_x and nothing continues it; lane 2 beside it runs the other way and
+    starts level with the end, as the world's two-lane roads end."""
+    x = np.linspace(-20.0, end_x, 9)
+    ahead = LanePolyline(1, np.stack([x, 0 * x], 1), np.stack([x, 0 * x + half], 1), np.stack([x, 0 * x - half], 1))
+    back = LanePolyline(2, np.stack([x[::-1], 0 * x + 2 * half], 1), np.stack([x[::-1], 0 * x + 3 * half], 1),
+                        np.stack([x[::-1], 0 * x + half], 1))
+    lanes = [ahead, back]
+    return lanes, DrivableIndex(lanes), R.RoutePath(lanes, [1])
+
+
+def test_a_route_that_ends_with_the_road_is_a_dead_end_and_one_that_goes_on_is_not():
+    _, _, route = _dead_end(60.0)
+    assert route.dead_end
+    (line,) = route.signal_stops({}, (0.0, 0.0), 0.0, 5.0)  # no signals: the dead end alone
+    assert abs(line.x - (60.0 - R.DEAD_END_DEPTH / 2)) < 1e-6 and line.width == R.DEAD_END_LANES * 3.5
+    assert route.signal_stops({}, (-200.0, 0.0), 0.0, 0.0) == []  # not yet in reach
+    lanes, _, connected = _approach_and_connector(40.0)
+    assert connected.dead_end  # the map's edge, 400 m on, is the road's end too
+    assert not R.RoutePath(lanes, [1]).dead_end  # lane 2 starts where lane 1 ends: the road goes on
+
+
+def test_the_refined_plan_stops_short_of_a_dead_end_and_not_past_it_into_the_lane_beside():
+    """The 10 min rig drive: the model's proposals drive on past the road's end (and lane 2 beside
+    it starts there, so a path that bends into it stays on drivable ground for a while)."""
+    _, index, route = _dead_end(25.0)
+    on = np.stack([5 * T, 0 * T], -1)
+    bending = np.stack([5 * T, np.clip(5 * T - 15.0, 0.0, 3.5)], -1)  # into lane 2 over the last 10 m
+    proposals = np.stack([_with_heading(on), _with_heading(bending), _with_heading(on)])
+    choice = R.refine(proposals, [], index, (0.0, 0.0), 0.0, ego_speed=5.0, route=route)
+    front = choice.candidates[choice.index][:, 0] + R.EGO_LENGTH / 2
+    assert choice.stop_lines == 1 and choice.scores[choice.index] > 0.0
+    assert front.max() < 25.0 - R.DEAD_END_DEPTH, (choice.speed[choice.index], front.max())

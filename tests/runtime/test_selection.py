@@ -185,3 +185,28 @@ def test_nothing_after_the_collision_horizon_is_checked():
             np.testing.assert_array_equal(g, w)
             np.testing.assert_array_equal(p, w)
         assert whole[0][0] == any(a is early for a in agents)
+
+
+def _moving_agent(x, y, vx, length=1.8, width=0.7):
+    """A road user at (x, y) now, moving at vx [m/s] along x (a cyclist by default)."""
+    history = x - vx * 0.1 * np.arange(20, -1, -1)
+    return AgentHistory(id=7, kind=0, length=length, width=width, xy=np.stack([history, np.full(21, y)], 1),
+                        heading=np.zeros(21), velocity=np.tile([vx, 0.0], (21, 1)), valid=np.ones(21, bool))
+
+
+def test_an_agent_closing_from_behind_is_not_the_plans_collision_and_one_ahead_is():
+    """As the metric's at-fault rule: a cyclist 22 m behind at 4.8 m/s (the 10 min rig drive's)
+    reaches a standing ego in 4 s whatever it plans, so it vetoes no plan; when every standing
+    plan "collided" with it, the least bad plan drove away from it, off the end of the road.
+    The same cyclist ahead, coming at the ego, still vetoes the standing plan."""
+    standing = np.zeros((80, 2))
+    creeping = np.stack([0.5 * T, 0 * T], -1)
+    lanes = DrivableIndex([_lane()])
+    behind = select_proposal(np.stack([creeping, standing]), [_moving_agent(-22.0, 0.9, 4.84)], lanes, (0.0, 0.0), 0.0)
+    assert behind.collision.tolist() == [False, False]
+    ahead = select_proposal(np.stack([creeping, standing]), [_moving_agent(22.0, 0.0, -4.84)], lanes, (0.0, 0.0), 0.0)
+    assert ahead.collision.tolist() == [True, True]
+    parked_behind = StaticObject(x=-5.5, y=0.0, heading=0.0, length=4.5, width=1.9)  # backed into: a static one counts
+    reversing = np.stack([-0.5 * T, 0 * T], -1)
+    result = select_proposal(np.stack([reversing, standing]), [], lanes, (0.0, 0.0), 0.0, static_objects=[parked_behind])
+    assert result.collision.tolist() == [True, False]
