@@ -50,8 +50,8 @@ what the loop's safe-stop rule sees.
   ticks); *blocked*, the rest: the thread slept, on the GIL held by another thread of this
   process (the bus receive thread) or on a lock. Per stage, `stages_cpu_ms` against `stages_ms`
   says in which stage it happened.
-- `memory`: the process's resident memory now, at the first cycle and at its peak, and its
-  growth per hour since the first cycle (`_memory`).
+- `memory`: the process's resident memory now, at the first cycle, 5 min later and at its
+  peak, and its growth per hour since the 5 min reading (`_memory`).
 - `report.html` with two PNGs (matplotlib): a histogram of cycle time and a timeline of cycle
   time against the budget.
 
@@ -84,6 +84,7 @@ MAX_OVERRUN_RECORDS = 200
 SLOWED_FACTOR = 2.0
 # Records kept whole, the newest: the console line's window (10 s at 10 Hz).
 RECENT_RECORDS = 100
+MEMORY_SETTLE_S = 300.0  # [s] of loop clock after the first cycle before memory growth is measured
 
 
 @dataclass
@@ -321,14 +322,19 @@ class LatencyWatchdog:
     _work_miss_inference_cpu: _Series = field(default_factory=lambda: _Series(16), init=False, repr=False)
     _totals: _Series = field(default_factory=_Series, init=False, repr=False)  # [s] every cycle's, for the timeline
     _miss_indices: list[int] = field(default_factory=list, init=False, repr=False)  # of cycles, for the timeline
-    # [MB] resident memory and [s] start at the first cycle (after the model's load and warm-up):
-    # the report's `memory` measures the drive's growth from there
+    # [MB] resident memory and [s] start at the first cycle (after the model's load and warm-up)
+    # and at the first cycle MEMORY_SETTLE_S later: the report's `memory` measures the drive's
+    # growth from the second, once the allocator has its working set
     _first_resident_mb: float = field(default=math.nan, init=False, repr=False)
     _first_start: float = field(default=math.nan, init=False, repr=False)
+    _settled_resident_mb: float = field(default=math.nan, init=False, repr=False)
+    _settled_start: float = field(default=math.nan, init=False, repr=False)
 
     def record(self, cycle: CycleRecord) -> None:
         if self.cycles == 0:
             self._first_resident_mb, self._first_start = resident_mb(), cycle.start
+        elif math.isnan(self._settled_start) and cycle.start - self._first_start >= MEMORY_SETTLE_S:
+            self._settled_resident_mb, self._settled_start = resident_mb(), cycle.start
         self._distributions.add(cycle)
         self._totals.append(cycle.total)
         self.recent.append(cycle)
@@ -386,16 +392,19 @@ class LatencyWatchdog:
                 "waits": self._waits(), "memory": self._memory(), **self._overruns()}
 
     def _memory(self) -> dict:
-        """The process's resident memory [MB]: now, at the first cycle, its peak, and the growth
-        since the first cycle per hour of the loop's clock (once 5 min have passed: before that
-        the allocator's first pages swamp any leak). A vehicle runs for hours: a steady growth
-        here is a leak, whatever the latency figures say."""
+        """The process's resident memory [MB]: now, at the first cycle, MEMORY_SETTLE_S later, its
+        peak, and the growth since the settled reading per hour of the loop's clock, once another
+        MEMORY_SETTLE_S has passed (None before). The first minutes are the allocator taking its
+        working set: in 10 min rig drives (2026-12-25) resident memory rose 2 MB in the first 2 min
+        and not by a page after, so a rate from the first cycle read 12 MB/h of no leak. A
+        vehicle runs for hours: a steady growth here is a leak, whatever the latency figures say."""
         now = resident_mb()
-        elapsed_h = ((self.recent[-1].start - self._first_start) / 3600.0) if self.recent else 0.0
+        since_h = ((self.recent[-1].start - self._settled_start) / 3600.0) if self.recent else math.nan
         return {"resident_mb": round(now, 1), "resident_at_first_cycle_mb": round(self._first_resident_mb, 1),
+                "resident_settled_mb": round(self._settled_resident_mb, 1),
                 "peak_resident_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6, 1),  # KiB on Linux
-                "growth_mb_per_h": round((now - self._first_resident_mb) / elapsed_h, 1)
-                if elapsed_h >= 5 / 60 else None}
+                "growth_mb_per_h": round((now - self._settled_resident_mb) / since_h, 1)
+                if since_h >= MEMORY_SETTLE_S / 3600.0 else None}
 
     def _overruns(self) -> dict:
         """The first MAX_OVERRUN_RECORDS deadline misses whole, and how many of all of them waited

@@ -143,15 +143,19 @@ def test_a_report_mid_drive_and_one_later_each_cover_the_cycles_recorded_by_then
     assert summary["stages"]["cycle"]["max_ms"] == pytest.approx(70.0) and summary["deadline_misses"] == 1
 
 
-def test_the_report_shows_memory_the_process_took_since_the_first_cycle_as_growth_per_hour():
+def test_the_report_shows_memory_the_process_took_after_it_settled_as_growth_per_hour():
     """A leak on a long drive shows in the report whatever the latency figures say: here 50 MB
-    taken between a first cycle and one half an hour of loop clock later reads as >= 90 MB/h."""
+    taken between the settled reading (5 min after the first cycle) and one half an hour later
+    reads as >= 90 MB/h. Before another 5 min have passed there is no rate."""
+    from lap_vehicle.runtime.watchdog import MEMORY_SETTLE_S
+
     watchdog = LatencyWatchdog(budget_s=0.06)
-    watchdog.record(CycleRecord(index=0, start=0.0, stages={}, total=0.03, missed=False))
-    assert watchdog.summary()["memory"]["growth_mb_per_h"] is None  # no rate from an instant
+    for index, start in enumerate((0.0, 60.0, MEMORY_SETTLE_S, MEMORY_SETTLE_S + 60.0)):
+        watchdog.record(CycleRecord(index=index, start=start, stages={}, total=0.03, missed=False))
+    assert watchdog.summary()["memory"]["growth_mb_per_h"] is None
     leak = b"\x01" * 50_000_000  # resident: every page written
-    watchdog.record(CycleRecord(index=1, start=1800.0, stages={}, total=0.03, missed=False))
+    watchdog.record(CycleRecord(index=4, start=MEMORY_SETTLE_S + 1800.0, stages={}, total=0.03, missed=False))
     memory = watchdog.summary()["memory"]
-    assert memory["resident_mb"] >= memory["resident_at_first_cycle_mb"] + 45
+    assert memory["resident_mb"] >= memory["resident_settled_mb"] + 45
     assert memory["growth_mb_per_h"] >= 90 and memory["peak_resident_mb"] >= memory["resident_mb"] - 1
     del leak
