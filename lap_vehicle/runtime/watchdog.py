@@ -70,6 +70,7 @@ from array import array
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -310,6 +311,7 @@ class LatencyWatchdog:
     rejected_plans: int = 0  # cycles on time whose plan was unusable (model error, smoother)
     longest_miss_streak: int = 0  # consecutive cycles without a fresh plan, any cause
     miss_causes: dict[str, int] = field(default_factory=dict)
+    read_resident_mb: Callable[[], float] = field(default=resident_mb, repr=False)  # [MB]; tests give their own
     _streak: int = 0
     _distributions: _Distributions = field(default_factory=_Distributions, init=False, repr=False)
     # The deadline misses: the first MAX_OVERRUN_RECORDS whole; all of them counted by kind
@@ -332,9 +334,9 @@ class LatencyWatchdog:
 
     def record(self, cycle: CycleRecord) -> None:
         if self.cycles == 0:
-            self._first_resident_mb, self._first_start = resident_mb(), cycle.start
+            self._first_resident_mb, self._first_start = self.read_resident_mb(), cycle.start
         elif math.isnan(self._settled_start) and cycle.start - self._first_start >= MEMORY_SETTLE_S:
-            self._settled_resident_mb, self._settled_start = resident_mb(), cycle.start
+            self._settled_resident_mb, self._settled_start = self.read_resident_mb(), cycle.start
         self._distributions.add(cycle)
         self._totals.append(cycle.total)
         self.recent.append(cycle)
@@ -398,7 +400,7 @@ class LatencyWatchdog:
         working set: in 10 min rig drives (2026-12-25) resident memory rose 2 MB in the first 2 min
         and not by a page after, so a rate from the first cycle read 12 MB/h of no leak. A
         vehicle runs for hours: a steady growth here is a leak, whatever the latency figures say."""
-        now = resident_mb()
+        now = self.read_resident_mb()
         since_h = ((self.recent[-1].start - self._settled_start) / 3600.0) if self.recent else math.nan
         return {"resident_mb": round(now, 1), "resident_at_first_cycle_mb": round(self._first_resident_mb, 1),
                 "resident_settled_mb": round(self._settled_resident_mb, 1),

@@ -144,18 +144,27 @@ def test_a_report_mid_drive_and_one_later_each_cover_the_cycles_recorded_by_then
 
 
 def test_the_report_shows_memory_the_process_took_after_it_settled_as_growth_per_hour():
-    """A leak on a long drive shows in the report whatever the latency figures say: here 50 MB
-    taken between the settled reading (5 min after the first cycle) and one half an hour later
-    reads as >= 90 MB/h. Before another 5 min have passed there is no rate."""
+    """A leak on a long drive shows in the report whatever the latency figures say: 50 MB taken
+    between the settled reading (5 min after the first cycle) and one half an hour later reads as
+    100 MB/h; the allocator's first pages before it do not count. Before another 5 min have passed
+    there is no rate. (The process's own reading is scripted: a real allocation may reuse pages
+    already resident in a long test session.)"""
     from lap_vehicle.runtime.watchdog import MEMORY_SETTLE_S
 
-    watchdog = LatencyWatchdog(budget_s=0.06)
+    readings = iter([700.0, 720.0, 720.0, 770.0, 770.0])  # [MB] first cycle, settled, report, report
+    watchdog = LatencyWatchdog(budget_s=0.06, read_resident_mb=lambda: next(readings))
     for index, start in enumerate((0.0, 60.0, MEMORY_SETTLE_S, MEMORY_SETTLE_S + 60.0)):
         watchdog.record(CycleRecord(index=index, start=start, stages={}, total=0.03, missed=False))
-    assert watchdog.summary()["memory"]["growth_mb_per_h"] is None
-    leak = b"\x01" * 50_000_000  # resident: every page written
+    assert watchdog.summary()["memory"]["growth_mb_per_h"] is None  # 60 s after settling: no rate yet
     watchdog.record(CycleRecord(index=4, start=MEMORY_SETTLE_S + 1800.0, stages={}, total=0.03, missed=False))
     memory = watchdog.summary()["memory"]
-    assert memory["resident_mb"] >= memory["resident_settled_mb"] + 45
-    assert memory["growth_mb_per_h"] >= 90 and memory["peak_resident_mb"] >= memory["resident_mb"] - 1
-    del leak
+    assert (memory["resident_at_first_cycle_mb"], memory["resident_settled_mb"], memory["resident_mb"]) == (700.0, 720.0, 770.0)
+    assert memory["growth_mb_per_h"] == pytest.approx(100.0)
+
+
+def test_the_process_reads_its_own_resident_memory():
+    from lap_vehicle.runtime.watchdog import resident_mb
+
+    before = resident_mb()
+    assert 1.0 < before < 1e6  # [MB] Linux's /proc/self/statm on this project's hosts
+    assert LatencyWatchdog(budget_s=0.06).summary()["memory"]["peak_resident_mb"] >= before - 1.0
