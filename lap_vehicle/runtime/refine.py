@@ -117,6 +117,12 @@ class RefinedChoice:
                 "speed": self.speed[i], "score": float(self.scores[i]), "stop_lines": self.stop_lines}
 
 
+def plan_reach(ego_speed: float) -> float:
+    """[m] how far along the route a plan can get: the fastest profile (limit speed + 1.5 m/s^2
+    for 8 s), at least 20 m."""
+    return max(8.0 * ego_speed + 48.0, 20.0)
+
+
 class RoutePath:
     """The route's lane centrelines as one polyline (map frame), for the lane-following path.
 
@@ -194,8 +200,7 @@ class RoutePath:
             return []
         front = where[1] + EGO_LENGTH / 2  # [m] the front bumper's arc length
         lines = []
-        # the dead end, once a plan can reach it (the lane path's reach, `ahead`)
-        if self.dead_end and self.cum[-1] - front < max(8.0 * ego_speed + 48.0, 20.0):
+        if self.dead_end and self.cum[-1] - front < plan_reach(ego_speed):  # once a plan can reach it
             lines.append((float(self.cum[-1]) - DEAD_END_DEPTH, DEAD_END_LANES * self.end_width, front))
         for lane_id, s_line, width in self.lane_starts if signals else ():
             state = signals.get(lane_id)
@@ -240,8 +245,7 @@ class RoutePath:
         if where is None:
             return None
         _, s0, offset = where
-        # Far enough for the fastest profile (limit speed + 1.5 m/s^2 for 8 s), at least 20 m.
-        reach = min(max(8.0 * ego_speed + 48.0, 20.0), self.cum[-1] - s0)
+        reach = min(plan_reach(ego_speed), self.cum[-1] - s0)
         if reach < 1.0:
             return None
         s = s0 + reach * np.arange(1, steps + 1) / steps

@@ -358,7 +358,8 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
         if not group:
             continue
         future = np.stack([f for _, f, _, _ in group])  # [A, T, 2]
-        future_ttc = future + 0.95 * np.stack([v for _, _, v, _ in group])[:, None, :]
+        velocity = np.stack([v for _, _, v, _ in group])  # [A, 2] m/s, ego frame
+        future_ttc = future + 0.95 * velocity[:, None, :]
         # An agent whose centre stays further from every plan's centre, at the same time, than
         # the two can reach (the ego's discs and radius, the agent's half diagonal or disc) can
         # neither hit a plan nor fail its TTC: both gaps below are at least that distance minus
@@ -375,7 +376,7 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
         if not keep.any():
             continue
         group = [g for g, k in zip(group, keep) if k]
-        future, future_ttc = future[keep], future_ttc[keep]
+        future, future_ttc, velocity = future[keep], future_ttc[keep], velocity[keep]
         agents_of = [a for a, _, _, _ in group]
         if gap is _box_gap:
             # Its own box: a static object where it stands, or an agent along its lane (the lane
@@ -393,7 +394,7 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
         dist = gap(discs[None], future[:, None, :, None, :], None if axis is None else axis[:, None, :, None, :],
                    size, radius, 4).min(axis=3)  # [A, K, T]
         hit = dist[:, :, :horizon] < 0.0
-        hits = hit.any(axis=2) & ~_from_behind(hit, xy, heading, future, group)  # [A, K]
+        hits = hit.any(axis=2) & ~_from_behind(hit, xy, heading, future, velocity)  # [A, K]
         collision |= hits.any(axis=0)
         first_hit = np.minimum(first_hit, np.where(hits, times[np.argmax(hit, axis=2)], np.inf).min(axis=0))
         ttc = gap(ahead[None], future_ttc[:, None], None if axis is None else axis[:, None], size, radius, 3)
@@ -401,7 +402,8 @@ def agent_checks(xy, seg, heading, agents: list[AgentHistory], ego_xy, ego_headi
     return collision, first_hit, ttc_bad
 
 
-def _from_behind(hit: np.ndarray, xy: np.ndarray, heading: np.ndarray, future: np.ndarray, group: list) -> np.ndarray:
+def _from_behind(hit: np.ndarray, xy: np.ndarray, heading: np.ndarray, future: np.ndarray,
+                 velocity: np.ndarray) -> np.ndarray:
     """[A, K] the agent first touches the plan from behind: at the first step of `hit` [A, K, T]
     it moves (MOVING_SPEED) and its centre is behind the ego's rear bumper, along the plan's
     heading then. The metric does not count such a hit against the ego; a static object never
@@ -411,7 +413,7 @@ def _from_behind(hit: np.ndarray, xy: np.ndarray, heading: np.ndarray, future: n
     rel = future[np.arange(len(future))[:, None], first] - xy[plans, first]  # [A, K, 2]
     h = heading[plans, first]  # [1, K] broadcast against [A, K]
     along = rel[..., 0] * np.cos(h) + rel[..., 1] * np.sin(h)  # [m] agent centre ahead of the ego's
-    moving = np.array([float(np.hypot(*v)) >= MOVING_SPEED for _, _, v, _ in group])[:, None]
+    moving = (np.hypot(velocity[:, 0], velocity[:, 1]) >= MOVING_SPEED)[:, None]  # velocity [A, 2] m/s
     return moving & (along < -EGO_LENGTH / 2)
 
 
